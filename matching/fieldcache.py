@@ -1,0 +1,53 @@
+"""A map's likelihood field, cached beside the map file (or in FIELDLOC_CACHE when that folder is read-only)."""
+
+import logging
+import os
+import time
+from pathlib import Path
+
+from .config import FieldConfig
+from .errors import FieldlocError
+from .field import LikelihoodField, cache_path, field_key
+from .maps import load_map
+
+log = logging.getLogger("fieldloc")
+
+
+def cache_dir() -> Path:
+    """FIELDLOC_CACHE, default ~/.cache/fieldloc: where generated maps and read-only maps' fields go."""
+    return Path(os.environ.get("FIELDLOC_CACHE", Path.home() / ".cache" / "fieldloc"))
+
+
+def field_cache_file(map_path: str | Path, key: str) -> Path:
+    """Beside the map when its folder is writable, else in cache_dir() under a name keyed by the hash."""
+    path = cache_path(map_path)
+    if os.access(path.parent, os.W_OK):
+        return path
+    return cache_dir() / f"{Path(map_path).name}.{key[:16]}.field.npz"
+
+
+def load_field(map_path: str | Path, config: FieldConfig, rebuild: bool = False) -> tuple[LikelihoodField, dict]:
+    """The field of a map file: the cache when it holds this map and config, else built and cached.
+
+    Returns the field and {"cache": path, "cached": bool, "seconds": float, "map_points": int | None}.
+    """
+    map_path = Path(map_path)
+    if not map_path.is_file():
+        raise FieldlocError("MAP_UNREADABLE", f"{map_path}: no such map file")
+    key = field_key(map_path, config)
+    path = field_cache_file(map_path, key)
+    t0 = time.perf_counter()
+    if path.is_file() and not rebuild:
+        try:
+            field = LikelihoodField.load(path)
+            if field.key == key:
+                return field, {"cache": path, "cached": True, "seconds": time.perf_counter() - t0, "map_points": None}
+            log.warning("%s: field cache is of another map or config; rebuilding", path)
+        except FieldlocError as e:
+            log.warning("%s; rebuilding", e)
+    points = load_map(map_path)
+    t0 = time.perf_counter()
+    field = LikelihoodField.build(points, config, key)
+    seconds = time.perf_counter() - t0
+    field.save(path)
+    return field, {"cache": path, "cached": False, "seconds": seconds, "map_points": len(points)}

@@ -1,0 +1,203 @@
+"""Compiled inner loops (numba): sparse-field trilinear lookup and the endpoint model's normal equations.
+
+Plain array arguments only, so tests can call them directly. numba because one LM iteration is a loop of
+eight scattered lookups per point; numpy's gather-and-combine over temporaries measured several times slower.
+"""
+
+import math
+
+import numba as nb
+import numpy as np
+
+from .se3 import se3_exp
+
+_LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
+
+
+@nb.njit(cache=True, inline="always")
+def _node(block_index, blocks, ix, iy, iz, trunc, scale):
+    """Distance stored at grid node (ix, iy, iz), or `trunc` outside every stored block."""
+    B = blocks.shape[1]
+    bx, by, bz = ix // B, iy // B, iz // B
+    nbx, nby, nbz = block_index.shape
+    if ix < 0 or iy < 0 or iz < 0 or bx >= nbx or by >= nby or bz >= nbz:
+        return trunc
+    b = block_index[bx, by, bz]
+    if b < 0:
+        return trunc
+    return blocks[b, ix - bx * B, iy - by * B, iz - bz * B] * scale
+
+
+@nb.njit(cache=True, inline="always", fastmath=True)
+def trilinear(px, py, pz, origin, inv_res, block_index, blocks, trunc, scale):
+    """Distance at a map-frame point and its gradient (m, m/m), trilinear between grid nodes."""
+    ux = (px - origin[0]) * inv_res
+    uy = (py - origin[1]) * inv_res
+    uz = (pz - origin[2]) * inv_res
+    fx0, fy0, fz0 = math.floor(ux), math.floor(uy), math.floor(uz)
+    ix, iy, iz = int(fx0), int(fy0), int(fz0)
+    fx, fy, fz = ux - fx0, uy - fy0, uz - fz0
+    B = blocks.shape[1]
+    bx, by, bz = ix // B, iy // B, iz // B
+    lx, ly, lz = ix - bx * B, iy - by * B, iz - bz * B
+    nbx, nby, nbz = block_index.shape
+    inner = lx < B - 1 and ly < B - 1 and lz < B - 1 and ix >= 0 and iy >= 0 and iz >= 0
+    if inner and bx < nbx and by < nby and bz < nbz and block_index[bx, by, bz] >= 0:
+        # all eight corners in one block (the common case): one index lookup
+        blk = blocks[block_index[bx, by, bz]]
+        c000 = blk[lx, ly, lz] * scale
+        c001 = blk[lx, ly, lz + 1] * scale
+        c010 = blk[lx, ly + 1, lz] * scale
+        c011 = blk[lx, ly + 1, lz + 1] * scale
+        c100 = blk[lx + 1, ly, lz] * scale
+        c101 = blk[lx + 1, ly, lz + 1] * scale
+        c110 = blk[lx + 1, ly + 1, lz] * scale
+        c111 = blk[lx + 1, ly + 1, lz + 1] * scale
+    else:
+        c000 = _node(block_index, blocks, ix, iy, iz, trunc, scale)
+        c100 = _node(block_index, blocks, ix + 1, iy, iz, trunc, scale)
+        c010 = _node(block_index, blocks, ix, iy + 1, iz, trunc, scale)
+        c110 = _node(block_index, blocks, ix + 1, iy + 1, iz, trunc, scale)
+        c001 = _node(block_index, blocks, ix, iy, iz + 1, trunc, scale)
+        c101 = _node(block_index, blocks, ix + 1, iy, iz + 1, trunc, scale)
+        c011 = _node(block_index, blocks, ix, iy + 1, iz + 1, trunc, scale)
+        c111 = _node(block_index, blocks, ix + 1, iy + 1, iz + 1, trunc, scale)
+    # interpolate along x, then y, then z; keep the partial derivatives
+    c00 = c000 + fx * (c100 - c000)
+    c10 = c010 + fx * (c110 - c010)
+    c01 = c001 + fx * (c101 - c001)
+    c11 = c011 + fx * (c111 - c011)
+    c0 = c00 + fy * (c10 - c00)
+    c1 = c01 + fy * (c11 - c01)
+    d = c0 + fz * (c1 - c0)
+    dx0 = (1 - fy) * (c100 - c000) + fy * (c110 - c010)
+    dx1 = (1 - fy) * (c101 - c001) + fy * (c111 - c011)
+    gx = ((1 - fz) * dx0 + fz * dx1) * inv_res
+    gy = ((1 - fz) * (c10 - c00) + fz * (c11 - c01)) * inv_res
+    gz = (c1 - c0) * inv_res
+    return d, gx, gy, gz
+
+
+@nb.njit(cache=True)
+def distances(points, origin, inv_res, block_index, blocks, trunc, scale):
+    """Distances (N,) and gradients (N, 3) at map-frame points (N, 3)."""
+    n = points.shape[0]
+    d = np.empty(n)
+    g = np.empty((n, 3))
+    for k in range(n):
+        d[k], g[k, 0], g[k, 1], g[k, 2] = trilinear(points[k, 0], points[k, 1], points[k, 2], origin, inv_res,
+                                                     block_index, blocks, trunc, scale)
+    return d, g
+
+
+@nb.njit(cache=True, fastmath=True)
+def normal_equations(points_lidar, R, t, origin, inv_res, block_index, blocks, trunc, scale,
+                     sigma, z_hit, c_rand, inlier_d, H, b):
+    """Endpoint-model cost -sum log(z_hit N(d; sigma) + c_rand) at T = [R | t], with the IRLS normal equations.
+
+    Fills H (6, 6) = sum w J^T J and b (6,) = sum w J^T r, r = d / sigma, w the hit responsibility, J the
+    derivative of r by the right perturbation (rx, ry, rz, x, y, z). Returns (cost, inliers within inlier_d).
+    """
+    H[:] = 0.0
+    b[:] = 0.0
+    cost = 0.0
+    inliers = 0
+    norm = z_hit / (sigma * math.sqrt(2.0 * math.pi))
+    inv_sigma = 1.0 / sigma
+    J = np.empty(6)
+    for k in range(points_lidar.shape[0]):
+        lx, ly, lz = points_lidar[k, 0], points_lidar[k, 1], points_lidar[k, 2]
+        px = R[0, 0] * lx + R[0, 1] * ly + R[0, 2] * lz + t[0]
+        py = R[1, 0] * lx + R[1, 1] * ly + R[1, 2] * lz + t[1]
+        pz = R[2, 0] * lx + R[2, 1] * ly + R[2, 2] * lz + t[2]
+        d, gx, gy, gz = trilinear(px, py, pz, origin, inv_res, block_index, blocks, trunc, scale)
+        r = d * inv_sigma
+        hit = norm * math.exp(-0.5 * r * r)
+        cost -= math.log(hit + c_rand)
+        if d < inlier_d:
+            inliers += 1
+        w = hit / (hit + c_rand)
+        if w < 1e-9:
+            continue
+        # gradient in the lidar frame: g_l = R^T grad d; J = (p_l x g_l, g_l) / sigma
+        ax = (R[0, 0] * gx + R[1, 0] * gy + R[2, 0] * gz) * inv_sigma
+        ay = (R[0, 1] * gx + R[1, 1] * gy + R[2, 1] * gz) * inv_sigma
+        az = (R[0, 2] * gx + R[1, 2] * gy + R[2, 2] * gz) * inv_sigma
+        J[0] = ly * az - lz * ay
+        J[1] = lz * ax - lx * az
+        J[2] = lx * ay - ly * ax
+        J[3] = ax
+        J[4] = ay
+        J[5] = az
+        for i in range(6):
+            wi = w * J[i]
+            b[i] += wi * r
+            for j in range(i, 6):
+                H[i, j] += wi * J[j]
+    for i in range(6):
+        for j in range(i):
+            H[i, j] = H[j, i]
+    return cost, inliers
+
+
+@nb.njit(cache=True, fastmath=True, parallel=False)
+def scores(points_lidar, Rs, ts, origin, inv_res, block_index, blocks, trunc, scale, sigma, z_hit, c_rand):
+    """Log-likelihood sum_k log(z_hit N(d_k; sigma) + c_rand) of one scan at each of K poses (Rs (K,3,3), ts (K,3))."""
+    K = Rs.shape[0]
+    out = np.empty(K)
+    norm = z_hit / (sigma * math.sqrt(2.0 * math.pi))
+    for q in range(K):
+        R = Rs[q]
+        t = ts[q]
+        s = 0.0
+        for k in range(points_lidar.shape[0]):
+            lx, ly, lz = points_lidar[k, 0], points_lidar[k, 1], points_lidar[k, 2]
+            px = R[0, 0] * lx + R[0, 1] * ly + R[0, 2] * lz + t[0]
+            py = R[1, 0] * lx + R[1, 1] * ly + R[1, 2] * lz + t[1]
+            pz = R[2, 0] * lx + R[2, 1] * ly + R[2, 2] * lz + t[2]
+            d = trilinear(px, py, pz, origin, inv_res, block_index, blocks, trunc, scale)[0]
+            s += math.log(norm * math.exp(-0.5 * (d / sigma) ** 2) + c_rand)
+        out[q] = s
+    return out
+
+
+@nb.njit(cache=True)
+def levenberg_marquardt(points_lidar, T, origin, inv_res, block_index, blocks, trunc, scale, sigma, z_hit, c_rand,
+                        inlier_d, max_iterations, lambda_init, min_step):
+    """LM on SE(3) at one level from T (4, 4): steps T <- T Exp(delta), (H + lambda diag H) delta = -b.
+
+    Returns (T, cost, inliers, H, converged, iterations); converged when a step is below min_step or no damping
+    finds a step downhill.
+    """
+    H, b = np.empty((6, 6)), np.empty(6)
+    H_new, b_new = np.empty((6, 6)), np.empty(6)
+    cost, inliers = normal_equations(points_lidar, T[:3, :3].copy(), T[:3, 3].copy(), origin, inv_res, block_index,
+                                     blocks, trunc, scale, sigma, z_hit, c_rand, inlier_d, H, b)
+    lam = lambda_init
+    converged = False
+    it = 0
+    A = np.empty((6, 6))
+    while it < max_iterations:
+        it += 1
+        A[:] = H
+        for i in range(6):
+            A[i, i] += lam * (H[i, i] + 1e-9)
+        delta = -np.linalg.solve(A, b)
+        T_new = T @ se3_exp(delta)
+        cost_new, inliers_new = normal_equations(points_lidar, T_new[:3, :3].copy(), T_new[:3, 3].copy(), origin,
+                                                 inv_res, block_index, blocks, trunc, scale, sigma, z_hit, c_rand,
+                                                 inlier_d, H_new, b_new)
+        if cost_new < cost:
+            T, cost, inliers = T_new, cost_new, inliers_new
+            H, H_new = H_new, H
+            b, b_new = b_new, b
+            lam = max(lam * 0.3, 1e-7)
+            if np.abs(delta).max() < min_step:
+                converged = True
+                break
+        else:
+            lam *= 10.0
+            if lam > 1e4:
+                converged = True
+                break
+    return T, cost, inliers, H, converged, it

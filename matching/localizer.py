@@ -1,0 +1,73 @@
+"""The Localizer: one step per scan, preprocess -> KISS-ICP seed -> scan match -> estimate."""
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from .config import Config
+from .errors import FieldlocError
+from .field import LikelihoodField
+from .matcher import MatchResult, ScanMatcher
+from .odometry import KissOdometry
+from .preprocess import clean_and_crop, voxel_downsample
+from .se3 import inverse
+
+WAITING_FOR_POSE, TRACKING, LOST = "WAITING_FOR_POSE", "TRACKING", "LOST"
+
+
+@dataclass
+class Estimate:
+    """The result of one step: T_map_lidar, the match that produced it, the tracking state and timings (ms)."""
+
+    T_map_lidar: np.ndarray
+    match: MatchResult
+    state: str
+    step_ms: float
+    prep_ms: float
+    match_ms: float
+    dropped_nonfinite: int
+
+
+class Localizer:
+    """Tracks T_map_lidar over a scan stream: prediction from KISS-ICP odometry, correction by the matcher."""
+
+    def __init__(self, field: LikelihoodField, config: Config):
+        self.config = config
+        self.matcher = ScanMatcher(field, config.matcher, config.model)
+        self.state = WAITING_FOR_POSE
+        self._T_map_lidar: np.ndarray | None = None
+        self._T_odom_lidar: np.ndarray | None = None
+        self._odometry: KissOdometry | None = None
+
+    def reset(self, T_map_lidar: np.ndarray) -> None:
+        """(Re)start tracking: the next scan is matched from T_map_lidar, with a fresh odometry."""
+        self._T_map_lidar = np.asarray(T_map_lidar, dtype=np.float64).copy()
+        self._T_odom_lidar = None
+        self._odometry = KissOdometry(self.config.odometry)
+        self.state = TRACKING
+
+    def step(self, points_lidar: np.ndarray, name: str = "scan") -> Estimate:
+        """Localise one raw scan (N, 3, lidar frame); the first after reset() starts from the reset pose."""
+        if self._T_map_lidar is None:
+            raise FieldlocError("NO_INITIAL_POSE", f"{name}: no initial pose yet; call reset() first")
+        t0 = time.perf_counter()
+        pre = self.config.preprocess
+        cleaned = clean_and_crop(points_lidar, pre.min_range, pre.max_range, name)
+        if len(cleaned.points) > pre.max_points:
+            raise FieldlocError("SCAN_TOO_LARGE", f"{name}: {len(cleaned.points)} points, limit {pre.max_points}")
+        query = voxel_downsample(cleaned.points, self.config.matcher.query_voxel)
+        t1 = time.perf_counter()
+        T_odom_lidar = self._odometry.register(cleaned.points)
+        if self._T_odom_lidar is None:
+            T_pred = self._T_map_lidar
+        else:
+            # T_map_lidar(k-1) * inv(T_odom_lidar(k-1)) * T_odom_lidar(k)
+            T_pred = self._T_map_lidar @ inverse(self._T_odom_lidar) @ T_odom_lidar
+        t2 = time.perf_counter()
+        match = self.matcher.match(query, T_pred)
+        t3 = time.perf_counter()
+        self._T_map_lidar, self._T_odom_lidar = match.T_map_lidar, T_odom_lidar
+        self.state = TRACKING if match.inlier_fraction >= self.config.localizer.lost_inlier_fraction else LOST
+        return Estimate(match.T_map_lidar, match, self.state, (t3 - t0) * 1e3, (t1 - t0) * 1e3, (t3 - t2) * 1e3,
+                        cleaned.dropped_nonfinite)

@@ -1,0 +1,54 @@
+"""Gradient scan matching on SE(3): Levenberg-Marquardt on the endpoint model, IRLS weights, coarse to fine."""
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import kernels
+from .config import MatcherConfig, ModelConfig
+from .field import FieldGrid, LikelihoodField
+
+
+@dataclass
+class MatchResult:
+    """What a caller needs to judge a match; H and covariance in the tangent (rx, ry, rz, x, y, z) of T_map_lidar."""
+
+    T_map_lidar: np.ndarray
+    converged: bool
+    iterations: int
+    score: float  # log-likelihood of the query at the finest level, per point
+    inlier_fraction: float  # query points within inlier_sigmas * sigma_hit of the map, finest level
+    num_points: int
+    H: np.ndarray  # (6, 6) information of the finest level (Gauss-Newton, IRLS weights)
+    covariance: np.ndarray  # (6, 6) inverse of H times the configured inflation
+    min_eigenvalue: float  # smallest eigenvalue of H: small means a degenerate direction
+    degenerate_direction: np.ndarray  # (6,) its eigenvector
+
+
+class ScanMatcher:
+    """Registers a downsampled scan against a likelihood field, from coarse to fine levels."""
+
+    def __init__(self, field: LikelihoodField, matcher: MatcherConfig, model: ModelConfig):
+        self.field = field
+        self.config = matcher
+        self.model = model
+
+    def _refine(self, grid: FieldGrid, points: np.ndarray, T: np.ndarray):
+        """Levenberg-Marquardt at one level; returns (T, cost, inliers, H, converged, iterations)."""
+        return kernels.levenberg_marquardt(points, T, *grid.args(), grid.sigma_hit, self.model.z_hit,
+                                           self.model.z_rand / self.model.z_max,
+                                           self.config.inlier_sigmas * grid.sigma_hit, self.config.max_iterations,
+                                           self.config.lambda_init, self.config.min_step)
+
+    def match(self, points_lidar: np.ndarray, T_map_lidar_init: np.ndarray) -> MatchResult:
+        """Register query points (N, 3, lidar frame, already downsampled) starting from T_map_lidar_init."""
+        points = np.ascontiguousarray(points_lidar, dtype=np.float64)
+        T = np.asarray(T_map_lidar_init, dtype=np.float64)
+        iterations = 0
+        for grid in self.field.levels:
+            T, cost, inliers, H, converged, its = self._refine(grid, points, T)
+            iterations += its
+        covariance = np.linalg.pinv(H) * self.config.covariance_inflation
+        eigenvalues, eigenvectors = np.linalg.eigh(H)
+        return MatchResult(T, converged, iterations, -cost / max(len(points), 1), inliers / max(len(points), 1),
+                           len(points), H, covariance, float(eigenvalues[0]), eigenvectors[:, 0])

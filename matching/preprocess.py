@@ -1,0 +1,42 @@
+"""Scan preprocessing: drop NaN/Inf, crop by range, voxel downsample."""
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .errors import FieldlocError
+
+
+@dataclass(frozen=True)
+class Preprocessed:
+    """A cleaned scan (N, 3) float32 in the lidar frame, and how many raw points were dropped as non-finite."""
+
+    points: np.ndarray
+    dropped_nonfinite: int
+
+
+def clean_and_crop(points: np.ndarray, min_range: float, max_range: float, name: str = "scan") -> Preprocessed:
+    """Drop non-finite points and those outside [min_range, max_range] m; none left is SCAN_EMPTY."""
+    points = np.asarray(points, dtype=np.float32)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise FieldlocError("SCAN_SHAPE", f"{name}: points must be (N, 3), got {points.shape}")
+    finite = np.isfinite(points).all(axis=1)
+    r2 = np.einsum("ij,ij->i", points, points)
+    keep = finite & (r2 >= min_range**2) & (r2 <= max_range**2)
+    if not keep.any():
+        raise FieldlocError("SCAN_EMPTY", f"{name}: no points left within {min_range}-{max_range} m "
+                                          f"({len(points)} raw, {int((~finite).sum())} non-finite)")
+    return Preprocessed(np.ascontiguousarray(points[keep]), int((~finite).sum()))
+
+
+def voxel_downsample(points: np.ndarray, voxel: float) -> np.ndarray:
+    """One point per occupied voxel of edge `voxel` m: the centroid of the points in it."""
+    if voxel <= 0 or len(points) == 0:
+        return points
+    keys = np.floor(points / voxel).astype(np.int64)
+    keys -= keys.min(axis=0)
+    span = keys.max(axis=0) + 1
+    linear = (keys[:, 0] * span[1] + keys[:, 1]) * span[2] + keys[:, 2]
+    _, inverse, counts = np.unique(linear, return_inverse=True, return_counts=True)
+    sums = np.stack([np.bincount(inverse, weights=points[:, k], minlength=len(counts)) for k in range(3)], axis=1)
+    return (sums / counts[:, None]).astype(points.dtype)

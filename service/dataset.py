@@ -1,0 +1,82 @@
+"""KITTI-like dataset folders: scans/ (one cloud a file), optional poses.txt, times.txt, unscored.txt."""
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from fieldloc.matching.cloud import SUFFIXES, read_points
+from fieldloc.matching.errors import FieldlocError
+
+
+@dataclass
+class Dataset:
+    """A KITTI-like folder: scan files sorted by name, T_world_lidar per scan when poses.txt exists."""
+
+    root: Path
+    scan_files: list[Path]
+    poses: list[np.ndarray] | None
+    times: np.ndarray | None
+    unscored: set[int] = field(default_factory=set)
+
+    def __len__(self) -> int:
+        return len(self.scan_files)
+
+    def scan(self, i: int) -> np.ndarray:
+        """Raw points (N, 3) float32 of scan i in the lidar frame."""
+        return read_points(self.scan_files[i]).astype(np.float32)
+
+    def stamp(self, i: int) -> float:
+        """Time stamp of scan i in seconds (0.1 s a scan when there is no times.txt)."""
+        return float(self.times[i]) if self.times is not None else 0.1 * i
+
+
+def read_kitti_poses(path: Path) -> list[np.ndarray]:
+    """Poses of a KITTI poses file: one line of 12 floats (row-major top 3x4) per pose."""
+    poses = []
+    for n, line in enumerate(path.read_text().splitlines(), 1):
+        if not line.strip():
+            continue
+        try:
+            values = [float(v) for v in line.split()]
+        except ValueError:
+            values = []
+        if len(values) != 12 or not np.all(np.isfinite(values)):
+            raise FieldlocError("POSES_INVALID", f"{path}:{n}: expected 12 finite numbers")
+        T = np.eye(4)
+        T[:3, :] = np.reshape(values, (3, 4))
+        poses.append(T)
+    return poses
+
+
+def write_kitti_poses(path: Path, poses: list[np.ndarray]) -> None:
+    """Write poses as KITTI lines (row-major top 3x4), atomically."""
+    from fieldloc.matching.atomic import atomic_write_text
+
+    atomic_write_text(path, "".join(" ".join(f"{v:.9g}" for v in T[:3, :].ravel()) + "\n" for T in poses))
+
+
+def open_dataset(root: str | Path) -> Dataset:
+    """Open a KITTI-like folder; a poses.txt or times.txt whose line count differs from the scans is an error."""
+    root = Path(root)
+    scan_dir = root / "scans"
+    if not scan_dir.is_dir():
+        raise FieldlocError("DATASET_INVALID", f"{root}: no scans/ folder")
+    files = sorted(p for p in scan_dir.iterdir() if p.suffix.lower() in SUFFIXES)
+    if not files:
+        raise FieldlocError("DATASET_EMPTY", f"{scan_dir}: no scan files ({', '.join(SUFFIXES)})")
+    poses = read_kitti_poses(root / "poses.txt") if (root / "poses.txt").is_file() else None
+    if poses is not None and len(poses) != len(files):
+        raise FieldlocError("POSES_MISMATCH", f"{root / 'poses.txt'}: {len(poses)} poses for {len(files)} scans")
+    times = None
+    if (root / "times.txt").is_file():
+        try:
+            times = np.loadtxt(root / "times.txt", dtype=np.float64, ndmin=1)
+        except ValueError as e:
+            raise FieldlocError("TIMES_INVALID", f"{root / 'times.txt'}: {e}") from None
+        if len(times) != len(files):
+            raise FieldlocError("TIMES_MISMATCH", f"{root / 'times.txt'}: {len(times)} stamps for {len(files)} scans")
+    unscored = set()
+    if (root / "unscored.txt").is_file():
+        unscored = {int(v) for v in (root / "unscored.txt").read_text().split()}
+    return Dataset(root, files, poses, times, unscored)
