@@ -55,9 +55,11 @@ class MatcherConfig(_Section):
     query_voxel: float = 1.0
     max_iterations: int = 30
     lambda_init: float = 1e-3
-    min_step: float = 1e-4
+    min_step: float = 5e-4
     inlier_sigmas: float = 3.0
     covariance_inflation: float = 1.0
+    count_weight_power: float = 0.5
+    coarse_spacing: float = 0.25
 
 
 class OdometryConfig(_Section):

@@ -7,10 +7,14 @@ dense block index over the map's bounding box; distances are uint16 fractions of
 import hashlib
 import io
 import json
+import math
+import os
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
+import numba as nb
 import numpy as np
 from scipy.spatial import cKDTree
 
@@ -18,10 +22,11 @@ from . import kernels
 from .atomic import atomic_write
 from .config import FieldConfig
 from .errors import FieldlocError
-from .preprocess import voxel_downsample
 
 _FORMAT = 1
 _QMAX = 65535
+_THREADS = os.cpu_count() or 1
+_TASKS = 8
 
 
 @dataclass
@@ -52,35 +57,87 @@ class FieldGrid:
         return kernels.distances(np.asarray(points_map, dtype=np.float64), *self.args())
 
 
+@nb.njit(cache=True, nogil=True)
+def _splat(points, origin, resolution, truncation, block_index, out, first, bx0, bx1):
+    """Fill out[b - first], the stored blocks b whose x block index is in [bx0, bx1), with the quantised distance
+    from each node to the nearest of `points`: every point lowers the squared distance of the nodes in its
+    truncation cube (exact, to the real point positions); a node no point reaches keeps the truncation."""
+    B = out.shape[1]
+    t2 = truncation * truncation
+    d2 = np.full(out.shape, t2)
+    inv = 1.0 / resolution
+    ox, oy, oz = origin[0], origin[1], origin[2]
+    dz2 = np.empty(int(2 * truncation * inv) + 3)
+    for k in range(points.shape[0]):
+        px, py, pz = points[k, 0], points[k, 1], points[k, 2]
+        x0 = max(int(math.ceil((px - truncation - ox) * inv)), bx0 * B)
+        x1 = min(int(math.floor((px + truncation - ox) * inv)), bx1 * B - 1)
+        y0, y1 = int(math.ceil((py - truncation - oy) * inv)), int(math.floor((py + truncation - oy) * inv))
+        z0, z1 = int(math.ceil((pz - truncation - oz) * inv)), int(math.floor((pz + truncation - oz) * inv))
+        for iz in range(z0, z1 + 1):
+            dz2[iz - z0] = (iz * resolution + oz - pz) ** 2
+        for bx in range(x0 // B, x1 // B + 1):
+            for by in range(y0 // B, y1 // B + 1):
+                for bz in range(z0 // B, z1 // B + 1):
+                    b = block_index[bx, by, bz]
+                    if b < 0:  # only if rounding put a node just outside the cube
+                        continue
+                    blk = d2[b - first]
+                    za, zb = max(z0, bz * B), min(z1, bz * B + B - 1) + 1
+                    for ix in range(max(x0, bx * B), min(x1, bx * B + B - 1) + 1):
+                        dx2 = (ix * resolution + ox - px) ** 2
+                        for iy in range(max(y0, by * B), min(y1, by * B + B - 1) + 1):
+                            dxy = dx2 + (iy * resolution + oy - py) ** 2
+                            if dxy >= t2:
+                                continue
+                            row = blk[ix - bx * B, iy - by * B]
+                            for iz in range(za, zb):
+                                row[iz - bz * B] = min(row[iz - bz * B], dxy + dz2[iz - z0])
+    q = _QMAX / truncation
+    flat, flat_out = d2.ravel(), out.ravel()
+    for i in range(flat.size):
+        flat_out[i] = np.uint16(np.rint(math.sqrt(flat[i]) * q))
+
+
 def build_grid(tree: cKDTree, map_points: np.ndarray, resolution: float, sigma_hit: float, truncation: float,
                block: int) -> FieldGrid:
-    """One level of the field from a KD-tree of the map: nodes of every block within `truncation` of a point."""
+    """One level of the field from the map: nodes of every block within `truncation` of a point.
+
+    `tree` is not used (None will do): the distances are splatted by `_splat`, on threads over slabs of blocks.
+    """
     size = resolution * block
     origin = map_points.min(axis=0) - truncation - size
-    # every block that a point's truncation cube overlaps
+    # every block that a point's truncation cube overlaps: the cube's first block and its extent (< reach blocks
+    # per axis), deduplicated, then marked
     lo = np.floor((map_points - truncation - origin) / size).astype(np.int64)
-    hi = np.floor((map_points + truncation - origin) / size).astype(np.int64)
-    dims = hi.max(axis=0) + 2
-    reach = int((hi - lo).max()) + 1
-    keys = []
-    for dx in range(reach):
-        for dy in range(reach):
-            for dz in range(reach):
-                k = np.minimum(lo + (dx, dy, dz), hi)
-                keys.append(np.unique((k[:, 0] * dims[1] + k[:, 1]) * dims[2] + k[:, 2]))
-    occupied = np.unique(np.concatenate(keys))
-    bxyz = np.stack([occupied // (dims[1] * dims[2]), (occupied // dims[2]) % dims[1], occupied % dims[2]], axis=1)
+    ext = np.floor((map_points + truncation - origin) / size).astype(np.int64) - lo
+    dims = (lo + ext).max(axis=0) + 2
+    reach = int(ext.max()) + 1
+    keys = np.unique((((lo[:, 0] * dims[1] + lo[:, 1]) * dims[2] + lo[:, 2]) * reach + ext[:, 0]) * reach**2
+                     + ext[:, 1] * reach + ext[:, 2])
+    cube, ext = keys // reach**3, np.stack([keys // reach**2 % reach, keys // reach % reach, keys % reach], axis=1)
+    lo = np.stack([cube // (dims[1] * dims[2]), cube // dims[2] % dims[1], cube % dims[2]], axis=1)
+    stored = np.zeros(dims, dtype=bool)
+    for offset in np.ndindex(reach, reach, reach):
+        k = lo + np.minimum(offset, ext)
+        stored[k[:, 0], k[:, 1], k[:, 2]] = True
     block_index = np.full(dims, -1, dtype=np.int32)
-    block_index[bxyz[:, 0], bxyz[:, 1], bxyz[:, 2]] = np.arange(len(bxyz), dtype=np.int32)
-    local = np.stack(np.meshgrid(*[np.arange(block)] * 3, indexing="ij"), axis=-1).reshape(-1, 3)
-    blocks = np.empty((len(bxyz), block, block, block), dtype=np.uint16)
-    flat = blocks.reshape(len(bxyz), -1)
-    chunk = max(1, 2_000_000 // block**3)
-    for start in range(0, len(bxyz), chunk):
-        nodes = ((bxyz[start:start + chunk, None, :] * block + local[None]) * resolution + origin).reshape(-1, 3)
-        d, _ = tree.query(nodes, distance_upper_bound=truncation, workers=-1)
-        q = np.minimum(d, truncation) * (_QMAX / truncation)
-        flat[start:start + chunk] = np.rint(q).astype(np.uint16).reshape(-1, block**3)
+    block_index[stored] = np.arange(np.count_nonzero(stored), dtype=np.int32)
+    blocks = np.empty((np.count_nonzero(stored), block, block, block), dtype=np.uint16)
+    # block ids run x-major: slabs of x block indices are runs of blocks, filled independently from the points
+    # within `truncation` of the slab; about equal block counts per slab
+    points = map_points[np.argsort(map_points[:, 0])]
+    first = np.concatenate([[0], np.cumsum(np.count_nonzero(stored, axis=(1, 2)))])
+    cuts = np.unique(np.searchsorted(first, np.linspace(0, len(blocks), _TASKS * _THREADS + 1)))
+    cuts[0], cuts[-1] = 0, dims[0]
+
+    def fill(bx0: int, bx1: int) -> None:
+        a, b = np.searchsorted(points[:, 0], origin[0] + np.array([bx0 * size - truncation, bx1 * size + truncation]))
+        _splat(points[a:b], origin, resolution, truncation, block_index, blocks[first[bx0]:first[bx1]], first[bx0],
+               bx0, bx1)
+
+    with ThreadPoolExecutor(_THREADS) as pool:
+        list(pool.map(fill, cuts[:-1], cuts[1:]))
     return FieldGrid(resolution, sigma_hit, truncation, origin, block_index, blocks)
 
 
@@ -103,11 +160,11 @@ class LikelihoodField:
             raise FieldlocError("MAP_EMPTY", "cannot build a likelihood field from an empty map")
         map_points = np.asarray(map_points, dtype=np.float64)
         levels = []
+        # every level measures distance to the full map: exact, and the splat costs the same per point at any
+        # resolution (truncation = 5 sigma = 5 nodes). Thinning a coarse level's map at resolution/4 was measured
+        # at up to 0.18 sigma_hit off the exact distance, and saved only about half a second a level
         for lv in config.levels:
-            # a coarse level measures distance to the map thinned at a quarter of its resolution: an error of a
-            # few cm against sigma_hit of metres, and the wide truncation's searches get far cheaper
-            points = voxel_downsample(map_points, lv.resolution / 4) if lv.resolution / 4 > config.map_voxel else map_points
-            levels.append(build_grid(cKDTree(points), points, lv.resolution, lv.sigma_hit,
+            levels.append(build_grid(None, map_points, lv.resolution, lv.sigma_hit,
                                      config.truncation_sigmas * lv.sigma_hit, config.block))
         return cls(levels, key)
 

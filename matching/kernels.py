@@ -91,12 +91,13 @@ def distances(points, origin, inv_res, block_index, blocks, trunc, scale):
 
 
 @nb.njit(cache=True, fastmath=True)
-def normal_equations(points_lidar, R, t, origin, inv_res, block_index, blocks, trunc, scale,
+def normal_equations(points_lidar, weights, R, t, origin, inv_res, block_index, blocks, trunc, scale,
                      sigma, z_hit, c_rand, inlier_d, H, b):
-    """Endpoint-model cost -sum log(z_hit N(d; sigma) + c_rand) at T = [R | t], with the IRLS normal equations.
+    """Endpoint-model cost -sum v_k log(z_hit N(d_k; sigma) + c_rand) at T = [R | t], with the IRLS normal equations.
 
     Fills H (6, 6) = sum w J^T J and b (6,) = sum w J^T r, r = d / sigma, w the hit responsibility, J the
-    derivative of r by the right perturbation (rx, ry, rz, x, y, z). Returns (cost, inliers within inlier_d).
+    derivative of r by the right perturbation (rx, ry, rz, x, y, z); v_k the per-point weights (N,).
+    Returns (cost, inliers within inlier_d).
     """
     H[:] = 0.0
     b[:] = 0.0
@@ -113,10 +114,10 @@ def normal_equations(points_lidar, R, t, origin, inv_res, block_index, blocks, t
         d, gx, gy, gz = trilinear(px, py, pz, origin, inv_res, block_index, blocks, trunc, scale)
         r = d * inv_sigma
         hit = norm * math.exp(-0.5 * r * r)
-        cost -= math.log(hit + c_rand)
+        cost -= weights[k] * math.log(hit + c_rand)
         if d < inlier_d:
             inliers += 1
-        w = hit / (hit + c_rand)
+        w = weights[k] * hit / (hit + c_rand)
         if w < 1e-9:
             continue
         # gradient in the lidar frame: g_l = R^T grad d; J = (p_l x g_l, g_l) / sigma
@@ -162,7 +163,7 @@ def scores(points_lidar, Rs, ts, origin, inv_res, block_index, blocks, trunc, sc
 
 
 @nb.njit(cache=True)
-def levenberg_marquardt(points_lidar, T, origin, inv_res, block_index, blocks, trunc, scale, sigma, z_hit, c_rand,
+def levenberg_marquardt(points_lidar, weights, T, origin, inv_res, block_index, blocks, trunc, scale, sigma, z_hit, c_rand,
                         inlier_d, max_iterations, lambda_init, min_step):
     """LM on SE(3) at one level from T (4, 4): steps T <- T Exp(delta), (H + lambda diag H) delta = -b.
 
@@ -171,7 +172,7 @@ def levenberg_marquardt(points_lidar, T, origin, inv_res, block_index, blocks, t
     """
     H, b = np.empty((6, 6)), np.empty(6)
     H_new, b_new = np.empty((6, 6)), np.empty(6)
-    cost, inliers = normal_equations(points_lidar, T[:3, :3].copy(), T[:3, 3].copy(), origin, inv_res, block_index,
+    cost, inliers = normal_equations(points_lidar, weights, T[:3, :3].copy(), T[:3, 3].copy(), origin, inv_res, block_index,
                                      blocks, trunc, scale, sigma, z_hit, c_rand, inlier_d, H, b)
     lam = lambda_init
     converged = False
@@ -184,7 +185,7 @@ def levenberg_marquardt(points_lidar, T, origin, inv_res, block_index, blocks, t
             A[i, i] += lam * (H[i, i] + 1e-9)
         delta = -np.linalg.solve(A, b)
         T_new = T @ se3_exp(delta)
-        cost_new, inliers_new = normal_equations(points_lidar, T_new[:3, :3].copy(), T_new[:3, 3].copy(), origin,
+        cost_new, inliers_new = normal_equations(points_lidar, weights, T_new[:3, :3].copy(), T_new[:3, 3].copy(), origin,
                                                  inv_res, block_index, blocks, trunc, scale, sigma, z_hit, c_rand,
                                                  inlier_d, H_new, b_new)
         if cost_new < cost:

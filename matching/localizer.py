@@ -10,7 +10,7 @@ from .errors import FieldlocError
 from .field import LikelihoodField
 from .matcher import MatchResult, ScanMatcher
 from .odometry import KissOdometry
-from .preprocess import clean_and_crop, voxel_downsample
+from .preprocess import clean_and_crop, voxel_centroids
 from .se3 import inverse
 
 WAITING_FOR_POSE, TRACKING, LOST = "WAITING_FOR_POSE", "TRACKING", "LOST"
@@ -56,7 +56,7 @@ class Localizer:
         cleaned = clean_and_crop(points_lidar, pre.min_range, pre.max_range, name)
         if len(cleaned.points) > pre.max_points:
             raise FieldlocError("SCAN_TOO_LARGE", f"{name}: {len(cleaned.points)} points, limit {pre.max_points}")
-        query = voxel_downsample(cleaned.points, self.config.matcher.query_voxel)
+        query, counts = voxel_centroids(cleaned.points, self.config.matcher.query_voxel)
         t1 = time.perf_counter()
         T_odom_lidar = self._odometry.register(cleaned.points)
         if self._T_odom_lidar is None:
@@ -65,7 +65,7 @@ class Localizer:
             # T_map_lidar(k-1) * inv(T_odom_lidar(k-1)) * T_odom_lidar(k)
             T_pred = self._T_map_lidar @ inverse(self._T_odom_lidar) @ T_odom_lidar
         t2 = time.perf_counter()
-        match = self.matcher.match(query, T_pred)
+        match = self.matcher.match(query, T_pred, counts)
         t3 = time.perf_counter()
         self._T_map_lidar, self._T_odom_lidar = match.T_map_lidar, T_odom_lidar
         self.state = TRACKING if match.inlier_fraction >= self.config.localizer.lost_inlier_fraction else LOST

@@ -33,20 +33,29 @@ class ScanMatcher:
         self.config = matcher
         self.model = model
 
-    def _refine(self, grid: FieldGrid, points: np.ndarray, T: np.ndarray):
+    def _refine(self, grid: FieldGrid, points: np.ndarray, weights: np.ndarray, T: np.ndarray):
         """Levenberg-Marquardt at one level; returns (T, cost, inliers, H, converged, iterations)."""
-        return kernels.levenberg_marquardt(points, T, *grid.args(), grid.sigma_hit, self.model.z_hit,
+        return kernels.levenberg_marquardt(points, weights, T, *grid.args(), grid.sigma_hit, self.model.z_hit,
                                            self.model.z_rand / self.model.z_max,
                                            self.config.inlier_sigmas * grid.sigma_hit, self.config.max_iterations,
                                            self.config.lambda_init, self.config.min_step)
 
-    def match(self, points_lidar: np.ndarray, T_map_lidar_init: np.ndarray) -> MatchResult:
-        """Register query points (N, 3, lidar frame, already downsampled) starting from T_map_lidar_init."""
+    def match(self, points_lidar: np.ndarray, T_map_lidar_init: np.ndarray,
+              counts: np.ndarray | None = None) -> MatchResult:
+        """Register query points (N, 3, lidar frame, voxel centroids) starting from T_map_lidar_init.
+
+        `counts` (N,) are the raw points behind each centroid: a centroid weighs counts ** count_weight_power
+        (normalised to mean 1), partway back to the textbook model where every beam counts.
+        """
         points = np.ascontiguousarray(points_lidar, dtype=np.float64)
+        weights = np.ones(len(points)) if counts is None else np.asarray(counts, dtype=np.float64) ** self.config.count_weight_power
+        weights /= weights.mean()
         T = np.asarray(T_map_lidar_init, dtype=np.float64)
         iterations = 0
         for grid in self.field.levels:
-            T, cost, inliers, H, converged, its = self._refine(grid, points, T)
+            # a coarse level needs fewer points: every k-th, k = resolution / coarse_spacing
+            k = max(1, int(grid.resolution / self.config.coarse_spacing))
+            T, cost, inliers, H, converged, its = self._refine(grid, points[::k], weights[::k], T)
             iterations += its
         covariance = np.linalg.pinv(H) * self.config.covariance_inflation
         eigenvalues, eigenvectors = np.linalg.eigh(H)

@@ -31,12 +31,17 @@ def clean_and_crop(points: np.ndarray, min_range: float, max_range: float, name:
 
 def voxel_downsample(points: np.ndarray, voxel: float) -> np.ndarray:
     """One point per occupied voxel of edge `voxel` m: the centroid of the points in it."""
+    return voxel_centroids(points, voxel)[0]
+
+
+def voxel_centroids(points: np.ndarray, voxel: float) -> tuple[np.ndarray, np.ndarray]:
+    """Centroids (M, 3) of the occupied voxels of edge `voxel` m and how many points each holds (M,)."""
     if voxel <= 0 or len(points) == 0:
-        return points
+        return points, np.ones(len(points), dtype=np.int64)
     keys = np.floor(points / voxel).astype(np.int64)
     keys -= keys.min(axis=0)
     span = keys.max(axis=0) + 1
     linear = (keys[:, 0] * span[1] + keys[:, 1]) * span[2] + keys[:, 2]
     _, inverse, counts = np.unique(linear, return_inverse=True, return_counts=True)
     sums = np.stack([np.bincount(inverse, weights=points[:, k], minlength=len(counts)) for k in range(3)], axis=1)
-    return (sums / counts[:, None]).astype(points.dtype)
+    return (sums / counts[:, None]).astype(points.dtype), counts

@@ -18,7 +18,7 @@ from fieldloc.matching.localizer import Localizer
 from fieldloc.matching.maps import merge_scans
 from fieldloc.matching.matcher import ScanMatcher
 from fieldloc.matching.odometry import KissOdometry
-from fieldloc.matching.preprocess import clean_and_crop, voxel_downsample
+from fieldloc.matching.preprocess import clean_and_crop, voxel_centroids
 from fieldloc.matching.se3 import inverse, pose_error, pose_from_xyzrpy, se3_log
 
 from .dataset import Dataset, open_dataset
@@ -122,8 +122,8 @@ def run_bench(dataset: str | Path, config: Config, hard: bool = False, limit: in
     load_s = time.perf_counter() - t0
 
     matcher = ScanMatcher(field_, config.matcher, config.model)
-    methods = [_Method("fieldloc", lambda p: voxel_downsample(p, config.matcher.query_voxel),
-                       lambda q, T: matcher.match(q, T).T_map_lidar)]
+    methods = [_Method("fieldloc", lambda p: voxel_centroids(p, config.matcher.query_voxel),
+                       lambda q, T: matcher.match(q[0], T, q[1]).T_map_lidar)]
     peers, skipped = make_peers(peer_names)
     for peer in peers:
         peer.prepare_map(map_points)

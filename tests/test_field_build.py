@@ -1,0 +1,77 @@
+"""The field build against brute force: every stored node's distance, every unstored node beyond truncation."""
+
+import time
+
+import numpy as np
+import pytest
+
+from fieldloc.matching.config import FieldConfig, FieldLevel
+from fieldloc.matching.field import LikelihoodField
+
+# two levels, truncation 5 sigma, the finer one with sigma != resolution (its truncation is 8 nodes)
+CONFIG = FieldConfig(levels=[FieldLevel(resolution=0.5, sigma_hit=0.5), FieldLevel(resolution=0.2, sigma_hit=0.25)])
+
+
+def _planes(n: int = 3000, seed: int = 0) -> np.ndarray:
+    """Random points on a floor, a wall and a slanted plane (a few m across), with a little noise."""
+    rng = np.random.default_rng(seed)
+    u, v = rng.uniform(-3, 3, (2, n))
+    k = n // 3
+    floor = np.c_[u[:k], v[:k], np.zeros(k)]
+    wall = np.c_[np.full(k, 2.0), u[k:2 * k], 1.5 + 0.5 * v[k:2 * k]]
+    slant = np.c_[u[2 * k:], v[2 * k:], 0.3 * u[2 * k:] + 0.2 * v[2 * k:] + 1.0]
+    return np.concatenate([floor, wall, slant]) + rng.normal(0, 0.01, (n, 3)) + (350.0, -120.0, 4.0)
+
+
+def _nearest(nodes: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Brute-force distance from each node to the nearest point."""
+    out = np.empty(len(nodes))
+    for s in range(0, len(nodes), 1000):
+        diff = nodes[s:s + 1000, None, :] - points[None, :, :]
+        out[s:s + 1000] = np.sqrt(np.min(np.einsum("ijk,ijk->ij", diff, diff), axis=1))
+    return out
+
+
+@pytest.fixture(scope="module")
+def built():
+    points = _planes()
+    LikelihoodField.build(points[:50], CONFIG)  # load (or compile) the kernel outside the timing
+    t = time.perf_counter()
+    field = LikelihoodField.build(points, CONFIG)
+    return points, field, time.perf_counter() - t
+
+
+def test_build_is_fast(built):
+    assert built[2] < 5.0
+
+
+@pytest.mark.parametrize("level", [0, 1])
+def test_stored_nodes_equal_brute_force(built, level):
+    points, field, _ = built
+    grid = field.levels[level]
+    B = grid.blocks.shape[1]
+    assert grid.truncation == pytest.approx(5 * grid.sigma_hit)
+    bxyz = np.argwhere(grid.block_index >= 0)
+    assert np.array_equal(grid.block_index[tuple(bxyz.T)], np.arange(len(grid.blocks)))  # x-major, dense ids
+    local = np.argwhere(np.ones((B, B, B), dtype=bool))
+    nodes = (bxyz[:, None, :] * B + local[None]).reshape(-1, 3) * grid.resolution + grid.origin
+    stored = grid.blocks.reshape(-1).astype(np.float64) * grid.scale
+    exact = np.minimum(_nearest(nodes, points), grid.truncation)
+    # exact to the uint16 quantisation (half a step; a few um), far within 1 mm
+    assert np.abs(stored - exact).max() <= grid.scale / 2 + 1e-6
+    assert (stored < grid.truncation).mean() > 0.2  # the test is not vacuous
+
+
+@pytest.mark.parametrize("level", [0, 1])
+def test_unstored_nodes_are_beyond_truncation(built, level):
+    points, field, _ = built
+    grid = field.levels[level]
+    B = grid.blocks.shape[1]
+    # every node of the index's box outside the stored blocks (nodes outside the box are farther still)
+    missing = np.repeat(np.repeat(np.repeat(grid.block_index < 0, B, 0), B, 1), B, 2)
+    nodes = np.argwhere(missing) * grid.resolution + grid.origin
+    assert len(nodes) > 0
+    assert _nearest(nodes, points).min() >= grid.truncation - 1e-9
+    # and the box leaves a margin of at least the truncation around the points
+    assert np.all(points - grid.truncation > grid.origin)
+    assert np.all(points + grid.truncation < grid.origin + np.array(grid.block_index.shape) * B * grid.resolution)

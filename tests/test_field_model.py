@@ -1,0 +1,135 @@
+"""The field's distances and gradient, the endpoint model against its formula, the matcher's Jacobian."""
+
+import math
+
+import numpy as np
+import pytest
+
+from conftest import plane_points
+from fieldloc.matching import kernels
+from fieldloc.matching.config import Config, FieldConfig, FieldLevel, ModelConfig
+from fieldloc.matching.errors import FieldlocError
+from fieldloc.matching.field import LikelihoodField
+from fieldloc.matching.fieldcache import load_field
+from fieldloc.matching.cloud import write_pcd
+from fieldloc.matching.matcher import ScanMatcher
+from fieldloc.matching.se3 import pose_from_xyzrpy, pose_error, se3_exp
+from fieldloc.matching.sensor import (endpoint_log_likelihood, endpoint_log_likelihoods,
+                                      likelihood_field_range_finder_model)
+
+ONE_LEVEL = FieldConfig(levels=[FieldLevel(resolution=0.1, sigma_hit=0.2)], truncation_sigmas=5.0)
+
+
+@pytest.fixture(scope="module")
+def plane_field():
+    # a dense plane z = 0: the distance of (x, y, z) is |z|
+    g = np.arange(-3, 3.001, 0.05)
+    x, y = np.meshgrid(g, g)
+    return LikelihoodField.build(np.c_[x.ravel(), y.ravel(), np.zeros(x.size)], ONE_LEVEL)
+
+
+def test_distance_to_plane(plane_field):
+    grid = plane_field.levels[0]
+    z = np.array([0.05, 0.23, 0.5, 0.77, -0.4])
+    d, g = grid.distance(np.c_[np.full(5, 0.33), np.full(5, -0.61), z])
+    assert np.allclose(d, np.abs(z), atol=2e-3)
+    assert np.allclose(g[:, 2], np.sign(z), atol=1e-2) and np.allclose(g[:, :2], 0, atol=1e-2)
+    # far away the distance saturates at the truncation, with zero gradient
+    d, g = grid.distance(np.array([[0.0, 0.0, 5.0], [100.0, 0, 0]]))
+    assert np.allclose(d, grid.truncation) and np.allclose(g, 0)
+
+
+def test_gradient_matches_finite_differences():
+    field = LikelihoodField.build(plane_points(), ONE_LEVEL)
+    grid = field.levels[0]
+    rng = np.random.default_rng(3)
+    p = rng.uniform(0.3, 2.0, (50, 3))
+    _, g = grid.distance(p)
+    h = 1e-6
+    for k in range(3):
+        e = np.zeros(3)
+        e[k] = h
+        numeric = (grid.distance(p + e)[0] - grid.distance(p - e)[0]) / (2 * h)
+        assert np.allclose(g[:, k], numeric, atol=1e-4)
+
+
+def test_endpoint_model_hand_value_and_box():
+    field = LikelihoodField.build(np.array([[0.0, 0.0, 0.0]]), ONE_LEVEL)
+    grid = field.levels[0]
+    model = ModelConfig(z_hit=0.8, z_rand=0.2, z_max=10.0)
+    # endpoints at 0.3 m and 0.0 m from the single map point (grid nodes: exact), one at max range: skipped
+    z = np.array([[0.3, 0.0, 0.0], [0.0, 0.0, 0.0], [10.0, 0.0, 0.0]])
+    s = 0.2
+    by_hand = sum(math.log(0.8 * math.exp(-d * d / (2 * s * s)) / math.sqrt(2 * math.pi * s * s) + 0.2 / 10.0)
+                  for d in (0.3, 0.0))
+    T = np.eye(4)
+    assert likelihood_field_range_finder_model(z, T, grid, 0.8, 0.2, 10.0) == pytest.approx(by_hand, rel=1e-3)
+    assert endpoint_log_likelihood(z, T, grid, model) == pytest.approx(by_hand, rel=1e-3)
+
+
+def test_vectorised_model_equals_box():
+    field = LikelihoodField.build(plane_points(), ONE_LEVEL)
+    grid = field.levels[0]
+    model = Config().model
+    rng = np.random.default_rng(4)
+    z = rng.uniform(0, 5, (300, 3)).astype(np.float32)
+    poses = np.stack([pose_from_xyzrpy(*rng.uniform(-0.3, 0.3, 3), *rng.uniform(-0.1, 0.1, 3)) for _ in range(4)])
+    batch = endpoint_log_likelihoods(z, poses, grid, model)
+    for T, s in zip(poses, batch):
+        assert s == pytest.approx(likelihood_field_range_finder_model(z, T, grid, model.z_hit, model.z_rand,
+                                                                      model.z_max), rel=1e-9)
+
+
+def test_normal_equations_gradient_is_the_cost_derivative():
+    """b = sum w J^T r must equal d cost / d xi (right perturbation), checked by finite differences."""
+    field = LikelihoodField.build(plane_points(), ONE_LEVEL)
+    grid = field.levels[0]
+    rng = np.random.default_rng(5)
+    points = np.ascontiguousarray(np.concatenate([plane_points(200, 9) + rng.normal(0, 0.1, (600, 3))]))
+    T = pose_from_xyzrpy(0.2, -0.1, 0.1, 0.02, -0.03, 0.05)
+    model = Config().model
+    weights = rng.uniform(0.5, 2.0, len(points))
+
+    def cost(T):
+        H, b = np.empty((6, 6)), np.empty(6)
+        c, _ = kernels.normal_equations(points, weights, T[:3, :3].copy(), T[:3, 3].copy(), *grid.args(), grid.sigma_hit,
+                                        model.z_hit, model.z_rand / model.z_max, 0.6, H, b)
+        return c, H, b
+
+    _, H, b = cost(T)
+    h = 1e-6
+    numeric = np.array([(cost(T @ se3_exp(h * e))[0] - cost(T @ se3_exp(-h * e))[0]) / (2 * h) for e in np.eye(6)])
+    assert np.allclose(b, numeric, rtol=1e-3, atol=1e-3)
+    assert np.allclose(H, H.T) and np.linalg.eigvalsh(H).min() > 0
+
+
+def test_matcher_recovers_a_known_offset():
+    map_points = plane_points(20000, 1)
+    field = LikelihoodField.build(map_points, Config().field)
+    cfg = Config()
+    matcher = ScanMatcher(field, cfg.matcher, cfg.model)
+    T_true = pose_from_xyzrpy(2.0, 3.0, 1.0, 0.01, -0.02, 0.3)
+    scan = (map_points[::10] - T_true[:3, 3]) @ T_true[:3, :3]  # map points seen from T_true
+    start = T_true @ pose_from_xyzrpy(0.6, -0.5, 0.1, 0.01, 0.01, np.radians(4))
+    result = matcher.match(scan.astype(np.float32), start)
+    t, r = pose_error(T_true, result.T_map_lidar)
+    assert t < 0.01 and r < 0.1  # well below the finest grid spacing (0.2 m)
+    assert result.converged and result.inlier_fraction > 0.99
+    assert np.allclose(result.covariance, np.linalg.inv(result.H) * cfg.matcher.covariance_inflation)
+
+
+def test_cache_roundtrip_and_corrupt_cache(tmp_path, caplog):
+    map_file = tmp_path / "map.pcd"
+    write_pcd(map_file, plane_points(500))
+    field, info = load_field(map_file, ONE_LEVEL)
+    assert not info["cached"] and info["cache"].is_file()
+    again, info = load_field(map_file, ONE_LEVEL)
+    assert info["cached"]
+    for a, b in zip(field.levels, again.levels):
+        assert np.array_equal(a.blocks, b.blocks) and np.array_equal(a.block_index, b.block_index)
+    info["cache"].write_bytes(info["cache"].read_bytes()[:1000])  # truncated cache: rebuilt with a warning
+    _, info = load_field(map_file, ONE_LEVEL)
+    assert not info["cached"] and "rebuilding" in caplog.text
+    with pytest.raises(FieldlocError) as e:
+        LikelihoodField.load(tmp_path / "nothing.npz")
+    assert e.value.code == "FIELD_CACHE_INVALID"

@@ -1,0 +1,138 @@
+"""Readers, bad input, and the CLI end to end on a small dataset made from real KITTI scans at run time."""
+
+import json
+import shutil
+import subprocess
+import sys
+
+import laspy
+import numpy as np
+import pytest
+
+from conftest import KITTI, ROOT, plane_points
+from fieldloc.matching.cloud import read_points, write_pcd
+from fieldloc.matching.errors import FieldlocError
+from fieldloc.matching.preprocess import clean_and_crop, voxel_downsample
+from fieldloc.matching.o3d import o3d
+from fieldloc.service.dataset import open_dataset, read_kitti_poses
+
+
+def fieldloc(*args, cwd=ROOT):
+    return subprocess.run([sys.executable, "-c", "from fieldloc.service.cli import main; main()", *map(str, args)],
+                          capture_output=True, text=True, cwd=cwd)
+
+
+def test_readers_agree(tmp_path):
+    points = plane_points(300).astype(np.float32)
+    write_pcd(tmp_path / "a.pcd", points)
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points.astype(np.float64)))
+    o3d.io.write_point_cloud(str(tmp_path / "a.ply"), cloud)
+    np.c_[points, np.zeros(len(points), np.float32)].astype(np.float32).tofile(tmp_path / "a.bin")
+    las = laspy.create(point_format=0, file_version="1.2")
+    las.header.scales = [0.001] * 3
+    las.header.offsets = [0, 0, 0]
+    las.x, las.y, las.z = points[:, 0], points[:, 1], points[:, 2]
+    las.write(tmp_path / "a.laz")
+    for name, tol in (("a.pcd", 0), ("a.ply", 1e-6), ("a.bin", 0), ("a.laz", 6e-4)):
+        assert np.allclose(read_points(tmp_path / name), points, atol=tol + 1e-7), name
+
+
+def test_truncated_pcd_and_unknown_format(tmp_path):
+    write_pcd(tmp_path / "a.pcd", plane_points(300))
+    data = (tmp_path / "a.pcd").read_bytes()
+    (tmp_path / "cut.pcd").write_bytes(data[: len(data) - 100])
+    with pytest.raises(FieldlocError, match="cut.pcd: truncated PCD") as e:
+        read_points(tmp_path / "cut.pcd")
+    assert e.value.code == "CLOUD_UNREADABLE"
+    with pytest.raises(FieldlocError, match="a.xyz"):
+        read_points(tmp_path / "a.xyz")
+
+
+def test_nonfinite_dropped_and_counted_and_empty_scan():
+    points = np.array([[5, 0, 0], [np.nan, 1, 1], [np.inf, 0, 0], [0.5, 0, 0], [0, 6, 0]], np.float32)
+    pre = clean_and_crop(points, 1.0, 80.0)
+    assert pre.dropped_nonfinite == 2 and len(pre.points) == 2
+    with pytest.raises(FieldlocError) as e:
+        clean_and_crop(np.array([[0.5, 0, 0], [np.nan, 0, 0]], np.float32), 1.0, 80.0, name="s.laz")
+    assert e.value.code == "SCAN_EMPTY" and "s.laz" in e.value.message
+
+
+def test_voxel_downsample_centroids():
+    points = np.array([[0.1, 0.1, 0.1], [0.3, 0.3, 0.3], [1.5, 0.2, 0.2]], np.float32)
+    out = voxel_downsample(points, 1.0)
+    assert len(out) == 2 and np.allclose(sorted(out[:, 0]), [0.2, 1.5])
+
+
+@pytest.fixture(scope="module")
+def small_dataset(tmp_path_factory):
+    """12 real KITTI scans (30..41) with their poses and stamps, copied into a temporary folder."""
+    root = tmp_path_factory.mktemp("kitti12")
+    (root / "scans").mkdir()
+    lines = (KITTI / "poses.txt").read_text().splitlines()[30:42]
+    times = (KITTI / "times.txt").read_text().splitlines()[30:42]
+    for k, i in enumerate(range(30, 42)):
+        shutil.copy(KITTI / "scans" / f"{i:06d}.laz", root / "scans" / f"{k:06d}.laz")
+    (root / "poses.txt").write_text("\n".join(lines) + "\n")
+    (root / "times.txt").write_text("\n".join(times) + "\n")
+    return root
+
+
+def test_poses_mismatch(small_dataset, tmp_path):
+    bad = tmp_path / "bad"
+    shutil.copytree(small_dataset, bad)
+    (bad / "poses.txt").write_text("\n".join((small_dataset / "poses.txt").read_text().splitlines()[:5]) + "\n")
+    with pytest.raises(FieldlocError) as e:
+        open_dataset(bad)
+    assert e.value.code == "POSES_MISMATCH"
+    r = fieldloc("map", "build", bad, "-o", tmp_path / "m.pcd")
+    assert r.returncode == 2 and r.stderr.strip().count("\n") == 0 and "poses.txt: 5 poses for 12 scans" in r.stderr
+    assert not (tmp_path / "m.pcd").exists()
+
+
+def test_cli_map_field_localize(small_dataset, tmp_path):
+    assert fieldloc("--version").stdout.startswith("fieldloc ")
+    map_file = tmp_path / "map.pcd"
+    r = fieldloc("map", "build", small_dataset, "--every", "2", "--offset", "0", "--voxel", "0.2", "-o", map_file)
+    assert r.returncode == 0, r.stderr
+    assert len(read_points(map_file)) > 50_000
+    r = fieldloc("field", "build", map_file)
+    assert r.returncode == 0 and "built" in r.stdout, r.stderr
+    r = fieldloc("field", "build", map_file)
+    assert "loaded" in r.stdout
+    traj = tmp_path / "traj.txt"
+    r = fieldloc("localize", small_dataset, "--map", map_file, "--every", "2", "--offset", "1", "-o", traj)
+    assert r.returncode == 0, r.stderr
+    est = read_kitti_poses(traj)
+    gt = read_kitti_poses(small_dataset / "poses.txt")[1::2]
+    assert len(est) == 6
+    assert max(np.linalg.norm(a[:3, 3] - b[:3, 3]) for a, b in zip(est, gt)) < 0.25
+    r = fieldloc("localize", small_dataset, "--map", tmp_path / "none.pcd", "-o", tmp_path / "t2.txt")
+    assert r.returncode == 2 and "none.pcd" in r.stderr and not (tmp_path / "t2.txt").exists()
+
+
+def test_cli_empty_map_and_bad_config(tmp_path):
+    write_pcd(tmp_path / "empty.pcd", np.zeros((0, 3)))
+    r = fieldloc("field", "build", tmp_path / "empty.pcd")
+    assert r.returncode == 2 and "MAP_EMPTY" in r.stderr
+    (tmp_path / "c.yaml").write_text("matcher: {nope: 1}\n")
+    r = fieldloc("field", "build", tmp_path / "empty.pcd", "--config", tmp_path / "c.yaml")
+    assert r.returncode == 2 and "matcher.nope: unknown key" in r.stderr
+
+
+def test_cli_bench_smoke(small_dataset, tmp_path):
+    out = tmp_path / "bench.json"
+    r = fieldloc("bench", small_dataset, "--limit", "3", "--peers", "small_vgicp", "--json", out)
+    assert r.returncode == 0, r.stderr
+    result = json.loads(out.read_text())
+    assert result["queries_scored"] == 3 and set(result["methods"]) == {"fieldloc", "small_vgicp"}
+    p1, p2 = result["methods"]["fieldloc"]["p1"], result["methods"]["fieldloc"]["p2"]
+    assert p1["success_rate"] == 1.0 and p1["failed"] == [] and not p2["diverged"]
+    assert result["field"]["bytes"] > 0 and result["map"]["points"] > 0
+
+
+def test_cli_demo_synthetic():
+    r = fieldloc("demo", "--scans", "16")
+    assert r.returncode == 0, r.stderr
+    summary = [line for line in r.stdout.splitlines() if line.startswith("summary")][0]
+    ate = float(summary.split("ATE RMSE ")[1].split()[0])
+    assert ate < 0.2
