@@ -15,7 +15,6 @@ field:
     - {resolution: 0.2, sigma_hit: 0.2}
   truncation_sigmas: 5.0  # distances saturate at this many sigma_hit (the model is flat there: z_rand dominates)
   block: 8                # grid nodes per block edge; only blocks within the truncation of a map point are stored
-  map_voxel: 0.2          # m, a level coarser than 4x this measures distance to the map thinned at resolution/4
 model:
   z_hit: 0.9              # weight of the hit (Gaussian) term of the endpoint model
   z_rand: 0.1             # weight of the uniform random-measurement term

@@ -33,7 +33,6 @@ class FieldConfig(_Section):
     levels: list[FieldLevel] = [FieldLevel(resolution=r, sigma_hit=r) for r in (2.0, 1.0, 0.5, 0.2)]
     truncation_sigmas: float = 5.0
     block: int = 8
-    map_voxel: float = 0.2
 
     @field_validator("levels")
     @classmethod

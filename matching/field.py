@@ -26,7 +26,6 @@ from .errors import FieldlocError
 _FORMAT = 1
 _QMAX = 65535
 _THREADS = os.cpu_count() or 1
-_TASKS = 8
 
 
 @dataclass
@@ -128,7 +127,7 @@ def build_grid(tree: cKDTree, map_points: np.ndarray, resolution: float, sigma_h
     # within `truncation` of the slab; about equal block counts per slab
     points = map_points[np.argsort(map_points[:, 0])]
     first = np.concatenate([[0], np.cumsum(np.count_nonzero(stored, axis=(1, 2)))])
-    cuts = np.unique(np.searchsorted(first, np.linspace(0, len(blocks), _TASKS * _THREADS + 1)))
+    cuts = np.unique(np.searchsorted(first, np.linspace(0, len(blocks), 8 * _THREADS + 1)))
     cuts[0], cuts[-1] = 0, dims[0]
 
     def fill(bx0: int, bx1: int) -> None:
@@ -162,7 +161,7 @@ class LikelihoodField:
         levels = []
         # every level measures distance to the full map: exact, and the splat costs the same per point at any
         # resolution (truncation = 5 sigma = 5 nodes). Thinning a coarse level's map at resolution/4 was measured
-        # at up to 0.18 sigma_hit off the exact distance, and saved only about half a second a level
+        # at up to 0.18 sigma_hit off the exact distance (tolerance 0.05), to save about 1.7 s on the two levels
         for lv in config.levels:
             levels.append(build_grid(None, map_points, lv.resolution, lv.sigma_hit,
                                      config.truncation_sigmas * lv.sigma_hit, config.block))

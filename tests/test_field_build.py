@@ -12,23 +12,27 @@ from fieldloc.matching.field import LikelihoodField
 CONFIG = FieldConfig(levels=[FieldLevel(resolution=0.5, sigma_hit=0.5), FieldLevel(resolution=0.2, sigma_hit=0.25)])
 
 
-def _planes(n: int = 3000, seed: int = 0) -> np.ndarray:
-    """Random points on a floor, a wall and a slanted plane (a few m across), with a little noise."""
+def _planes(n: int = 1500, seed: int = 0) -> np.ndarray:
+    """Random points on a floor, a wall and a slanted plane (4 m across), with a little noise."""
     rng = np.random.default_rng(seed)
-    u, v = rng.uniform(-3, 3, (2, n))
+    u, v = rng.uniform(-2, 2, (2, n))
     k = n // 3
     floor = np.c_[u[:k], v[:k], np.zeros(k)]
-    wall = np.c_[np.full(k, 2.0), u[k:2 * k], 1.5 + 0.5 * v[k:2 * k]]
+    wall = np.c_[np.full(k, 1.5), u[k:2 * k], 1.0 + 0.5 * v[k:2 * k]]
     slant = np.c_[u[2 * k:], v[2 * k:], 0.3 * u[2 * k:] + 0.2 * v[2 * k:] + 1.0]
     return np.concatenate([floor, wall, slant]) + rng.normal(0, 0.01, (n, 3)) + (350.0, -120.0, 4.0)
 
 
 def _nearest(nodes: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """Brute-force distance from each node to the nearest point."""
-    out = np.empty(len(nodes))
-    for s in range(0, len(nodes), 1000):
-        diff = nodes[s:s + 1000, None, :] - points[None, :, :]
-        out[s:s + 1000] = np.sqrt(np.min(np.einsum("ijk,ijk->ij", diff, diff), axis=1))
+    """Brute-force distance from each node to the nearest point (|a|^2 + |b|^2 - 2ab about the points' mean:
+    a few 1e-7 m at worst, at zero distance)."""
+    c = points.mean(axis=0)
+    a, b = nodes - c, points - c
+    out = np.empty(len(a))
+    for s in range(0, len(a), 2000):
+        d2 = np.einsum("ij,ij->i", a[s:s + 2000], a[s:s + 2000])[:, None] + np.einsum("ij,ij->i", b, b) \
+            - 2.0 * a[s:s + 2000] @ b.T
+        out[s:s + 2000] = np.sqrt(np.maximum(np.min(d2, axis=1), 0.0))
     return out
 
 
