@@ -25,7 +25,7 @@ matcher:
   lambda_init: 0.001      # initial LM damping (Marquardt, relative to diag H)
   min_step: 0.0005        # converged when every tangent component of a step is below this (rad, m)
   inlier_sigmas: 3.0      # a point within this many sigma_hit of the map counts as an inlier
-  covariance_inflation: 1.0  # match covariance = inv(H) * this (independent endpoints are overconfident)
+  covariance_inflation: 6.5  # match covariance = inv(H) * this; measured: P2 NEES mean 39 at 1.0, 6 (= dof) at 6.5
   count_weight_power: 0.5    # a query centroid weighs (raw points in its voxel) ** this; 0 = all equal, 1 = every beam
   coarse_spacing: 0.25       # m; a level of resolution r uses every (r / this)-th query point (all at the finest)
 odometry:

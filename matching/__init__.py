@@ -1,0 +1,13 @@
+"""fieldloc.matching: SE(3), clouds and maps, the likelihood field, sensor and motion models, matcher, Localizer."""
+
+from .config import Config, load_config
+from .errors import FieldlocError
+from .field import FieldGrid, LikelihoodField
+from .fieldcache import load_field
+from .localizer import Estimate, Localizer
+from .matcher import MatchResult, ScanMatcher
+from .sensor import endpoint_log_likelihood, endpoint_log_likelihoods, likelihood_field_range_finder_model
+
+__all__ = ["Config", "load_config", "FieldlocError", "FieldGrid", "LikelihoodField", "load_field", "Estimate",
+           "Localizer", "MatchResult", "ScanMatcher", "endpoint_log_likelihood", "endpoint_log_likelihoods",
+           "likelihood_field_range_finder_model"]

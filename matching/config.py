@@ -56,7 +56,7 @@ class MatcherConfig(_Section):
     lambda_init: float = 1e-3
     min_step: float = 5e-4
     inlier_sigmas: float = 3.0
-    covariance_inflation: float = 1.0
+    covariance_inflation: float = 6.5
     count_weight_power: float = 0.5
     coarse_spacing: float = 0.25
 
