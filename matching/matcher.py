@@ -48,14 +48,15 @@ class ScanMatcher:
         (normalised to mean 1), partway back to the textbook model where every beam counts.
         """
         points = np.ascontiguousarray(points_lidar, dtype=np.float64)
-        weights = np.ones(len(points)) if counts is None else np.asarray(counts, dtype=np.float64) ** self.config.count_weight_power
+        weights = np.ones(len(points)) if counts is None else np.asarray(counts, float) ** self.config.count_weight_power
         weights /= weights.mean()
         T = np.asarray(T_map_lidar_init, dtype=np.float64)
         iterations = 0
         for grid in self.field.levels:
             # a coarse level needs fewer points: every k-th, k = resolution / coarse_spacing
             k = max(1, int(grid.resolution / self.config.coarse_spacing))
-            T, cost, inliers, H, converged, its = self._refine(grid, points[::k], weights[::k], T)
+            T, cost, inliers, H, converged, its = self._refine(grid, np.ascontiguousarray(points[::k]),
+                                                              np.ascontiguousarray(weights[::k]), T)
             iterations += its
         covariance = np.linalg.pinv(H) * self.config.covariance_inflation
         eigenvalues, eigenvectors = np.linalg.eigh(H)
