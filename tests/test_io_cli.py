@@ -127,6 +127,8 @@ def test_cli_bench_smoke(small_dataset, tmp_path):
     assert result["queries_scored"] == 3 and set(result["methods"]) == {"fieldloc", "small_vgicp"}
     p1, p2 = result["methods"]["fieldloc"]["p1"], result["methods"]["fieldloc"]["p2"]
     assert p1["success_rate"] == 1.0 and p1["failed"] == [] and not p2["diverged"]
+    # real KITTI scans: errors at the ground truth's own noise level
+    assert p1["median_trans_m"] < 0.1 and p1["median_rot_deg"] < 0.3 and p2["ate_rmse_m"] < 0.15
     assert result["field"]["bytes"] > 0 and result["map"]["points"] > 0
 
 
