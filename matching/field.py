@@ -4,19 +4,16 @@ Each level stores grid nodes in B^3 blocks, only blocks within the truncation di
 dense block index over the map's bounding box; distances are uint16 fractions of the truncation distance.
 """
 
-import hashlib
 import io
 import json
 import math
 import os
-import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
 import numba as nb
 import numpy as np
-from scipy.spatial import cKDTree
 
 from . import kernels
 from .atomic import atomic_write
@@ -98,12 +95,10 @@ def _splat(points, origin, resolution, truncation, block_index, out, first, bx0,
         flat_out[i] = np.uint16(np.rint(math.sqrt(flat[i]) * q))
 
 
-def build_grid(tree: cKDTree, map_points: np.ndarray, resolution: float, sigma_hit: float, truncation: float,
+def build_grid(map_points: np.ndarray, resolution: float, sigma_hit: float, truncation: float,
                block: int) -> FieldGrid:
-    """One level of the field from the map: nodes of every block within `truncation` of a point.
-
-    `tree` is not used (None will do): the distances are splatted by `_splat`, on threads over slabs of blocks.
-    """
+    """One level of the field from the map: nodes of every block within `truncation` of a point, filled by
+    `_splat` on threads over slabs of blocks."""
     size = resolution * block
     origin = map_points.min(axis=0) - truncation - size
     # every block that a point's truncation cube overlaps: the cube's first block and its extent (< reach blocks
@@ -163,7 +158,7 @@ class LikelihoodField:
         # resolution (truncation = 5 sigma = 5 nodes). Thinning a coarse level's map at resolution/4 was measured
         # at up to 0.18 sigma_hit off the exact distance (tolerance 0.05), to save about 1.7 s on the two levels
         for lv in config.levels:
-            levels.append(build_grid(None, map_points, lv.resolution, lv.sigma_hit,
+            levels.append(build_grid(map_points, lv.resolution, lv.sigma_hit,
                                      config.truncation_sigmas * lv.sigma_hit, config.block))
         return cls(levels, key)
 
@@ -198,16 +193,3 @@ class LikelihoodField:
         except Exception as e:  # zip, pickle-free npz, JSON and key errors all mean a bad cache
             raise FieldlocError("FIELD_CACHE_INVALID", f"{path}: {e}") from None
         return cls(levels, meta["key"])
-
-
-def field_key(map_path: str | Path, config: FieldConfig) -> str:
-    """Hash of the map file's bytes and the field parameters: a cache is valid only for the same both."""
-    h = hashlib.sha256(Path(map_path).read_bytes())
-    h.update(config.model_dump_json().encode())
-    return h.hexdigest()
-
-
-def cache_path(map_path: str | Path) -> Path:
-    """Where the field of a map is cached: beside the map file."""
-    map_path = Path(map_path)
-    return map_path.with_name(map_path.name + ".field.npz")

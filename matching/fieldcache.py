@@ -1,5 +1,6 @@
 """A map's likelihood field, cached beside the map file (or in FIELDLOC_CACHE when that folder is read-only)."""
 
+import hashlib
 import logging
 import os
 import time
@@ -7,7 +8,7 @@ from pathlib import Path
 
 from .config import FieldConfig
 from .errors import FieldlocError
-from .field import LikelihoodField, cache_path, field_key
+from .field import LikelihoodField
 from .maps import load_map
 
 log = logging.getLogger("fieldloc")
@@ -16,6 +17,25 @@ log = logging.getLogger("fieldloc")
 def cache_dir() -> Path:
     """FIELDLOC_CACHE, default ~/.cache/fieldloc: where generated maps and read-only maps' fields go."""
     return Path(os.environ.get("FIELDLOC_CACHE", Path.home() / ".cache" / "fieldloc"))
+
+
+def field_key(map_path: str | Path, config: FieldConfig) -> str:
+    """Hash of the map file's bytes and the field parameters: a cache is valid only for the same both."""
+    h = hashlib.sha256(Path(map_path).read_bytes())
+    h.update(config.model_dump_json().encode())
+    return h.hexdigest()
+
+
+def cache_path(map_path: str | Path) -> Path:
+    """Where the field of a map is cached by default: beside the map file."""
+    map_path = Path(map_path)
+    return map_path.with_name(map_path.name + ".field.npz")
+
+
+def generated_map_file(kind: str, *inputs: object) -> Path:
+    """Where a map that a command generates goes: FIELDLOC_CACHE, named by a hash of its inputs and parameters."""
+    key = hashlib.sha256("|".join(str(v) for v in inputs).encode()).hexdigest()[:16]
+    return cache_dir() / f"{kind}-map-{key}.pcd"
 
 
 def field_cache_file(map_path: str | Path, key: str) -> Path:

@@ -163,8 +163,8 @@ def scores(points_lidar, Rs, ts, origin, inv_res, block_index, blocks, trunc, sc
 
 
 @nb.njit(cache=True)
-def levenberg_marquardt(points_lidar, weights, T, origin, inv_res, block_index, blocks, trunc, scale, sigma, z_hit, c_rand,
-                        inlier_d, max_iterations, lambda_init, min_step):
+def levenberg_marquardt(points_lidar, weights, T, origin, inv_res, block_index, blocks, trunc, scale, sigma, z_hit,
+                        c_rand, inlier_d, max_iterations, lambda_init, min_step):
     """LM on SE(3) at one level from T (4, 4): steps T <- T Exp(delta), (H + lambda diag H) delta = -b.
 
     Returns (T, cost, inliers, H, converged, iterations); converged when a step is below min_step or no damping
@@ -172,8 +172,8 @@ def levenberg_marquardt(points_lidar, weights, T, origin, inv_res, block_index, 
     """
     H, b = np.empty((6, 6)), np.empty(6)
     H_new, b_new = np.empty((6, 6)), np.empty(6)
-    cost, inliers = normal_equations(points_lidar, weights, T[:3, :3].copy(), T[:3, 3].copy(), origin, inv_res, block_index,
-                                     blocks, trunc, scale, sigma, z_hit, c_rand, inlier_d, H, b)
+    cost, inliers = normal_equations(points_lidar, weights, T[:3, :3].copy(), T[:3, 3].copy(), origin, inv_res,
+                                     block_index, blocks, trunc, scale, sigma, z_hit, c_rand, inlier_d, H, b)
     lam = lambda_init
     converged = False
     it = 0
@@ -185,9 +185,9 @@ def levenberg_marquardt(points_lidar, weights, T, origin, inv_res, block_index, 
             A[i, i] += lam * (H[i, i] + 1e-9)
         delta = -np.linalg.solve(A, b)
         T_new = T @ se3_exp(delta)
-        cost_new, inliers_new = normal_equations(points_lidar, weights, T_new[:3, :3].copy(), T_new[:3, 3].copy(), origin,
-                                                 inv_res, block_index, blocks, trunc, scale, sigma, z_hit, c_rand,
-                                                 inlier_d, H_new, b_new)
+        cost_new, inliers_new = normal_equations(points_lidar, weights, T_new[:3, :3].copy(), T_new[:3, 3].copy(),
+                                                 origin, inv_res, block_index, blocks, trunc, scale, sigma, z_hit,
+                                                 c_rand, inlier_d, H_new, b_new)
         if cost_new < cost:
             T, cost, inliers = T_new, cost_new, inliers_new
             H, H_new = H_new, H

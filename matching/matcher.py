@@ -48,7 +48,8 @@ class ScanMatcher:
         (normalised to mean 1), partway back to the textbook model where every beam counts.
         """
         points = np.ascontiguousarray(points_lidar, dtype=np.float64)
-        weights = np.ones(len(points)) if counts is None else np.asarray(counts, float) ** self.config.count_weight_power
+        power = self.config.count_weight_power
+        weights = np.ones(len(points)) if counts is None else np.asarray(counts, float) ** power
         weights /= weights.mean()
         T = np.asarray(T_map_lidar_init, dtype=np.float64)
         iterations = 0

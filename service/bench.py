@@ -1,10 +1,10 @@
 """`fieldloc bench`: the standard protocol of ../shared/data/kitti00-keyframes/README.md (P1, P1 --hard, P2),
 fieldloc beside the peers, same map, same starts, same timing."""
 
-import hashlib
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 from tqdm import tqdm
@@ -13,15 +13,14 @@ from fieldloc.matching.cloud import write_pcd
 from fieldloc.matching.config import Config
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.field import LikelihoodField
-from fieldloc.matching.fieldcache import cache_dir
+from fieldloc.matching.fieldcache import cache_path, generated_map_file
 from fieldloc.matching.localizer import Localizer
-from fieldloc.matching.maps import merge_scans
 from fieldloc.matching.matcher import ScanMatcher
 from fieldloc.matching.odometry import KissOdometry
 from fieldloc.matching.preprocess import clean_and_crop, voxel_centroids
 from fieldloc.matching.se3 import inverse, pose_error, pose_from_xyzrpy, se3_log
 
-from .dataset import Dataset, open_dataset
+from .dataset import Dataset, dataset_map, open_dataset
 from .peers import make_peers
 
 # the protocol's numbers (data README), not model parameters
@@ -50,8 +49,8 @@ class _Method:
     """A registration method as the bench drives it: preprocess a cropped scan, register from a start."""
 
     name: str
-    preprocess: callable
-    register: callable
+    preprocess: Callable
+    register: Callable
     ms: list = field(default_factory=list)
     prep_ms: list = field(default_factory=list)
 
@@ -87,13 +86,12 @@ def _p2_scores(errors: dict[int, tuple[float, float]], ms: list[float], step_ms:
             "median_ms": float(np.median(ms)), "median_step_ms": float(np.median(step_ms))}
 
 
-def bench_map(ds: Dataset) -> tuple[np.ndarray, float, Path]:
+def bench_map(ds: Dataset, progress: bool) -> tuple[np.ndarray, float, Path]:
     """The protocol's map (even scans, 1.5-80 m, 0.2 m voxels), built fresh and saved in the cache folder."""
     t0 = time.perf_counter()
-    points = merge_scans(((ds.scan(i), ds.poses[i]) for i in range(0, len(ds), 2)), MAP_VOXEL, *CROP)
+    points = dataset_map(ds, range(0, len(ds), 2), MAP_VOXEL, *CROP, progress=progress)
     build_s = time.perf_counter() - t0
-    key = hashlib.sha256(f"{ds.root.resolve()}|{len(ds)}|{MAP_VOXEL}|{CROP}".encode()).hexdigest()[:16]
-    path = cache_dir() / f"bench-map-{key}.pcd"
+    path = generated_map_file("bench", ds.root.resolve(), len(ds), MAP_VOXEL, CROP)
     write_pcd(path, points)
     return points, build_s, path
 
@@ -111,11 +109,11 @@ def run_bench(dataset: str | Path, config: Config, hard: bool = False, limit: in
     if not scored:
         raise FieldlocError("BENCH_EMPTY", f"{ds.root}: no scored query scans (limit {limit})")
 
-    map_points, map_s, map_path = bench_map(ds)
+    map_points, map_s, map_path = bench_map(ds, progress)
     t0 = time.perf_counter()
     field_ = LikelihoodField.build(map_points, config.field)
     field_s = time.perf_counter() - t0
-    field_path = map_path.with_name(map_path.name + ".field.npz")
+    field_path = cache_path(map_path)
     field_.save(field_path)
     t0 = time.perf_counter()
     field_ = LikelihoodField.load(field_path)

@@ -13,14 +13,13 @@ from tqdm import tqdm
 
 from fieldloc.matching.atomic import atomic_write_text
 from fieldloc.matching.cloud import write_pcd
-from fieldloc.matching.config import Config, load_config
+from fieldloc.matching.config import load_config
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.fieldcache import load_field
 from fieldloc.matching.localizer import Localizer
-from fieldloc.matching.maps import merge_scans
 from fieldloc.matching.se3 import pose_error, pose_from_xyzrpy
 
-from .dataset import open_dataset, write_kitti_poses
+from .dataset import dataset_map, open_dataset, write_kitti_poses
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False, help="fieldloc: 3D lidar localisation against a prior map.")
 map_app = typer.Typer(no_args_is_help=True, help="Build point-cloud maps.")
@@ -51,19 +50,10 @@ def parse_initial_pose(text: str) -> np.ndarray:
     return pose_from_xyzrpy(x, y, z, *np.radians([roll, pitch, yaw]))
 
 
-def dataset_map(dataset: Path, every: int, offset: int, config: Config, progress: bool = True) -> np.ndarray:
-    """Merge every `every`-th scan from `offset` of a dataset with its poses, cropped and voxelised per config."""
-    ds = open_dataset(dataset)
-    if ds.poses is None:
-        raise FieldlocError("POSES_MISSING", f"{ds.root}: a map needs poses.txt")
-    selected = range(offset, len(ds), every)
-    scans = ((ds.scan(i), ds.poses[i]) for i in tqdm(selected, desc="merging scans", disable=not progress))
-    return merge_scans(scans, config.map.voxel, config.preprocess.min_range, config.preprocess.max_range)
-
-
 @map_app.command("build")
 def map_build(dataset: Path, output: Path = typer.Option(..., "-o", "--output", help="Map file to write (.pcd)."),
-              every: int = typer.Option(2, help="Use every N-th scan."), offset: int = typer.Option(0, help="First scan."),
+              every: Optional[int] = typer.Option(None, help="Use every N-th scan (default: config map.every)."),
+              offset: Optional[int] = typer.Option(None, help="First scan (default: config map.offset)."),
               voxel: Optional[float] = typer.Option(None, help="Voxel size in m (default: config map.voxel)."),
               config: Optional[Path] = ConfigOption):
     """Merge scans of a KITTI-like DATASET with their poses into a map.
@@ -71,9 +61,11 @@ def map_build(dataset: Path, output: Path = typer.Option(..., "-o", "--output", 
     Example: fieldloc map build ../shared/data/kitti00-keyframes --every 2 --offset 0 --voxel 0.2 -o map.pcd
     """
     cfg = load_config(config)
-    if voxel is not None:
-        cfg = cfg.model_copy(update={"map": cfg.map.model_copy(update={"voxel": voxel})})
-    points = dataset_map(dataset, every, offset, cfg)
+    ds = open_dataset(dataset)
+    every = cfg.map.every if every is None else every
+    offset = cfg.map.offset if offset is None else offset
+    points = dataset_map(ds, range(offset, len(ds), every), cfg.map.voxel if voxel is None else voxel,
+                         cfg.preprocess.min_range, cfg.preprocess.max_range)
     write_pcd(output, points)
     typer.echo(f"{output}: {len(points)} points")
 

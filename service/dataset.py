@@ -5,8 +5,11 @@ from pathlib import Path
 
 import numpy as np
 
+from tqdm import tqdm
+
 from fieldloc.matching.cloud import SUFFIXES, read_points
 from fieldloc.matching.errors import FieldlocError
+from fieldloc.matching.maps import merge_scans
 
 
 @dataclass
@@ -80,3 +83,12 @@ def open_dataset(root: str | Path) -> Dataset:
     if (root / "unscored.txt").is_file():
         unscored = {int(v) for v in (root / "unscored.txt").read_text().split()}
     return Dataset(root, files, poses, times, unscored)
+
+
+def dataset_map(ds: Dataset, indices: range, voxel: float, min_range: float, max_range: float,
+                progress: bool = True) -> np.ndarray:
+    """Merge the scans `indices` of a dataset with their poses, each cropped to [min_range, max_range] m, voxelised."""
+    if ds.poses is None:
+        raise FieldlocError("POSES_MISSING", f"{ds.root}: a map needs poses.txt")
+    scans = ((ds.scan(i), ds.poses[i]) for i in tqdm(indices, desc="merging scans", disable=not progress))
+    return merge_scans(scans, voxel, min_range, max_range)

@@ -1,6 +1,5 @@
 """`fieldloc demo`: map, field and localisation end to end, on a simulated street or a real KITTI-like folder."""
 
-import hashlib
 import time
 from pathlib import Path
 from typing import Callable
@@ -10,12 +9,12 @@ import numpy as np
 from fieldloc.matching.cloud import write_pcd
 from fieldloc.matching.config import Config
 from fieldloc.matching.field import LikelihoodField
-from fieldloc.matching.fieldcache import cache_dir, load_field
+from fieldloc.matching.fieldcache import generated_map_file, load_field
 from fieldloc.matching.localizer import Localizer
 from fieldloc.matching.maps import merge_scans
 from fieldloc.matching.se3 import pose_error
 
-from .dataset import open_dataset
+from .dataset import dataset_map, open_dataset
 
 
 def _synthetic(config: Config, n_scans: int, echo: Callable):
@@ -34,14 +33,11 @@ def _synthetic(config: Config, n_scans: int, echo: Callable):
 
 
 def _dataset(config: Config, root: Path, echo: Callable):
-    from .cli import dataset_map
-
     ds = open_dataset(root)
-    key = hashlib.sha256(f"{ds.root.resolve()}|{config.map.model_dump_json()}|{config.preprocess.model_dump_json()}"
-                         .encode()).hexdigest()[:16]
-    map_path = cache_dir() / f"demo-map-{key}.pcd"
+    pre = config.preprocess
+    map_path = generated_map_file("demo", ds.root.resolve(), len(ds), config.map.voxel, pre.min_range, pre.max_range)
     if not map_path.is_file():
-        write_pcd(map_path, dataset_map(root, 2, 0, config))
+        write_pcd(map_path, dataset_map(ds, range(0, len(ds), 2), config.map.voxel, pre.min_range, pre.max_range))
     field, info = load_field(map_path, config.field)
     echo(f"map {map_path} ({'cached' if info['cached'] else 'built'}); field "
          f"{'loaded' if info['cached'] else 'built'} in {info['seconds']:.1f} s, {field.nbytes / 1e6:.1f} MB")

@@ -12,6 +12,8 @@ from typing import Protocol
 
 import numpy as np
 
+from fieldloc.matching.errors import FieldlocError
+
 MAX_CORRESPONDENCE_DISTANCE = 1.0  # m
 MAX_ITERATIONS = 30
 QUERY_VOXEL = 0.5  # m
@@ -236,7 +238,7 @@ def make_peers(names: list[str] | None = None, threads: int = 2) -> tuple[list[P
     names = list(PEER_NAMES) if names is None else list(names)
     unknown = [n for n in names if n not in _CLASSES]
     if unknown:
-        raise ValueError(f"unknown peer(s) {unknown}; known: {list(PEER_NAMES)}")
+        raise FieldlocError("PEER_UNKNOWN", f"--peers: unknown peer(s) {unknown}; known: {list(PEER_NAMES)}")
     peers: list[Peer] = []
     skipped: dict[str, str] = {}
     for name in names:

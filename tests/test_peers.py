@@ -5,6 +5,7 @@ import sys
 import numpy as np
 import pytest
 
+from fieldloc.matching.errors import FieldlocError
 from fieldloc.service.peers import PEER_NAMES, make_peers
 
 
@@ -107,5 +108,5 @@ def test_missing_open3d_is_skipped(monkeypatch):
 def test_default_is_all_available_and_unknown_name_rejected():
     peers, skipped = make_peers()
     assert sorted([p.name for p in peers] + list(skipped)) == sorted(PEER_NAMES)
-    with pytest.raises(ValueError):
+    with pytest.raises(FieldlocError, match="unknown peer"):
         make_peers(["no_such_peer"])
