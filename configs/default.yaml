@@ -29,7 +29,7 @@ matcher:
   count_weight_power: 0.5    # a query centroid weighs (raw points in its voxel) ** this; 0 = all equal, 1 = every beam
   coarse_spacing: 0.25       # m; a level of resolution r uses every (r / this)-th query point (all at the finest)
 odometry:
-  voxel_size: 1.0         # m, KISS-ICP voxel size
+  voxel_size: 0.8         # m, KISS-ICP voxel size (its own default for 80 m; 0.5 and 1.0 lose a turn on 3.4 m steps)
   max_range: 80.0         # m, KISS-ICP range crop
   min_range: 1.5          # m
 localizer:

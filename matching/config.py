@@ -62,7 +62,7 @@ class MatcherConfig(_Section):
 
 
 class OdometryConfig(_Section):
-    voxel_size: float = 1.0
+    voxel_size: float = 0.8
     max_range: float = 80.0
     min_range: float = 1.5
 
