@@ -18,15 +18,18 @@ WAITING_FOR_POSE, TRACKING, LOST = "WAITING_FOR_POSE", "TRACKING", "LOST"
 
 @dataclass
 class Estimate:
-    """The result of one step: T_map_lidar, the match that produced it, the tracking state and timings (ms)."""
+    """The result of one step: T_map_lidar and its (6, 6) covariance (GTSAM tangent order), the match that produced
+    it, the tracking state, the scan's stamp and timings (ms)."""
 
     T_map_lidar: np.ndarray
+    covariance: np.ndarray
     match: MatchResult
     state: str
     step_ms: float
     prep_ms: float
     match_ms: float
     dropped_nonfinite: int
+    stamp: float | None = None
 
 
 class Localizer:
@@ -40,15 +43,18 @@ class Localizer:
         self._T_odom_lidar: np.ndarray | None = None
         self._odometry: KissOdometry | None = None
 
-    def reset(self, T_map_lidar: np.ndarray) -> None:
-        """(Re)start tracking: the next scan is matched from T_map_lidar, with a fresh odometry."""
+    def reset(self, T_map_lidar: np.ndarray, covariance: np.ndarray | None = None) -> None:
+        """(Re)start tracking: the next scan is matched from T_map_lidar, with a fresh odometry. The matcher needs
+        no prior, so `covariance` (6, 6) is accepted for the fused tracker's sake and unused here."""
         self._T_map_lidar = np.asarray(T_map_lidar, dtype=np.float64).copy()
         self._T_odom_lidar = None
         self._odometry = KissOdometry(self.config.odometry)
         self.state = TRACKING
 
-    def step(self, points_lidar: np.ndarray, name: str = "scan") -> Estimate:
-        """Localise one raw scan (N, 3, lidar frame); the first after reset() starts from the reset pose."""
+    def step(self, points_lidar: np.ndarray, name: str = "scan", stamp: float | None = None,
+             times: np.ndarray | None = None) -> Estimate:
+        """Localise one raw scan (N, 3, lidar frame; optional per-point times (N,) s for deskewing); the first after
+        reset() starts from the reset pose."""
         if self._T_map_lidar is None:
             raise FieldlocError("NO_INITIAL_POSE", f"{name}: no initial pose yet; call reset() first")
         t0 = time.perf_counter()
@@ -58,7 +64,13 @@ class Localizer:
             raise FieldlocError("SCAN_TOO_LARGE", f"{name}: {len(cleaned.points)} points, limit {pre.max_points}")
         query, counts = voxel_centroids(cleaned.points, self.config.matcher.query_voxel)
         t1 = time.perf_counter()
-        T_odom_lidar = self._odometry.register(cleaned.points)
+        if times is not None:
+            times = np.asarray(times, dtype=np.float64)
+            if times.shape != (len(points_lidar),):
+                raise FieldlocError("SCAN_TIMES", f"{name}: {times.shape[0] if times.ndim else 0} times for "
+                                                  f"{len(points_lidar)} points")
+            times = times[cleaned.keep]
+        T_odom_lidar = self._odometry.register(cleaned.points, times)
         if self._T_odom_lidar is None:
             T_pred = self._T_map_lidar
         else:
@@ -69,5 +81,5 @@ class Localizer:
         t3 = time.perf_counter()
         self._T_map_lidar, self._T_odom_lidar = match.T_map_lidar, T_odom_lidar
         self.state = TRACKING if match.inlier_fraction >= self.config.localizer.lost_inlier_fraction else LOST
-        return Estimate(match.T_map_lidar, match, self.state, (t3 - t0) * 1e3, (t1 - t0) * 1e3, (t3 - t2) * 1e3,
-                        cleaned.dropped_nonfinite)
+        return Estimate(match.T_map_lidar, match.covariance, match, self.state, (t3 - t0) * 1e3, (t1 - t0) * 1e3,
+                        (t3 - t2) * 1e3, cleaned.dropped_nonfinite, stamp)

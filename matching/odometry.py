@@ -8,17 +8,21 @@ from .config import OdometryConfig
 
 
 class KissOdometry:
-    """KISS-ICP through its Python API, sweep deskewing off (scans carry no usable per-point times)."""
+    """KISS-ICP through its Python API; a scan with per-point times is deskewed, one without is taken as is."""
 
     def __init__(self, config: OdometryConfig):
         kiss = KISSConfig()
         kiss.data.max_range = config.max_range
         kiss.data.min_range = config.min_range
-        kiss.data.deskew = False
+        kiss.data.deskew = True  # KISS-ICP deskews only when times are given
         kiss.mapping.voxel_size = config.voxel_size
         self._kiss = KissICP(kiss)
 
-    def register(self, points_lidar: np.ndarray) -> np.ndarray:
-        """Add a scan (N, 3, lidar frame); returns T_odom_lidar, the lidar's pose in KISS-ICP's odometry frame."""
-        self._kiss.register_frame(np.asarray(points_lidar, dtype=np.float64), np.empty(0))
+    def register(self, points_lidar: np.ndarray, times: np.ndarray | None = None) -> np.ndarray:
+        """Add a scan (N, 3, lidar frame) with optional per-point times (N,) in seconds; returns T_odom_lidar,
+        the lidar's pose in KISS-ICP's odometry frame."""
+        stamps = np.empty(0)
+        if times is not None and len(times) and np.ptp(times) > 0:
+            stamps = (times - times.min()) / np.ptp(times)  # KISS-ICP wants them normalised to [0, 1]
+        self._kiss.register_frame(np.asarray(points_lidar, dtype=np.float64), stamps)
         return self._kiss.last_pose.copy()

@@ -13,6 +13,7 @@ class Preprocessed:
 
     points: np.ndarray
     dropped_nonfinite: int
+    keep: np.ndarray  # (N_raw,) bool: which raw points were kept, to select per-point times alike
 
 
 def clean_and_crop(points: np.ndarray, min_range: float, max_range: float, name: str = "scan") -> Preprocessed:
@@ -26,7 +27,7 @@ def clean_and_crop(points: np.ndarray, min_range: float, max_range: float, name:
     if not keep.any():
         raise FieldlocError("SCAN_EMPTY", f"{name}: no points left within {min_range}-{max_range} m "
                                           f"({len(points)} raw, {int((~finite).sum())} non-finite)")
-    return Preprocessed(np.ascontiguousarray(points[keep]), int((~finite).sum()))
+    return Preprocessed(np.ascontiguousarray(points[keep]), int((~finite).sum()), keep)
 
 
 def voxel_downsample(points: np.ndarray, voxel: float) -> np.ndarray:
