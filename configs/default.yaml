@@ -34,3 +34,39 @@ odometry:
   min_range: 1.5          # m
 localizer:
   lost_inlier_fraction: 0.3   # state LOST when fewer query points than this fraction are inliers
+motion:                   # motion models: noise of odometry between-factors and of dead reckoning
+  odometry_alpha: [0.1, 0.01, 0.1, 0.01]   # alpha1..4 of the odometry model (rot from rot, rot from trans, trans from trans, trans from rot); `fieldloc calibrate motion` fits them
+  velocity_alpha: [0.01, 0.01, 0.01, 0.01, 0.01, 0.01]   # alpha1..6 of the velocity model (variances per v^2, w^2)
+  velocity_scale: [1.0, 1.0]   # true / commanded forward and angular velocity (fitted by calibrate motion)
+  sigma_z: 0.01           # m per increment, z noise of a planar robot's 3D increment
+  sigma_roll_pitch: 0.01  # rad per increment, roll and pitch noise likewise
+  floor_sigma_xy: 0.01    # m per sqrt(s), added noise so a standing robot's increment is never exact
+  floor_sigma_yaw: 0.005  # rad per sqrt(s), likewise for heading
+  spot_turn_below: 0.2    # m, a shorter increment is a turn on the spot (rot1 = 0) for the odometry model's noise
+landmarks:                # range-bearing landmark sightings
+  map: null               # landmark map file (.yaml or .csv); null: no landmarks
+  range:                  # range error: constant bias, white sigma, and a correlated part (Gauss-Markov per landmark)
+    {bias: 0.0, sigma: 0.1, sigma_correlated: 0.0, tau: 10.0}   # m, m, m, s
+  bearing:                # bearing error likewise (rad, rad, rad, s)
+    {bias: 0.0, sigma: 0.03, sigma_correlated: 0.0, tau: 10.0}
+  elevation:              # elevation error likewise (rad); white only is used
+    {bias: 0.0, sigma: 0.03, sigma_correlated: 0.0, tau: 10.0}
+  range_sigma_per_m: 0.0  # white range sigma grows by this per metre of range
+  huber_k: 2.0            # Huber threshold (in sigmas) of the sighting factors
+  gate_chi2: 9.21         # chi-square gate of a sighting's innovation (99% for 2 dof)
+  ambiguity_ratio: 0.1    # an unlabelled sighting is ambiguous when the runner-up is at least this likely
+  reassociate: true       # a labelled sighting failing its gate is tested against every landmark, kept when one fits clearly
+  z_det: 0.95             # detection model: weight of a true detection
+  z_fp: 0.05              # ... and of a false positive (uniform over range and bearing)
+  r_max: 10.0             # m, the false positives' range
+fusion:
+  enabled: false          # track with the GTSAM smoother (landmarks.FusedLocalizer) instead of matching alone
+  relinearize_threshold: 0.01   # iSAM2 relinearisation threshold
+service:
+  prefix: fieldloc        # Zenoh key prefix: <prefix>/<robot>/scan, <prefix>/map/info, ...
+  log_interval: 5.0       # s between the service's per-robot log lines (rate, latency, state)
+  max_robots: 64          # messages naming further robots are logged and ignored
+  inbox: 32               # initial poses and landmark messages queued per robot at most (more are dropped, counted)
+  workers: 2              # threads that take ready robots in turn; a slow robot holds one of them at most
+robot:
+  T_base_lidar: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]  # x y z (m) roll pitch yaw (deg) of the lidar in the base frame

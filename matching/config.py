@@ -71,6 +71,75 @@ class LocalizerConfig(_Section):
     lost_inlier_fraction: float = 0.3
 
 
+def _nonnegative(n: int):
+    def check(values: list[float]) -> list[float]:
+        if len(values) != n or any(not v >= 0 for v in values):
+            raise ValueError(f"expected {n} values >= 0")
+        return values
+    return check
+
+
+class MotionConfig(_Section):
+    odometry_alpha: list[float] = [0.1, 0.01, 0.1, 0.01]
+    velocity_alpha: list[float] = [0.01, 0.01, 0.01, 0.01, 0.01, 0.01]
+    velocity_scale: list[float] = [1.0, 1.0]
+    sigma_z: float = 0.01
+    sigma_roll_pitch: float = 0.01
+    floor_sigma_xy: float = 0.01
+    floor_sigma_yaw: float = 0.005
+    spot_turn_below: float = 0.2
+
+    _odometry_alpha = field_validator("odometry_alpha")(_nonnegative(4))
+    _velocity_alpha = field_validator("velocity_alpha")(_nonnegative(6))
+    _velocity_scale = field_validator("velocity_scale")(_nonnegative(2))
+
+
+class SightingNoise(_Section):
+    bias: float = 0.0
+    sigma: float
+    sigma_correlated: float = 0.0
+    tau: float = 10.0
+
+
+class LandmarksConfig(_Section):
+    map: str | None = None
+    range: SightingNoise = SightingNoise(sigma=0.1)
+    bearing: SightingNoise = SightingNoise(sigma=0.03)
+    elevation: SightingNoise = SightingNoise(sigma=0.03)
+    range_sigma_per_m: float = 0.0
+    huber_k: float = 2.0
+    gate_chi2: float = 9.21
+    ambiguity_ratio: float = 0.1
+    reassociate: bool = True
+    z_det: float = 0.95
+    z_fp: float = 0.05
+    r_max: float = 10.0
+
+
+class FusionConfig(_Section):
+    enabled: bool = False
+    relinearize_threshold: float = 0.01
+
+
+class ServiceConfig(_Section):
+    prefix: str = "fieldloc"
+    log_interval: float = 5.0
+    max_robots: int = 64
+    inbox: int = 32
+    workers: int = 2
+
+
+class RobotConfig(_Section):
+    T_base_lidar: list[float] = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
+
+    @field_validator("T_base_lidar")
+    @classmethod
+    def _six(cls, v: list[float]) -> list[float]:
+        if len(v) != 6:
+            raise ValueError("expected [x, y, z, roll, pitch, yaw] (m, deg)")
+        return v
+
+
 class Config(_Section):
     preprocess: PreprocessConfig = PreprocessConfig()
     map: MapConfig = MapConfig()
@@ -79,6 +148,11 @@ class Config(_Section):
     matcher: MatcherConfig = MatcherConfig()
     odometry: OdometryConfig = OdometryConfig()
     localizer: LocalizerConfig = LocalizerConfig()
+    service: ServiceConfig = ServiceConfig()
+    robot: RobotConfig = RobotConfig()
+    motion: MotionConfig = MotionConfig()
+    landmarks: LandmarksConfig = LandmarksConfig()
+    fusion: FusionConfig = FusionConfig()
 
 
 def load_config(path: str | Path | None = None) -> Config:

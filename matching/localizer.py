@@ -30,6 +30,7 @@ class Estimate:
     match_ms: float
     dropped_nonfinite: int
     stamp: float | None = None
+    T_odom_lidar: np.ndarray | None = None  # KISS-ICP's pose of this scan, for fusing its increments
 
 
 class Localizer:
@@ -50,6 +51,11 @@ class Localizer:
         self._T_odom_lidar = None
         self._odometry = KissOdometry(self.config.odometry)
         self.state = TRACKING
+
+    def correct(self, T_map_lidar: np.ndarray) -> None:
+        """Replace the last estimate (e.g. by a fused one) without restarting the odometry: the next scan is
+        predicted from it."""
+        self._T_map_lidar = np.asarray(T_map_lidar, dtype=np.float64).copy()
 
     def step(self, points_lidar: np.ndarray, name: str = "scan", stamp: float | None = None,
              times: np.ndarray | None = None) -> Estimate:
@@ -82,4 +88,4 @@ class Localizer:
         self._T_map_lidar, self._T_odom_lidar = match.T_map_lidar, T_odom_lidar
         self.state = TRACKING if match.inlier_fraction >= self.config.localizer.lost_inlier_fraction else LOST
         return Estimate(match.T_map_lidar, match.covariance, match, self.state, (t3 - t0) * 1e3, (t1 - t0) * 1e3,
-                        (t3 - t2) * 1e3, cleaned.dropped_nonfinite, stamp)
+                        (t3 - t2) * 1e3, cleaned.dropped_nonfinite, stamp, T_odom_lidar)

@@ -10,6 +10,7 @@ from collections.abc import Callable
 
 import numpy as np
 
+from .config import MotionConfig
 from .errors import FieldlocError
 
 ProbFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
@@ -100,12 +101,16 @@ def _poses(x: np.ndarray, name: str) -> np.ndarray:
     return x
 
 
-def odometry_deltas(x_prev: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(delta_rot1, delta_trans, delta_rot2) in rad, m, rad of the move x_prev -> x, poses (..., 3) (x, y, theta)."""
+def odometry_deltas(x_prev: np.ndarray, x: np.ndarray, spot_turn_below: float = 0.0,
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(delta_rot1, delta_trans, delta_rot2) in rad, m, rad of the move x_prev -> x, poses (..., 3) (x, y, theta).
+
+    A move shorter than spot_turn_below (m) is taken as a turn on the spot (delta_rot1 = 0): the direction of a
+    few millimetres of travel is noise, and would otherwise count as rotation."""
     x_prev, x = np.asarray(x_prev, dtype=float), np.asarray(x, dtype=float)
     dx, dy = x[..., 0] - x_prev[..., 0], x[..., 1] - x_prev[..., 1]
     delta_trans = np.hypot(dx, dy)
-    delta_rot1 = normalize_angle(np.arctan2(dy, dx) - x_prev[..., 2])
+    delta_rot1 = np.where(delta_trans < spot_turn_below, 0.0, normalize_angle(np.arctan2(dy, dx) - x_prev[..., 2]))
     delta_rot2 = normalize_angle(x[..., 2] - x_prev[..., 2] - delta_rot1)
     return delta_rot1, delta_trans, delta_rot2
 
@@ -273,11 +278,15 @@ def motion_model_velocity_vec(
     x: np.ndarray, x_prev: np.ndarray, u: tuple[float, float], dt: float, alpha: np.ndarray,
     prob: ProbFn = prob_normal_distribution,
 ) -> np.ndarray:
-    """motion_model_velocity over many hypotheses: x, x_prev (N, 3) or (3,) broadcast; returns (N,) densities."""
+    """motion_model_velocity over many hypotheses: x, x_prev (N, 3) or (3,) broadcast; u = (v, w) and dt scalars
+    or (N,) (one command and interval per hypothesis); returns (N,) densities."""
     x, x_prev = np.atleast_2d(_poses(x, "x")), np.atleast_2d(_poses(x_prev, "x_prev"))
     x, x_prev = np.broadcast_arrays(x, x_prev)
-    v, w = float(u[0]), float(u[1])
-    v_hat, w_hat, gamma_hat = _arc_from_poses(x_prev, x, _dt(dt))
+    v, w = np.asarray(u[0], dtype=float), np.asarray(u[1], dtype=float)
+    dt = np.asarray(dt, dtype=float)
+    if not np.all(np.isfinite(dt) & (dt > 0)):
+        raise FieldlocError("MOTION_BAD_INPUT", "dt must be > 0 seconds")
+    v_hat, w_hat, gamma_hat = _arc_from_poses(x_prev, x, dt)
     sigma_v, sigma_w, sigma_gamma = _velocity_stds(v, w, alpha)
     return np.asarray(prob(v - v_hat, sigma_v) * prob(w - w_hat, sigma_w) * prob(gamma_hat, sigma_gamma))
 
@@ -311,3 +320,39 @@ def sample_motion_model_velocity(
         x[:, 1] + chord * np.sin(theta + turn / 2.0),
         normalize_angle(theta + turn + gamma_hat * dt),
     ], axis=1)
+
+
+def integrate_velocity(commands: np.ndarray, x0: np.ndarray, times: np.ndarray,
+                       scale: tuple[float, float] = (1.0, 1.0)) -> np.ndarray:
+    """Dead reckoning: poses (K, 3) at `times` (sorted, s) from x0 (3,) at commands[0, 0], integrating velocity
+    commands (N, 3) (time, v m/s, w rad/s; each held until the next row, the last one held on) as exact arcs,
+    after multiplying v and w by `scale`. Times before the first command get x0."""
+    commands = np.asarray(commands, dtype=np.float64)
+    t, v, w = commands[:, 0], commands[:, 1] * scale[0], commands[:, 2] * scale[1]
+    times = np.asarray(times, dtype=np.float64)
+    # the pose at each command time, then a partial arc from the last command before each query time
+    dt = np.diff(t)
+    theta = x0[2] + np.concatenate([[0.0], np.cumsum(w[:-1] * dt)])
+    turn = w[:-1] * dt
+    chord = v[:-1] * dt * np.sinc(turn / (2.0 * np.pi))
+    x = x0[0] + np.concatenate([[0.0], np.cumsum(chord * np.cos(theta[:-1] + turn / 2.0))])
+    y = x0[1] + np.concatenate([[0.0], np.cumsum(chord * np.sin(theta[:-1] + turn / 2.0))])
+    j = np.clip(np.searchsorted(t, times, side="right") - 1, 0, len(t) - 1)
+    h = np.maximum(times - t[j], 0.0)
+    turn_q = w[j] * h
+    chord_q = v[j] * h * np.sinc(turn_q / (2.0 * np.pi))
+    return np.column_stack([x[j] + chord_q * np.cos(theta[j] + turn_q / 2.0),
+                            y[j] + chord_q * np.sin(theta[j] + turn_q / 2.0),
+                            normalize_angle(theta[j] + turn_q)])
+
+
+def increment_covariance(T_increment: np.ndarray, dt: float, motion: MotionConfig) -> np.ndarray:
+    """(6, 6) covariance (GTSAM tangent order) of an odometry increment T_prev_cur (4, 4): the odometry model's
+    alpha1..4 on its planar part (see odometry_deltas for short moves), a floor growing with the
+    interval dt (s), and motion.sigma_z / sigma_roll_pitch on the rest."""
+    dyaw = math.atan2(T_increment[1, 0], T_increment[0, 0])
+    rot1, trans, rot2 = (float(d) for d in odometry_deltas(np.zeros(3), np.array(
+        [T_increment[0, 3], T_increment[1, 3], dyaw]), motion.spot_turn_below))
+    cov = odometry_increment_covariance(rot1, trans, rot2, np.asarray(motion.odometry_alpha))
+    cov += np.diag([motion.floor_sigma_xy**2, motion.floor_sigma_xy**2, motion.floor_sigma_yaw**2]) * max(dt, 0.0)
+    return planar_increment_pose3_covariance(cov, dyaw, motion.sigma_z, motion.sigma_roll_pitch)
