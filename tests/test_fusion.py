@@ -1,0 +1,230 @@
+"""The smoother: custom factor Jacobians, calibration fits, a synthetic graph, rejected inputs, the real MRCLAM log."""
+
+import dataclasses
+import json
+
+import gtsam
+import numpy as np
+import pytest
+
+from fieldloc.landmarks.calibration import fit_scale, fit_sighting_noise
+from fieldloc.landmarks.factors import bias_link_factor, sighting_error, sighting_factor
+from fieldloc.landmarks.fusion import Fusion, planar
+from fieldloc.landmarks.landmark_map import make_landmark_map
+from fieldloc.landmarks.observations import Observation
+from fieldloc.matching.config import Config, load_config
+from fieldloc.matching.errors import FieldlocError
+from fieldloc.matching.motion import increment_covariance, integrate_velocity
+from fieldloc.matching.se3 import inverse, pose_from_xyzrpy
+
+from conftest import DATA
+
+MRCLAM = DATA / "mrclam-ds1"
+
+
+def _numeric_jacobian(f, T, eps=1e-6):
+    cols = []
+    for k in range(6):
+        d = np.zeros(6)
+        d[k] = eps
+        plus = (gtsam.Pose3(T) * gtsam.Pose3.Expmap(d)).matrix()
+        minus = (gtsam.Pose3(T) * gtsam.Pose3.Expmap(-d)).matrix()
+        cols.append((f(plus) - f(minus)) / (2 * eps))
+    return np.stack(cols, axis=1)
+
+
+@pytest.mark.parametrize("z", [np.array([3.0, 0.2]), np.array([3.0, 0.2, 0.1])])
+def test_sighting_jacobians_match_finite_differences(z):
+    T = pose_from_xyzrpy(1.0, 2.0, 0.3, 0.1, -0.2, 0.7)
+    m, bias = np.array([4.0, -1.0, 1.0]), np.array([0.1, 0.02])
+    residual, J_pose, J_bias = sighting_error(T, bias, m, z)
+    np.testing.assert_allclose(J_pose, _numeric_jacobian(lambda X: sighting_error(X, bias, m, z)[0], T), atol=1e-7)
+    np.testing.assert_allclose(J_bias[:2], np.eye(2))
+    # the prediction itself, by hand: q = R^T (m - t)
+    q = T[:3, :3].T @ (m - T[:3, 3])
+    expected = [np.hypot(q[0], q[1]) if len(z) == 2 else np.linalg.norm(q), np.arctan2(q[1], q[0])]
+    np.testing.assert_allclose(residual[:2], np.array(expected) + bias - z[:2], atol=1e-12)
+
+
+def test_custom_factors_linearise_to_their_jacobians():
+    T = pose_from_xyzrpy(0.5, -1.0, 0.0, 0.0, 0.0, 0.4)
+    values = gtsam.Values()
+    values.insert(1, gtsam.Pose3(T))
+    values.insert(2, np.array([0.05, -0.01]))
+    values.insert(3, np.array([0.02, 0.03]))
+    factor = sighting_factor(gtsam.noiseModel.Unit.Create(2), 1, 2, np.array([3.0, 1.0, 0.0]), np.array([2.5, 0.1]))
+    A = factor.linearize(values).jacobian()[0]
+    _, J_pose, J_bias = sighting_error(T, np.array([0.05, -0.01]), np.array([3.0, 1.0, 0.0]), np.array([2.5, 0.1]))
+    np.testing.assert_allclose(A, np.hstack([J_pose, J_bias]), atol=1e-12)
+    link = bias_link_factor(2, 3, np.array([0.5, 0.8]), np.array([0.1, 0.01]))
+    np.testing.assert_allclose(link.unwhitenedError(values), [0.02 - 0.5 * 0.05, 0.03 + 0.8 * 0.01])
+
+
+def test_command_scale_and_gauss_markov_noise_are_recovered():
+    assert fit_scale(np.array([1.0, 2.0, 3.0]), np.array([0.9, 1.8, 2.7])) == pytest.approx(0.9)
+    rng = np.random.default_rng(1)
+    times, ids, errors = [], [], []
+    for landmark in range(30):  # each landmark's error: bias + AR(1) (sigma_c, tau) + white
+        t = np.cumsum(rng.uniform(0.1, 2.0, 200))
+        c = np.zeros(len(t))
+        c[0] = rng.normal(0, 0.08)
+        for k in range(1, len(t)):
+            phi = np.exp(-(t[k] - t[k - 1]) / 5.0)
+            c[k] = phi * c[k - 1] + rng.normal(0, 0.08 * np.sqrt(1 - phi**2))
+        times.append(t)
+        ids.append(np.full(len(t), landmark))
+        errors.append(0.02 + c + rng.normal(0, 0.04, len(t)))
+    fit = fit_sighting_noise(np.concatenate(times), np.concatenate(ids), np.concatenate(errors))
+    assert fit.bias == pytest.approx(0.02, abs=0.01)
+    assert fit.sigma_correlated == pytest.approx(0.08, rel=0.25) and fit.sigma == pytest.approx(0.04, rel=0.35)
+    assert fit.tau == pytest.approx(5.0, rel=0.5)
+
+
+def _circle_world(rng, steps=150):
+    """A robot on a 3 m circle; odometry 10% long and noisy; three of six landmarks seen each step."""
+    marks = np.array([[4.0, 0.0], [0.0, 4.5], [-4.0, 0.5], [0.5, -4.0], [3.0, 3.0], [-3.0, -3.0]])
+    angles = np.linspace(0, 1.6 * np.pi, steps)
+    truth = np.column_stack([3 * np.cos(angles), 3 * np.sin(angles), angles + np.pi / 2])
+    sightings = []
+    for x in truth:
+        d = marks - x[:2]
+        near = np.argsort(np.hypot(*d.T))[:3]
+        sightings.append([Observation(str(k), float(np.hypot(*d[k]) + rng.normal(0, 0.05)),
+                                      float(np.arctan2(d[k, 1], d[k, 0]) - x[2] + rng.normal(0, 0.02)))
+                          for k in near])
+    return marks, truth, sightings
+
+
+def _run(config, marks, truth, sightings, odometry_sigma, rng):
+    landmark_map = make_landmark_map([(str(k), m, 0.0) for k, m in enumerate(marks)], "synthetic")
+    fusion = Fusion(config, landmark_map)
+    pose = lambda x: pose_from_xyzrpy(x[0], x[1], 0.0, 0.0, 0.0, x[2])  # noqa: E731
+    fusion.reset(pose(truth[0]), np.eye(6) * 1e-6, 0.0)
+    errors, dead = [], pose(truth[0])
+    for k in range(1, len(truth)):
+        true_inc = inverse(pose(truth[k - 1])) @ pose(truth[k])
+        noisy = true_inc.copy()
+        noisy[:2, 3] *= 1.1
+        noisy[:2, 3] += rng.normal(0, 0.01, 2)
+        noisy = noisy @ pose_from_xyzrpy(0, 0, 0, 0, 0, rng.normal(0, 0.01))
+        dead = dead @ noisy
+        cov = np.diag([1e-4, 1e-4, odometry_sigma[1] ** 2, odometry_sigma[0] ** 2, odometry_sigma[0] ** 2, 1e-4])
+        fusion.predict(noisy, cov, float(k))
+        fusion.observe(sightings[k])
+        T, _ = fusion.update()
+        errors.append([np.hypot(*(T[:2, 3] - truth[k, :2])), np.hypot(*(dead[:2, 3] - truth[k, :2]))])
+    e = np.array(errors)
+    return np.sqrt(np.mean(e**2, axis=0))
+
+
+def test_fused_estimate_beats_odometry_alone_and_landmarks_alone():
+    rng = np.random.default_rng(3)
+    marks, truth, sightings = _circle_world(rng)
+    lm = Config().landmarks.model_copy(update={"range": Config().landmarks.range.model_copy(update={"sigma": 0.05}),
+                                               "bearing": Config().landmarks.bearing.model_copy(update={"sigma": 0.02}),
+                                               "reassociate": False})
+    config = Config().model_copy(update={"landmarks": lm})
+    fused, dead = _run(config, marks, truth, sightings, (0.02, 0.015), np.random.default_rng(4))
+    landmarks_only, _ = _run(config, marks, truth, sightings, (10.0, 10.0), np.random.default_rng(4))
+    assert dead > 0.3, dead
+    assert fused < 0.8 * landmarks_only and fused < 0.2 * dead, (fused, landmarks_only, dead)
+
+
+def test_rejected_sightings_never_touch_the_smoother():
+    config = Config()
+    landmark_map = make_landmark_map([("a", [3.0, 0.0], 0.0), ("b", [0.0, 3.0], 0.0)], "two")
+    fusion = Fusion(config, landmark_map)
+    fusion.reset(np.eye(4), np.eye(6) * 1e-4, 0.0)
+    inc = pose_from_xyzrpy(0.1, 0, 0, 0, 0, 0)
+    fusion.predict(inc, increment_covariance(inc, 0.1, config.motion), 0.1)
+    before = fusion.T.copy()
+    fusion.observe([Observation("robot2", 1.0, 0.0), Observation("a", 0.5, 1.0)])  # unknown id, far off its gate
+    T, cov = fusion.update()
+    np.testing.assert_allclose(T, before, atol=1e-9)
+    assert fusion.rejected["unknown_id"] == 1 and fusion.rejected["gate"] == 1 and fusion.accepted == 0
+    with pytest.raises(FieldlocError) as e:
+        fusion.predict(inc, increment_covariance(inc, 0.1, config.motion), 0.05)
+    assert e.value.code == "OUT_OF_ORDER"
+    fusion.predict(inc, increment_covariance(inc, 0.1, config.motion), 0.2)
+    fusion.observe([Observation("a", 2.8, 0.0)])
+    T, cov = fusion.update()
+    assert fusion.accepted == 1 and np.all(np.linalg.eigvalsh(cov) > 0)
+
+
+def test_planar_covariance_of_a_rotated_pose():
+    T = pose_from_xyzrpy(1.0, 2.0, 0.0, 0.0, 0.0, np.pi / 2)
+    cov = np.diag([1e-6, 1e-6, 0.01, 0.04, 0.01, 1e-6])  # body x sigma 0.2, body y 0.1
+    x, c = planar(T, cov)
+    np.testing.assert_allclose(x, [1.0, 2.0, np.pi / 2])
+    np.testing.assert_allclose(np.diag(c), [0.01, 0.04, 0.01], atol=1e-12)  # body x is map y after 90 deg
+
+
+def test_integrate_velocity_is_exact_on_a_circle():
+    commands = np.array([[0.0, 1.0, 0.5], [1.0, 1.0, 0.5], [2.0, 1.0, 0.5]])
+    x = integrate_velocity(commands, np.zeros(3), np.array([0.0, 1.5, 4.0]))
+    r = 2.0  # v / w; centre (0, 2)
+    for (px, py, th), t in zip(x, (0.0, 1.5, 4.0)):
+        assert th == pytest.approx(np.arctan2(np.sin(0.5 * t), np.cos(0.5 * t)))
+        assert np.hypot(px, py - r) == pytest.approx(r)
+        assert px == pytest.approx(r * np.sin(0.5 * t))
+
+
+@pytest.mark.skipif(not MRCLAM.is_dir(), reason="shared MRCLAM data not found")
+def test_real_mrclam_first_minutes_of_robot1_within_bounds():
+    from fieldloc.service import bench_landmarks as bl
+    from fieldloc.service.mrclam import open_mrclam
+
+    log = open_mrclam(MRCLAM)
+    config = bl.fit_leave_one_out(log, 1, Config())
+    r = log.robots[1]
+    end = r.odometry[0, 0] + 300.0
+    short = dataclasses.replace(r, odometry=r.odometry[r.odometry[:, 0] < end],
+                                measurements=r.measurements[r.measurements[:, 0] < end])
+    log.robots = {**log.robots, 1: short}
+    run = bl.run_fused(log, 1, config, log.landmarks)
+    score = bl.score_fused(log, 1, run)
+    dead = bl.score_dead_reckoning(log, 1)
+    assert score["epochs_scored"] > 500
+    assert dead["ate_rmse_m"] > 0.5 and score["ate_rmse_m"] < 0.15, (score, dead)
+    assert run["rejected"]["other_robot"] > 0 and 1.0 < score["nees_mean"] < 60.0
+
+
+@pytest.fixture(scope="module")
+def small_mrclam(tmp_path_factory):
+    """The first 200 s of robots 1-3 of the real log, unzipped into a folder."""
+    from fieldloc.service.mrclam import _read_files
+
+    out = tmp_path_factory.mktemp("mrclam")
+    texts = _read_files(MRCLAM)
+    for name in ("Barcodes.dat", "Landmark_Groundtruth.dat"):
+        (out / name).write_text(texts[name])
+    start = np.loadtxt(texts["Robot1_Odometry.dat"].splitlines(), comments="#", max_rows=1)[0]
+    for n in (1, 2, 3):
+        for kind in ("Odometry", "Measurement", "Groundtruth"):
+            table = np.loadtxt(texts[f"Robot{n}_{kind}.dat"].splitlines(), comments="#")
+            np.savetxt(out / f"Robot{n}_{kind}.dat", table[table[:, 0] < start + 200], fmt="%.6f")
+    return out
+
+
+@pytest.mark.skipif(not MRCLAM.is_dir(), reason="shared MRCLAM data not found")
+def test_cli_bench_landmarks_and_calibrate(small_mrclam, tmp_path):
+    from test_io_cli import fieldloc
+
+    out = fieldloc("bench-landmarks", small_mrclam, "--robot", 2, "--json", tmp_path / "b.json",
+                   "--plot", tmp_path / "b.png")
+    assert out.returncode == 0, out.stderr
+    result = json.loads((tmp_path / "b.json").read_text())
+    assert result["robot"] == 2 and set(result["rejected"]) >= {"other_robot", "unknown_barcode", "gate"}
+    for name in ("fused", "fused_corrected"):
+        assert set(result[name]) >= {"ate_rmse_m", "ate_rmse_10hz_m", "mean_yaw_err_deg", "nees_mean", "nees_median",
+                                     "ms_per_update", "outliers_rejected"}
+        assert result[name]["ate_rmse_m"] < result["dead_reckoning"]["ate_rmse_m"]
+    assert (tmp_path / "b.png").read_bytes()[:4] == b"\x89PNG" and "fused" in out.stdout
+    out = fieldloc("calibrate", "motion", small_mrclam, "--exclude", 1, "-o", tmp_path / "fit.yaml")
+    assert out.returncode == 0, out.stderr
+    fitted = load_config(tmp_path / "fit.yaml")
+    assert 0.7 < fitted.motion.velocity_scale[0] < 1.0 and fitted.landmarks.bearing.sigma > 0
+    bad = fieldloc("bench-landmarks", small_mrclam, "--robot", 9)
+    assert bad.returncode != 0 and "ROBOT_UNKNOWN" in bad.stderr and len(bad.stderr.strip().splitlines()) == 1
+    missing = fieldloc("bench-landmarks", tmp_path)
+    assert missing.returncode != 0 and "DATASET_INVALID" in missing.stderr and "Barcodes.dat" in missing.stderr
