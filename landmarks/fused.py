@@ -2,25 +2,30 @@
 received since the last scan go through the GTSAM smoother; the matcher is seeded from the fused pose.
 
 Sightings are taken at the next scan's pose (a 10 Hz scan stream puts them at most 0.1 s off), seen from the
-tracked lidar frame.
+tracked lidar frame. An odometry increment that the scan match contradicts (outside the chi-square gate of both
+covariances: KISS-ICP can slip in a corridor) is kept only as a loose link and counted.
 """
 
 from collections import Counter
 
+import gtsam
 import numpy as np
 
 from fieldloc.matching.config import Config
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.field import LikelihoodField
 from fieldloc.matching.localizer import TRACKING, WAITING_FOR_POSE, Estimate, Localizer
-from fieldloc.matching.motion import increment_covariance
-from fieldloc.matching.se3 import inverse
+from fieldloc.matching.motion import increment_covariance, normalize_angle
+from fieldloc.matching.se3 import inverse, pose_from_xyzrpy, se3_log
 
 from .fusion import Fusion
 from .landmark_map import LandmarkMap, load_landmark_map
 from .observations import LandmarkMessage, Observation
+from .triangulation import triangulate_bearings
 
 DEFAULT_INITIAL_COVARIANCE = np.diag([0.01**2] * 3 + [0.1**2] * 3)  # rad, m: a pose given to about 0.1 m
+# an odometry increment the match contradicts keeps the chain connected, and no more: 1 rad, 10 m
+ODOMETRY_REJECTED_COVARIANCE = np.diag([1.0] * 3 + [100.0] * 3)
 
 
 class FusedLocalizer:
@@ -32,6 +37,7 @@ class FusedLocalizer:
         self.fusion = Fusion(config, landmark_map)
         self._pending: list[Observation] = []
         self._last: Estimate | None = None
+        self.odometry_rejected = 0
         self._stamp = -np.inf
 
     @property
@@ -46,10 +52,15 @@ class FusedLocalizer:
         self._pending, self._last = [], None
 
     def add_landmarks(self, message: LandmarkMessage) -> dict[str, int]:
-        """Queue a message's sightings for the next scan; returns the counts of its rejected ones by reason."""
+        """Queue a message's sightings for the next scan; returns the counts of its rejected ones by reason.
+        Without a pose yet, three or more sightings of known landmarks initialise it (bearings resection)."""
         rejected = Counter(code for code, _ in message.rejected)
         if self.localizer.state == WAITING_FOR_POSE:
-            rejected["NO_INITIAL_POSE"] += len(message.observations)
+            start = pose_from_sightings(message.observations, self.fusion.map, self.config)
+            if start is None:
+                rejected["NO_INITIAL_POSE"] += len(message.observations)
+            else:
+                self.reset(*start)
         elif message.stamp < self._stamp:
             rejected["OUT_OF_ORDER"] += len(message.observations)
         else:
@@ -65,7 +76,11 @@ class FusedLocalizer:
         est = self.localizer.step(points_lidar, name, stamp, times)
         if self._last is not None:
             T_inc = inverse(self._last.T_odom_lidar) @ est.T_odom_lidar
-            self.fusion.predict(T_inc, increment_covariance(T_inc, stamp - self._stamp, self.config.motion), stamp)
+            cov_inc = increment_covariance(T_inc, stamp - self._stamp, self.config.motion)
+            if est.state == TRACKING and not self._odometry_agrees(T_inc, cov_inc, est):
+                self.odometry_rejected += 1
+                cov_inc = ODOMETRY_REJECTED_COVARIANCE
+            self.fusion.predict(T_inc, cov_inc, stamp)
         if est.state == TRACKING:
             self.fusion.add_match(est.T_map_lidar, est.covariance)
         self.fusion.observe(self._pending)
@@ -75,6 +90,52 @@ class FusedLocalizer:
         self._stamp, self._last = stamp, est
         est.T_map_lidar, est.covariance = T, covariance
         return est
+
+
+    def _odometry_agrees(self, T_inc: np.ndarray, cov_inc: np.ndarray, est: Estimate) -> bool:
+        """Whether the match lies within the chi-square gate of the odometry's prediction (both uncertain)."""
+        Ad = gtsam.Pose3(inverse(T_inc)).AdjointMap()
+        S = Ad @ self.fusion.covariance @ Ad.T + cov_inc + est.covariance
+        xi = se3_log(inverse(self.fusion.T @ T_inc) @ est.T_map_lidar)
+        return float(xi @ np.linalg.solve(S, xi)) <= self.config.fusion.odometry_gate_chi2
+
+
+def pose_from_sightings(observations: list[Observation], landmark_map: LandmarkMap | None,
+                        config: Config) -> tuple[np.ndarray, np.ndarray] | None:
+    """A level pose (T_map_base at the landmarks' mean height) and its (6, 6) covariance from the bearings of three or more
+    sightings of known landmarks, or None when they do not fix it (too few, degenerate, or inconsistent)."""
+    if landmark_map is None:
+        return None
+    rows = [(landmark_map.index(o.id), o.bearing) for o in observations if o.id is not None]
+    rows = [(r, b) for r, b in rows if r is not None]
+    if len({r for r, _ in rows}) < 3:
+        return None
+    m = landmark_map.positions[[r for r, _ in rows], :2]
+    bearings = np.array([b for _, b in rows])
+    try:
+        x = triangulate_bearings(m, bearings)
+    except FieldlocError:
+        return None
+    d = m - x[:2]
+    q = np.sum(d**2, axis=1)
+    residual = normalize_angle(np.arctan2(d[:, 1], d[:, 0]) - x[2] - bearings)
+    sigma = config.landmarks.bearing.sigma + config.landmarks.bearing.sigma_correlated
+    if np.any(np.abs(residual) > 3 * sigma):
+        return None
+    J = np.stack([d[:, 1] / q, -d[:, 0] / q, -np.ones(len(q))], axis=1)  # d bearing / d (x, y, theta)
+    cov_planar = np.linalg.inv(J.T @ J) * sigma**2
+    covariance = np.diag([0.05**2, 0.05**2, 0.0, 0.0, 0.0, 1.0])  # roll, pitch, z loosely: a level robot
+    order = [3, 4, 2]  # tangent rows of x, y (body = map at this yaw after rotation) and yaw
+    R2 = np.array([[np.cos(x[2]), np.sin(x[2])], [-np.sin(x[2]), np.cos(x[2])]])  # map -> body
+    P = np.zeros((3, 3))
+    P[:2, :2] = R2 @ cov_planar[:2, :2] @ R2.T
+    P[:2, 2] = R2 @ cov_planar[:2, 2]
+    P[2, :2] = P[:2, 2]
+    P[2, 2] = cov_planar[2, 2]
+    covariance[np.ix_(order, order)] = P
+    # horizontal sightings put the sensor at the landmarks' height
+    z = float(np.mean(landmark_map.positions[[r for r, _ in rows], 2]))
+    return pose_from_xyzrpy(x[0], x[1], z, 0.0, 0.0, x[2]), covariance
 
 
 def make_localizer(field: LikelihoodField, config: Config) -> Localizer | FusedLocalizer:

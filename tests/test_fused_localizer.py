@@ -1,0 +1,77 @@
+"""The fused tracker on the synthetic street: started from landmark bearings alone, then scans and sightings."""
+
+import numpy as np
+import pytest
+
+from fieldloc.landmarks.fused import FusedLocalizer, make_localizer
+from fieldloc.landmarks.landmark_map import make_landmark_map
+from fieldloc.landmarks.observations import LandmarkMessage, Observation, parse_landmark_message
+from fieldloc.matching.config import Config
+from fieldloc.matching.errors import FieldlocError
+from fieldloc.matching.field import LikelihoodField
+from fieldloc.matching.localizer import TRACKING, WAITING_FOR_POSE, Localizer
+from fieldloc.matching.maps import merge_scans
+from fieldloc.matching.se3 import inverse, pose_error
+from fieldloc.service.synthetic import LIDAR_HEIGHT, simulate_dataset
+
+POLES = np.array([[2.0, -6.0], [12.0, 6.5], [20.0, -6.0], [28.0, 7.0], [36.0, -6.5]])
+
+
+@pytest.fixture(scope="module")
+def street():
+    scans, poses = simulate_dataset(14, seed=0)
+    config = Config()
+    map_points = merge_scans(zip(scans[0::2], poses[0::2]), config.map.voxel, 1.5, 80.0)
+    return LikelihoodField.build(map_points, config.field), scans[1::2], poses[1::2]
+
+
+def _sightings(T_map_lidar, rng, stamp):
+    observations = []
+    for k, (x, y) in enumerate(POLES):
+        p = inverse(T_map_lidar) @ np.array([x, y, LIDAR_HEIGHT, 1.0])
+        r = float(np.hypot(p[0], p[1]))
+        if r < 30:
+            observations.append(Observation(f"pole{k}", r + rng.normal(0, 0.05),
+                                            float(np.arctan2(p[1], p[0])) + rng.normal(0, 0.01)))
+    return LandmarkMessage(stamp, observations)
+
+
+def test_fused_localizer_starts_from_landmarks_and_tracks(street):
+    field, scans, poses = street
+    landmark_map = make_landmark_map([(f"pole{k}", [x, y, LIDAR_HEIGHT], 0.0) for k, (x, y) in enumerate(POLES)],
+                                     "poles")
+    config = Config()
+    tracker = FusedLocalizer(field, config, landmark_map)
+    rng = np.random.default_rng(0)
+    assert tracker.state == WAITING_FOR_POSE
+    assert tracker.add_landmarks(_sightings(poses[0], rng, 0.0)) == {}
+    assert tracker.state == TRACKING
+    start = tracker.fusion.T
+    assert pose_error(poses[0], start)[0] < 0.5 and pose_error(poses[0], start)[1] < 2.0
+    errors = []
+    for k, (points, T_gt) in enumerate(zip(scans, poses)):
+        if k:
+            tracker.add_landmarks(_sightings(T_gt, rng, 0.2 * k - 0.05))
+        est = tracker.step(points, f"sim{k}", stamp=0.2 * k)
+        errors.append(pose_error(T_gt, est.T_map_lidar)[0])
+        assert np.all(np.linalg.eigvalsh(est.covariance) > 0)
+    assert max(errors) < 0.3, errors  # the matcher alone is about 0.15 m off along this street
+    assert tracker.fusion.accepted > 10 and tracker.fusion.rejected["gate"] <= 2
+    with pytest.raises(FieldlocError) as e:
+        tracker.step(scans[0], "late", stamp=0.1)
+    assert e.value.code == "OUT_OF_ORDER"
+    assert tracker.add_landmarks(parse_landmark_message({"stamp": 0.0, "observations": [
+        {"id": "pole0", "range": 3.0, "bearing": 0.1}, {"id": "x", "range": -1.0, "bearing": 0.0}]}, "m")) == {
+        "OBSERVATION_INVALID": 1, "OUT_OF_ORDER": 1}
+
+
+def test_make_localizer_follows_the_config(street, tmp_path):
+    field = street[0]
+    assert isinstance(make_localizer(field, Config()), Localizer)
+    (tmp_path / "poles.csv").write_text("id,x,y\na,1,2\n")
+    config = Config.model_validate({"fusion": {"enabled": True}, "landmarks": {"map": str(tmp_path / "poles.csv")}})
+    tracker = make_localizer(field, config)
+    assert isinstance(tracker, FusedLocalizer) and tracker.fusion.map.ids == ("a",)
+    with pytest.raises(FieldlocError) as e:
+        tracker.localizer.reset(np.eye(4)) or tracker.step(street[1][0], "s")
+    assert e.value.code == "STAMP_MISSING"
