@@ -52,6 +52,11 @@ landmarks:                # range-bearing landmark sightings
   elevation:              # elevation error likewise (rad); white only is used
     {bias: 0.0, sigma: 0.03, sigma_correlated: 0.0, tau: 10.0}
   range_sigma_per_m: 0.0  # white range sigma grows by this per metre of range
+  range_relative: false   # range bias, sigma and sigma_correlated are fractions of the range (a scale error), not metres
+  adapt_count: 100.0      # online noise scale: each accepted sighting moves it by 1/adapt_count of its innovation's say; 0 off
+  noise_spread: trimmed   # calibration of sighting sigmas: mad (robust MAD) or trimmed (variance within 5 MAD sigmas)
+  offset_state: true      # estimate a sensor offset (range, bearing) shared by every landmark online
+  offset_sigma: [0.01, 0.01]   # prior sigma of that offset (range in the range's units, bearing rad); calibration fits it
   huber_k: 2.0            # Huber threshold (in sigmas) of the sighting factors
   gate_chi2: 9.21         # chi-square gate of a sighting's innovation (99% for 2 dof)
   ambiguity_ratio: 0.1    # an unlabelled sighting is ambiguous when the runner-up is at least this likely
@@ -61,7 +66,10 @@ landmarks:                # range-bearing landmark sightings
   r_max: 10.0             # m, the false positives' range
 fusion:
   enabled: false          # track with the GTSAM smoother (landmarks.FusedLocalizer) instead of matching alone
+  odometry_gate_chi2: 22.46   # an odometry increment farther than this (6 dof, 99.9%) from the scan match is not trusted
   relinearize_threshold: 0.01   # iSAM2 relinearisation threshold
+  relinearize_skip: 10    # iSAM2 checks for relinearisation every this many updates
+  lag: 5.0                # s, fixed-lag smoother window (older poses marginalised); 0: keep every pose (plain iSAM2)
 service:
   prefix: fieldloc        # Zenoh key prefix: <prefix>/<robot>/scan, <prefix>/map/info, ...
   log_interval: 5.0       # s between the service's per-robot log lines (rate, latency, state)

@@ -107,6 +107,11 @@ class LandmarksConfig(_Section):
     bearing: SightingNoise = SightingNoise(sigma=0.03)
     elevation: SightingNoise = SightingNoise(sigma=0.03)
     range_sigma_per_m: float = 0.0
+    range_relative: bool = False
+    adapt_count: float = 100.0
+    noise_spread: str = "trimmed"
+    offset_state: bool = True
+    offset_sigma: list[float] = [0.01, 0.01]
     huber_k: float = 2.0
     gate_chi2: float = 9.21
     ambiguity_ratio: float = 0.1
@@ -118,7 +123,10 @@ class LandmarksConfig(_Section):
 
 class FusionConfig(_Section):
     enabled: bool = False
+    odometry_gate_chi2: float = 22.46
     relinearize_threshold: float = 0.01
+    relinearize_skip: int = 10
+    lag: float = 5.0
 
 
 class ServiceConfig(_Section):
