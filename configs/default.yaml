@@ -38,29 +38,38 @@ motion:                   # motion models: noise of odometry between-factors and
   odometry_alpha: [0.1, 0.01, 0.1, 0.01]   # alpha1..4 of the odometry model (rot from rot, rot from trans, trans from trans, trans from rot); `fieldloc calibrate motion` fits them
   velocity_alpha: [0.01, 0.01, 0.01, 0.01, 0.01, 0.01]   # alpha1..6 of the velocity model (variances per v^2, w^2)
   velocity_scale: [1.0, 1.0]   # true / commanded forward and angular velocity (fitted by calibrate motion)
-  sigma_z: 0.01           # m per increment, z noise of a planar robot's 3D increment
-  sigma_roll_pitch: 0.01  # rad per increment, roll and pitch noise likewise
+  sigma_z: 0.1            # m per increment, z noise beside the planar model (0.01 overrode the match on KITTI P2: 0.082 m vs 0.068)
+  sigma_roll_pitch: 0.02  # rad per increment, roll and pitch noise likewise
   floor_sigma_xy: 0.01    # m per sqrt(s), added noise so a standing robot's increment is never exact
   floor_sigma_yaw: 0.005  # rad per sqrt(s), likewise for heading
   spot_turn_below: 0.2    # m, a shorter increment is a turn on the spot (rot1 = 0) for the odometry model's noise
 landmarks:                # range-bearing landmark sightings
   map: null               # landmark map file (.yaml or .csv); null: no landmarks
   range:                  # range error: constant bias, white sigma, and a correlated part (Gauss-Markov per landmark)
-    {bias: 0.0, sigma: 0.1, sigma_correlated: 0.0, tau: 10.0}   # m, m, m, s
+    {bias: 0.0, sigma: 0.1, sigma_correlated: 0.0, tau: 10.0}   # fractions of the range (range_relative) or m; s
   bearing:                # bearing error likewise (rad, rad, rad, s)
     {bias: 0.0, sigma: 0.03, sigma_correlated: 0.0, tau: 10.0}
   elevation:              # elevation error likewise (rad); white only is used
     {bias: 0.0, sigma: 0.03, sigma_correlated: 0.0, tau: 10.0}
   range_sigma_per_m: 0.0  # white range sigma grows by this per metre of range
   range_relative: false   # range bias, sigma and sigma_correlated are fractions of the range (a scale error), not metres
-  adapt_count: 100.0      # online noise scale: each accepted sighting moves it by 1/adapt_count of its innovation's say; 0 off
+  adapt_count: 500.0      # online noise scale: each accepted sighting moves it by 1/adapt_count of its innovation's say; 0 off
   noise_spread: trimmed   # calibration of sighting sigmas: mad (robust MAD) or trimmed (variance within 5 MAD sigmas)
   offset_state: true      # estimate a sensor offset (range, bearing) shared by every landmark online
   offset_sigma: [0.01, 0.01]   # prior sigma of that offset (range in the range's units, bearing rad); calibration fits it
+  lever_sigma: 0.0        # m, prior sigma of the sensor's (x, y) in the base frame, a state learned online; 0 off (bench-landmarks: 0.05)
+  range_by_bearing: [0.0, 0.0]   # relative range error c1 b + c2 b^2 in the measured bearing b, taken out (range_relative only)
+  range_by_bearing_fit: true     # bench-landmarks fits range_by_bearing on the other robots
+  common_state: true      # estimate the error part shared by every landmark seen at one time (Gauss-Markov) online
+  common_sigma: [0.0, 0.005]   # its stationary sigma (range in the range's units, bearing rad); calibration fits it
+  common_tau: [10.0, 10.0]     # s, its correlation time (range, bearing)
+  latency: 0.0            # s, sightings are taken this long before their stamp (moved to the stamp by the odometry)
+  latency_fit: true       # bench-landmarks fits the latency on the other robots (bearing error against turn rate)
   huber_k: 2.0            # Huber threshold (in sigmas) of the sighting factors
   gate_chi2: 9.21         # chi-square gate of a sighting's innovation (99% for 2 dof)
   ambiguity_ratio: 0.1    # an unlabelled sighting is ambiguous when the runner-up is at least this likely
   reassociate: true       # a labelled sighting failing its gate is tested against every landmark, kept when one fits clearly
+  reassociate_chi2: 1000.0   # ... when its misfit to its label is over this (chi-square; a gross mislabel, not the pose's drift)
   z_det: 0.95             # detection model: weight of a true detection
   z_fp: 0.05              # ... and of a false positive (uniform over range and bearing)
   r_max: 10.0             # m, the false positives' range
@@ -69,7 +78,8 @@ fusion:
   odometry_gate_chi2: 22.46   # an odometry increment farther than this (6 dof, 99.9%) from the scan match is not trusted
   relinearize_threshold: 0.01   # iSAM2 relinearisation threshold
   relinearize_skip: 10    # iSAM2 checks for relinearisation every this many updates
-  lag: 5.0                # s, fixed-lag smoother window (older poses marginalised); 0: keep every pose (plain iSAM2)
+  adapt_motion: false     # learn a scale on the odometry noise online too (the pose's share of each innovation)
+  lag: 1.0                # s, fixed-lag smoother window (older poses marginalised); 0: keep every pose (plain iSAM2)
 service:
   prefix: fieldloc        # Zenoh key prefix: <prefix>/<robot>/scan, <prefix>/map/info, ...
   log_interval: 5.0       # s between the service's per-robot log lines (rate, latency, state)

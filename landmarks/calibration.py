@@ -93,10 +93,13 @@ class NoiseFit:
 
 
 def fit_sighting_noise(times: np.ndarray, landmark: np.ndarray, error: np.ndarray, max_gap: float = 30.0,
-                       max_rho: float = 0.9) -> NoiseFit:
+                       max_rho: float = 0.9, spread: str = "mad", group: np.ndarray | None = None) -> NoiseFit:
     """Fit NoiseFit to sighting errors (N,) at times (N,) of landmark ids (N,), outliers removed by the caller.
 
-    The bias is the median; the variance is robust (MAD); the correlation of consecutive sightings of one landmark
+    The bias is the median; the variance is robust (MAD), or with spread "trimmed" the variance of the errors
+    within 5 MAD sigmas (heavy tails: the MAD alone understates the spread a filter sees); with `group` (N,)
+    (e.g. the robot of each sighting) each group's own median is taken out first (a per-group offset that an
+    estimator learns online, see fit_group_offsets). The correlation of consecutive sightings of one landmark
     as a function of their time gap is fitted by least squares with rho0 * exp(-gap / tau), rho0 capped at max_rho
     so that some white noise is always left."""
     times, landmark, error = (np.asarray(a) for a in (times, landmark, error))
@@ -104,7 +107,13 @@ def fit_sighting_noise(times: np.ndarray, landmark: np.ndarray, error: np.ndarra
         raise FieldlocError("CALIBRATION_NO_DATA", f"only {len(error)} sightings to fit the noise on")
     bias = float(np.median(error))
     e = error - bias
+    if group is not None:
+        group = np.asarray(group)
+        for g in np.unique(group):
+            e[group == g] -= np.median(e[group == g])
     variance = float((1.4826 * np.median(np.abs(e))) ** 2)
+    if spread == "trimmed":
+        variance = float(np.var(e[np.abs(e) < 5.0 * np.sqrt(variance)]))
     order = np.lexsort((times, landmark))
     t, lm, e = times[order], landmark[order], e[order] / np.sqrt(variance)
     same = (lm[1:] == lm[:-1]) & (np.diff(t) > 0) & (np.diff(t) < max_gap)
@@ -128,3 +137,74 @@ def fit_sighting_noise(times: np.ndarray, landmark: np.ndarray, error: np.ndarra
             best = (cost, rho0, tau)
     _, rho0, tau = best
     return NoiseFit(bias, float(np.sqrt(variance * (1 - rho0))), float(np.sqrt(variance * rho0)), float(tau))
+
+
+def fit_group_offsets(error: np.ndarray, group: np.ndarray, floor: float = 0.0) -> float:
+    """Sigma of the per-group (e.g. per-robot) median error: the prior of an offset state learned online."""
+    error, group = np.asarray(error), np.asarray(group)
+    medians = np.array([np.median(error[group == g]) for g in np.unique(group)])
+    return float(max(np.std(medians, ddof=1) if len(medians) > 1 else 0.0, floor))
+
+
+def fit_latency(bearing_error: np.ndarray, turn_rate: np.ndarray, max_error: float = 0.1) -> float:
+    """Sensor latency (s) from bearing errors (rad) against the true turn rate (rad/s) at each sighting's stamp:
+    a sighting taken `latency` before its stamp sees the landmark at a bearing larger by turn_rate * latency.
+    Least squares with an intercept, errors over max_error left out."""
+    e, w = np.asarray(bearing_error, float), np.asarray(turn_rate, float)
+    keep = np.abs(e) < max_error
+    if keep.sum() < 20:
+        raise FieldlocError("CALIBRATION_NO_DATA", f"only {int(keep.sum())} sightings to fit a latency on")
+    A = np.column_stack([np.ones(keep.sum()), w[keep]])
+    coef, *_ = np.linalg.lstsq(A, e[keep], rcond=None)
+    return float(coef[1])
+
+
+def fit_common_mode(times: np.ndarray, landmark: np.ndarray, error: np.ndarray, group: np.ndarray,
+                    max_gap: float = 20.0, max_lag: int = 200) -> tuple[float, float]:
+    """(sigma, tau) of an error part shared by every landmark at one time (a Gauss-Markov process per group,
+    e.g. per robot): the covariance of the errors of different landmarks against their time gap, fitted by least
+    squares with sigma^2 exp(-gap / tau). Errors are centred per group (median) and clipped at 5 MAD sigmas."""
+    times, landmark, error, group = (np.asarray(a) for a in (times, landmark, error, group))
+    gaps, products = [], []
+    for g in np.unique(group):
+        inside = group == g
+        order = np.argsort(times[inside])
+        t, lm, e = times[inside][order], landmark[inside][order], error[inside][order]
+        e = e - np.median(e)
+        mad = 1.4826 * np.median(np.abs(e))
+        e = np.clip(e, -5 * mad, 5 * mad)
+        for lag in range(1, min(max_lag, len(t))):
+            gap = t[lag:] - t[:-lag]
+            keep = (gap < max_gap) & (lm[lag:] != lm[:-lag])
+            gaps.append(gap[keep])
+            products.append((e[lag:] * e[:-lag])[keep])
+    gap, product = np.concatenate(gaps), np.concatenate(products)
+    if len(gap) < 50:
+        return 0.0, 1.0
+    edges = np.quantile(gap, np.linspace(0, 1, 16))
+    centres = np.array([gap[(gap >= lo) & (gap <= hi)].mean() for lo, hi in zip(edges[:-1], edges[1:])])
+    cov = np.array([product[(gap >= lo) & (gap <= hi)].mean() for lo, hi in zip(edges[:-1], edges[1:])])
+    best = (np.inf, 0.0, 1.0)
+    for tau in np.geomspace(0.1, 100.0, 200):
+        basis = np.exp(-centres / tau)
+        c0 = float(max(basis @ cov / max(basis @ basis, 1e-30), 0.0))
+        cost = float(np.sum((cov - c0 * basis) ** 2))
+        if cost < best[0]:
+            best = (cost, c0, tau)
+    return float(np.sqrt(best[1])), float(best[2])
+
+
+def fit_range_by_bearing(relative_error: np.ndarray, bearing: np.ndarray, group: np.ndarray | None = None,
+                         max_error: float = 0.3) -> list[float]:
+    """[c1, c2] of the relative range error c0 + c1 b + c2 b^2 as a function of the measured bearing b (a
+    camera's ranging from apparent size is off towards the image edges), least squares; c0 (the bias) is left
+    to NoiseFit, with `group` one c0 per group (per robot). Errors over max_error are left out."""
+    e, b = np.asarray(relative_error, float), np.asarray(bearing, float)
+    keep = np.abs(e) < max_error
+    if keep.sum() < 20:
+        raise FieldlocError("CALIBRATION_NO_DATA", f"only {int(keep.sum())} sightings to fit a range model on")
+    groups = np.zeros(len(e)) if group is None else np.asarray(group)
+    columns = [(groups[keep] == g).astype(float) for g in np.unique(groups[keep])]
+    A = np.column_stack(columns + [b[keep], b[keep] ** 2])
+    coef, *_ = np.linalg.lstsq(A, e[keep], rcond=None)
+    return [float(coef[-2]), float(coef[-1])]

@@ -83,8 +83,8 @@ class MotionConfig(_Section):
     odometry_alpha: list[float] = [0.1, 0.01, 0.1, 0.01]
     velocity_alpha: list[float] = [0.01, 0.01, 0.01, 0.01, 0.01, 0.01]
     velocity_scale: list[float] = [1.0, 1.0]
-    sigma_z: float = 0.01
-    sigma_roll_pitch: float = 0.01
+    sigma_z: float = 0.1
+    sigma_roll_pitch: float = 0.02
     floor_sigma_xy: float = 0.01
     floor_sigma_yaw: float = 0.005
     spot_turn_below: float = 0.2
@@ -108,14 +108,23 @@ class LandmarksConfig(_Section):
     elevation: SightingNoise = SightingNoise(sigma=0.03)
     range_sigma_per_m: float = 0.0
     range_relative: bool = False
-    adapt_count: float = 100.0
+    adapt_count: float = 500.0
     noise_spread: str = "trimmed"
     offset_state: bool = True
     offset_sigma: list[float] = [0.01, 0.01]
+    lever_sigma: float = 0.0
+    range_by_bearing: list[float] = [0.0, 0.0]
+    range_by_bearing_fit: bool = True
+    common_state: bool = True
+    common_sigma: list[float] = [0.0, 0.005]
+    common_tau: list[float] = [10.0, 10.0]
+    latency: float = 0.0
+    latency_fit: bool = True
     huber_k: float = 2.0
     gate_chi2: float = 9.21
     ambiguity_ratio: float = 0.1
     reassociate: bool = True
+    reassociate_chi2: float = 1000.0
     z_det: float = 0.95
     z_fp: float = 0.05
     r_max: float = 10.0
@@ -126,7 +135,8 @@ class FusionConfig(_Section):
     odometry_gate_chi2: float = 22.46
     relinearize_threshold: float = 0.01
     relinearize_skip: int = 10
-    lag: float = 5.0
+    lag: float = 1.0
+    adapt_motion: bool = False
 
 
 class ServiceConfig(_Section):

@@ -7,12 +7,14 @@ other robots at run time (leave-one-out); nothing is fitted on the scored robot'
 """
 
 import time
+from dataclasses import replace
 from collections import Counter
 from pathlib import Path
 
 import numpy as np
 
-from fieldloc.landmarks.calibration import fit_odometry_alphas, fit_scale, fit_sighting_noise
+from fieldloc.landmarks.calibration import (fit_common_mode, fit_group_offsets, fit_latency, fit_odometry_alphas,
+                                            fit_range_by_bearing, fit_scale, fit_sighting_noise)
 from fieldloc.landmarks.fusion import Fusion, planar
 from fieldloc.landmarks.landmark_map import LandmarkMap
 from fieldloc.landmarks.observations import Observation
@@ -24,6 +26,7 @@ from fieldloc.matching.se3 import inverse, pose_from_xyzrpy
 from .mrclam import MrclamLog, groundtruth_at, motion_windows, open_mrclam, sighting_errors
 
 SWAPPED = ("11", "17")  # the published files' mislabelled pair (data README)
+LEVER_PRIOR_M = 0.05  # generic prior sigma of the camera's lever arm (learned online) when the config leaves it off
 
 
 def _pose(x: np.ndarray) -> np.ndarray:
@@ -31,7 +34,10 @@ def _pose(x: np.ndarray) -> np.ndarray:
 
 
 def fit_leave_one_out(log: MrclamLog, robot: int, config: Config) -> Config:
-    """config with command scales, odometry alphas and sighting noise fitted on every robot but `robot`."""
+    """config with command scales, odometry alphas and sighting noise fitted on every robot but `robot`: the
+    sighting noise (with range_relative as fractions of the range, after the range's dependence on the bearing
+    is taken out), its correlated parts (per landmark, common to all landmarks), the spread of a per-robot offset
+    (the prior of the offset state the estimator learns online) and the camera's latency."""
     others = [n for n in log.robots if n != robot]
     if not others:
         raise FieldlocError("CALIBRATION_NO_DATA", f"{log.root}: no robot other than {robot} to fit on")
@@ -48,12 +54,45 @@ def fit_leave_one_out(log: MrclamLog, robot: int, config: Config) -> Config:
     errors = [sighting_errors(log, n) for n in others]
     times = np.concatenate([e[0] for e in errors])
     ids = np.concatenate([e[1] + 100 * n for e, n in zip(errors, others)])  # a landmark per robot
+    robots = np.concatenate([np.full(len(e[0]), n) for e, n in zip(errors, others)])
+    relative = True  # MRCLAM ranges come from the tubes' apparent size: their errors scale with the range
+    values = {"range": np.concatenate([e[2] / e[4] if relative else e[2] for e in errors]),
+              "bearing": np.concatenate([e[3] for e in errors])}
     noise = {}
-    for name, k in (("range", 2), ("bearing", 3)):
-        fit = fit_sighting_noise(times, ids, np.concatenate([e[k] for e in errors]))
+    if relative and config.landmarks.range_by_bearing_fit:
+        measured_bearing = np.concatenate([e[5] for e in errors])
+        c1, c2 = fit_range_by_bearing(values["range"], measured_bearing, robots)
+        noise["range_by_bearing"] = [c1, c2]
+        # the errors left once the estimator has taken the model out (range / (1 + c1 b + c2 b^2))
+        true_range = np.concatenate([e[4] - e[2] for e in errors])
+        ranges = np.concatenate([e[4] for e in errors])
+        values["range"] = ranges / (1.0 + c1 * measured_bearing + c2 * measured_bearing**2) / true_range - 1.0
+    offset = config.landmarks.offset_state
+    for name in ("range", "bearing"):
+        fit = fit_sighting_noise(times, ids, values[name], spread=config.landmarks.noise_spread,
+                                 group=robots if offset else None)
         noise[name] = config.landmarks.range.model_copy(update=fit.__dict__)
+    if config.landmarks.common_state:
+        common = [fit_common_mode(times, ids, values[name], robots) for name in ("range", "bearing")]
+        noise["common_sigma"] = [c[0] for c in common]
+        noise["common_tau"] = [c[1] for c in common]
+        for name, (sigma, _) in zip(("range", "bearing"), common):  # the landmark's own part is what is left
+            own = noise[name].sigma_correlated
+            noise[name] = noise[name].model_copy(update={
+                "sigma_correlated": float(np.sqrt(max(own**2 - sigma**2, (0.3 * own) ** 2)))})
+    if offset:
+        noise["offset_sigma"] = [fit_group_offsets(values[name], robots, floor=1e-3) for name in ("range", "bearing")]
     motion = config.motion.model_copy(update={"velocity_scale": [k_v, k_w], "odometry_alpha": alpha.tolist(),
                                               "floor_sigma_xy": floor_xy, "floor_sigma_yaw": floor_yaw})
+    if config.landmarks.latency_fit:
+        rates = []
+        for e, n in zip(errors, others):
+            a, _ = groundtruth_at(log.robots[n].groundtruth, e[0] - 0.05)
+            b, _ = groundtruth_at(log.robots[n].groundtruth, e[0] + 0.05)
+            rates.append(normalize_angle(b[:, 2] - a[:, 2]) / 0.1)
+        noise["latency"] = fit_latency(np.concatenate([e[3] for e in errors]), np.concatenate(rates))
+    noise["range_relative"] = relative
+    noise["lever_sigma"] = config.landmarks.lever_sigma or LEVER_PRIOR_M
     landmarks = config.landmarks.model_copy(update=noise)
     return config.model_copy(update={"motion": motion, "landmarks": landmarks})
 
@@ -84,6 +123,15 @@ def run_fused(log: MrclamLog, robot: int, config: Config, landmarks: LandmarkMap
     epochs = list(_epochs(log, robot))
     stamps = np.array([e[0] for e in epochs])
     odo = integrate_velocity(r.odometry, np.zeros(3), np.concatenate([[t0], stamps]), scale)
+    latency = config.landmarks.latency
+    if latency != 0:  # a sighting shows the landmark as seen `latency` before its stamp: moved into the stamp's frame
+        before = integrate_velocity(r.odometry, np.zeros(3), stamps - latency, scale)
+        for observations, x_then, x_now in zip((e[1] for e in epochs), before, odo[1:]):
+            T = inverse(_pose(x_now)) @ _pose(x_then)
+            for i, obs in enumerate(observations):
+                p = T[:2, :2] @ (obs.range * np.array([np.cos(obs.bearing), np.sin(obs.bearing)])) + T[:2, 3]
+                observations[i] = replace(obs, range=float(np.hypot(p[0], p[1])),
+                                          bearing=float(np.arctan2(p[1], p[0])))
     fusion = Fusion(config, landmarks)
     start_cov = np.diag([1e-4, 1e-4, 1e-4, 1e-4, 1e-4, 1e-4])
     fusion.reset(_pose(x0[0]), start_cov, t0)
@@ -177,10 +225,14 @@ def run_bench_landmarks(root: Path, robot: int, config: Config, plot: Path | Non
         raise FieldlocError("ROBOT_UNKNOWN", f"{root}: no robot {robot} (have {sorted(log.robots)})")
     tick = time.perf_counter()
     fitted = fit_leave_one_out(log, robot, config)
+    lm = fitted.landmarks
     echo(f"fitted on robots {[n for n in log.robots if n != robot]} in {time.perf_counter() - tick:.1f} s: "
          f"command scale {fitted.motion.velocity_scale[0]:.3f}, {fitted.motion.velocity_scale[1]:.3f}; "
          f"odometry alpha {np.round(fitted.motion.odometry_alpha, 4).tolist()}; "
-         f"range {fitted.landmarks.range}; bearing {fitted.landmarks.bearing}")
+         f"range {fitted.landmarks.range}; bearing {fitted.landmarks.bearing}; "
+         f"latency {lm.latency:.3f} s; range by bearing {np.round(lm.range_by_bearing, 3).tolist()}; "
+         f"common sigma {np.round(lm.common_sigma, 4).tolist()} tau {np.round(lm.common_tau, 1).tolist()}; "
+         f"offset sigma {np.round(lm.offset_sigma, 4).tolist()}")
     runs = {"fused": run_fused(log, robot, fitted, log.landmarks),
             "fused_corrected": run_fused(log, robot, fitted, swapped_map(log.landmarks))}
     result = {"robot": robot, "dead_reckoning": score_dead_reckoning(log, robot)}
@@ -192,7 +244,15 @@ def run_bench_landmarks(root: Path, robot: int, config: Config, plot: Path | Non
     if plot is not None:
         from .plots import plot_landmark_run
 
-        plot_landmark_run(plot, log, robot, runs["fused"], result)
+        r = log.robots[robot]
+        grid = np.arange(r.odometry[0, 0], r.odometry[-1, 0], 0.1)
+        truth, valid = groundtruth_at(r.groundtruth, grid)
+        x0, _ = groundtruth_at(r.groundtruth, grid[:1])
+        fused = result["fused"]
+        plot_landmark_run(plot, truth[valid], integrate_velocity(r.odometry, x0[0], grid[valid]),
+                          _on_grid(log, robot, runs["fused"], grid[valid]), log.landmarks.positions,
+                          log.landmarks.ids, f"MRCLAM robot {robot}: fused ATE {fused['ate_rmse_m']:.3f} m, "
+                          f"dead reckoning {result['dead_reckoning']['ate_rmse_m']:.2f} m (published map)")
     return result
 
 

@@ -142,7 +142,8 @@ def motion_windows(robot: RobotLog, window: float = 1.0, scale: tuple[float, flo
 
 def sighting_errors(log: MrclamLog, n: int, max_range_error: float = 1.0, max_bearing_error: float = 0.3):
     """Errors of robot n's landmark sightings against the ground truth at valid instants, as published (gross
-    mislabels removed by the thresholds): (times, landmark ids, range errors m, bearing errors rad, ranges m)."""
+    mislabels removed by the thresholds): (times, landmark ids, range errors m, bearing errors rad, ranges m,
+    measured bearings rad)."""
     m = log.robots[n].measurements
     ids = np.array([log.subject(b) or 0 for b in m[:, 1]])
     rows = np.array([log.landmarks.index(str(i)) if i >= 6 else None for i in ids], dtype=object)
@@ -153,4 +154,4 @@ def sighting_errors(log: MrclamLog, n: int, max_range_error: float = 1.0, max_be
     range_error = m[:, 2] - np.hypot(d[:, 0], d[:, 1])
     bearing_error = normalize_angle(m[:, 3] - (np.arctan2(d[:, 1], d[:, 0]) - pose[:, 2]))
     keep = valid & (np.abs(range_error) < max_range_error) & (np.abs(bearing_error) < max_bearing_error)
-    return m[keep, 0], ids[keep], range_error[keep], bearing_error[keep], m[keep, 2]
+    return m[keep, 0], ids[keep], range_error[keep], bearing_error[keep], m[keep, 2], m[keep, 3]

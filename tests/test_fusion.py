@@ -185,8 +185,8 @@ def test_real_mrclam_first_minutes_of_robot1_within_bounds():
     score = bl.score_fused(log, 1, run)
     dead = bl.score_dead_reckoning(log, 1)
     assert score["epochs_scored"] > 500
-    assert dead["ate_rmse_m"] > 0.5 and score["ate_rmse_m"] < 0.15, (score, dead)
-    assert run["rejected"]["other_robot"] > 0 and 1.0 < score["nees_mean"] < 60.0
+    assert dead["ate_rmse_m"] > 0.5 and score["ate_rmse_m"] < 0.08, (score, dead)
+    assert run["rejected"]["other_robot"] > 0 and 1.0 < score["nees_mean"] < 20.0
 
 
 @pytest.fixture(scope="module")
@@ -198,7 +198,7 @@ def small_mrclam(tmp_path_factory):
     texts = _read_files(MRCLAM)
     for name in ("Barcodes.dat", "Landmark_Groundtruth.dat"):
         (out / name).write_text(texts[name])
-    start = np.loadtxt(texts["Robot1_Odometry.dat"].splitlines(), comments="#", max_rows=1)[0]
+    start = np.loadtxt(texts["Robot1_Odometry.dat"].splitlines(), comments="#")[0, 0]
     for n in (1, 2, 3):
         for kind in ("Odometry", "Measurement", "Groundtruth"):
             table = np.loadtxt(texts[f"Robot{n}_{kind}.dat"].splitlines(), comments="#")
