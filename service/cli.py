@@ -1,4 +1,4 @@
-"""The `fieldloc` command line: map, field, localize, bench, demo."""
+"""The `fieldloc` command line: map, field, localize, bench, demo, serve, replay, bench-service."""
 
 import json
 import logging
@@ -13,10 +13,11 @@ from tqdm import tqdm
 
 from fieldloc.matching.atomic import atomic_write_text
 from fieldloc.matching.cloud import write_pcd
-from fieldloc.matching.config import load_config
+from fieldloc.matching.config import config_to_yaml, load_config
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.fieldcache import load_field
-from fieldloc.matching.localizer import Localizer
+from fieldloc.landmarks.fused import make_localizer
+from fieldloc.landmarks.observations import load_observations
 from fieldloc.matching.se3 import pose_error, pose_from_xyzrpy
 
 from .dataset import dataset_map, open_dataset, write_kitti_poses
@@ -26,6 +27,8 @@ map_app = typer.Typer(no_args_is_help=True, help="Build point-cloud maps.")
 field_app = typer.Typer(no_args_is_help=True, help="Build likelihood fields.")
 app.add_typer(map_app, name="map")
 app.add_typer(field_app, name="field")
+calibrate_app = typer.Typer(no_args_is_help=True, help="Fit model parameters from data.")
+app.add_typer(calibrate_app, name="calibrate")
 
 ConfigOption = typer.Option(None, "--config", help="YAML file overriding configs/default.yaml.")
 
@@ -88,8 +91,11 @@ def localize(dataset: Path, map_file: Path = typer.Option(..., "--map", help="Pr
              output: Path = typer.Option(..., "-o", "--output", help="KITTI poses file to write."),
              every: int = typer.Option(1, help="Localise every N-th scan."), offset: int = typer.Option(0),
              initial_pose: Optional[str] = typer.Option(None, help='"x y z roll pitch yaw" (m, deg) of the first scan.'),
+             landmarks: Optional[Path] = typer.Option(None, help="Landmark sightings (CSV) to fuse; needs "
+                                                                 "fusion.enabled and landmarks.map in the config."),
              config: Optional[Path] = ConfigOption):
-    """Localise the scans of DATASET against a map; writes one KITTI pose line per localised scan.
+    """Localise the scans of DATASET against a map; writes one KITTI pose line per localised scan. With
+    fusion.enabled in the config the GTSAM smoother tracks (odometry, matches and --landmarks sightings).
 
     Example: fieldloc localize ../shared/data/kitti00-keyframes --map map.pcd --every 2 --offset 1 -o traj.txt
     """
@@ -104,12 +110,17 @@ def localize(dataset: Path, map_file: Path = typer.Option(..., "--map", help="Pr
         T0 = ds.poses[selected[0]]
     else:
         raise FieldlocError("INITIAL_POSE_MISSING", f"{ds.root}: no poses.txt; give --initial-pose")
+    messages = load_observations(landmarks) if landmarks is not None else []
     field, _ = load_field(map_file, cfg.field)
-    localizer = Localizer(field, cfg)
+    localizer = make_localizer(field, cfg)
+    if messages and not hasattr(localizer, "add_landmarks"):
+        raise FieldlocError("LANDMARKS_UNUSED", f"{landmarks}: sightings need fusion.enabled in the config")
     localizer.reset(T0)
     poses, errors = [], []
     for i in tqdm(selected, desc="localising"):
-        est = localizer.step(ds.scan(i), name=str(ds.scan_files[i]))
+        while messages and messages[0].stamp <= ds.stamp(i):
+            localizer.add_landmarks(messages.pop(0))
+        est = localizer.step(ds.scan(i), name=str(ds.scan_files[i]), stamp=ds.stamp(i))
         poses.append(est.T_map_lidar)
         if ds.poses is not None and i not in ds.unscored:
             errors.append(pose_error(ds.poses[i], est.T_map_lidar))
@@ -142,16 +153,145 @@ def bench(dataset: Path, hard: bool = typer.Option(False, "--hard", help="4x the
         atomic_write_text(json_out, json.dumps(result, indent=2) + "\n")
 
 
+@app.command("bench-landmarks")
+def bench_landmarks(log_dir: Path = typer.Argument(..., metavar="DIR", help="An MRCLAM log (folder, zips inside)."),
+                    robot: int = typer.Option(1, help="Robot scored; parameters are fitted on the others."),
+                    json_out: Optional[Path] = typer.Option(None, "--json", help="Write the results as JSON."),
+                    plot: Optional[Path] = typer.Option(None, "--plot", help="Draw the trajectories to this PNG."),
+                    config: Optional[Path] = ConfigOption):
+    """Dead reckoning vs the fused estimate on an MRCLAM log, by the data README's protocol.
+
+    Example: fieldloc bench-landmarks ../shared/data/mrclam-ds1 --json landmarks.json --plot landmarks.png
+    """
+    from .bench_landmarks import format_landmarks_table, run_bench_landmarks
+
+    result = run_bench_landmarks(log_dir, robot, load_config(config), plot, typer.echo)
+    typer.echo(format_landmarks_table(result))
+    if json_out:
+        atomic_write_text(json_out, json.dumps(result, indent=2) + "\n")
+
+
+@calibrate_app.command("motion")
+def calibrate_motion(log_dir: Path = typer.Argument(..., metavar="DIR", help="An MRCLAM log (folder, zips inside)."),
+                     output: Path = typer.Option(..., "-o", "--output", help="Config file to write (YAML)."),
+                     exclude: Optional[int] = typer.Option(None, help="Leave this robot out of the fit."),
+                     config: Optional[Path] = ConfigOption):
+    """Fit the motion models (command scales, odometry alpha1-4 and floor, velocity alpha1-6) and the sighting
+    noise by maximum likelihood from velocity commands, sightings and ground truth; write them into a config.
+
+    Example: fieldloc calibrate motion ../shared/data/mrclam-ds1 --exclude 1 -o configs/mrclam-loo1.yaml
+    """
+    from .calibrate import calibrate_mrclam
+
+    fitted = calibrate_mrclam(log_dir, exclude, load_config(config))
+    atomic_write_text(output, config_to_yaml(fitted))
+    m = fitted.motion
+    typer.echo(f"{output}: velocity_scale {np.round(m.velocity_scale, 4).tolist()}, odometry_alpha "
+               f"{np.round(m.odometry_alpha, 4).tolist()}, velocity_alpha {np.round(m.velocity_alpha, 5).tolist()}")
+
+
 @app.command()
 def demo(dataset: Optional[Path] = typer.Option(None, help="A KITTI-like folder instead of the synthetic street."),
-         scans: int = typer.Option(40, help="Synthetic scans to simulate."), config: Optional[Path] = ConfigOption):
-    """Build a map, localise scans against it and print per-scan errors: synthetic street, or --dataset DIR.
+         scans: int = typer.Option(40, help="Synthetic scans to simulate."),
+         robots: int = typer.Option(1, min=1, help="Simulated robots, each its own Zenoh session."),
+         rate: float = typer.Option(10.0, min=0.1, help="Scans per second per robot."),
+         config: Optional[Path] = ConfigOption):
+    """Start the service on an embedded Zenoh peer, let simulated robots publish scans to it and print every pose
+    they get back (error, latency, state): synthetic street, or --dataset DIR.
 
-    Example: fieldloc demo    |    fieldloc demo --dataset ../shared/data/kitti00-keyframes
+    Example: fieldloc demo    |    fieldloc demo --dataset ../shared/data/kitti00-keyframes --robots 2
     """
     from .demo import run_demo
 
-    run_demo(load_config(config), dataset, scans, typer.echo)
+    run_demo(load_config(config), dataset, scans, typer.echo, robots, rate)
+
+
+ListenOption = typer.Option([], "--listen", help="Zenoh endpoint to listen on (repeatable), e.g. tcp/0.0.0.0:7447.")
+ConnectOption = typer.Option([], "--connect", help="Zenoh endpoint to connect to (repeatable).")
+ZenohConfigOption = typer.Option(None, "--zenoh-config", help="Zenoh JSON5 config (see configs/zenoh/).")
+
+
+@app.command()
+def serve(map_file: Path = typer.Option(..., "--map", help="Prior map (.pcd/.ply/.laz); its field is cached."),
+          mode: Optional[str] = typer.Option(None, help="Zenoh mode: peer (default), router (a site's router) or client."),
+          listen: list[str] = ListenOption, connect: list[str] = ConnectOption,
+          zenoh_config_file: Optional[Path] = ZenohConfigOption, config: Optional[Path] = ConfigOption):
+    """Serve localisation to any number of robots over Zenoh until SIGINT/SIGTERM (default: a peer on
+    tcp/127.0.0.1:7447, multicast scouting off).
+
+    Example: fieldloc serve --map map.pcd --mode router --listen tcp/0.0.0.0:7447
+    """
+    from .server import serve as run_serve
+    from .session import zenoh_config
+
+    run_serve(map_file, load_config(config), zenoh_config(mode, listen, connect, zenoh_config_file), typer.echo)
+
+
+@app.command()
+def replay(dataset: Path, connect: list[str] = typer.Option(["tcp/127.0.0.1:7447"], "--connect",
+                                                           help="The service's (or site router's) endpoint."),
+           robot: str = typer.Option("robot0", help="Robot id to publish as."),
+           rate: float = typer.Option(10.0, min=0.1, help="Scans per second."),
+           every: int = typer.Option(1, min=1, help="Replay every N-th scan."), offset: int = typer.Option(0, min=0),
+           initial_pose: Optional[str] = typer.Option(None, help='"x y z roll pitch yaw" (m, deg); default: the '
+                                                                 "first replayed scan's ground truth."),
+           zenoh_config_file: Optional[Path] = ZenohConfigOption,
+           json_out: Optional[Path] = typer.Option(None, "--json", help="Write the summary as JSON."),
+           config: Optional[Path] = ConfigOption):
+    """Publish a dataset's scans to a running service as a robot would; report the poses against poses.txt.
+
+    Example: fieldloc replay ../shared/data/kitti00-keyframes --connect tcp/127.0.0.1:7447 --robot r1 --offset 1 --every 2
+    """
+    from .client import Client
+    from .replay import Recorder, replay as run_replay, summarize
+
+    cfg = load_config(config)
+    ds = open_dataset(dataset)
+    selected = list(range(offset, len(ds), every))
+    if not selected:
+        raise FieldlocError("DATASET_EMPTY", f"{ds.root}: no scans selected (offset {offset}, every {every})")
+    if initial_pose is not None:
+        T0 = parse_initial_pose(initial_pose)
+    elif ds.poses is not None:
+        T0 = ds.poses[selected[0]]
+    else:
+        raise FieldlocError("INITIAL_POSE_MISSING", f"{ds.root}: no poses.txt; give --initial-pose")
+    with Client(connect, robot=robot, prefix=cfg.service.prefix, zenoh_config_file=zenoh_config_file) as client:
+        client.wait_for_service()
+        recorder = Recorder(client)
+        before = recorder.start(client, robot, T0)
+        scans = ((i, ds.scan(i), ds.stamp(i), None if ds.poses is None else ds.poses[i]) for i in selected)
+        run_replay(client, robot, tqdm(scans, total=len(selected), desc=f"replaying as {robot}"), rate, recorder)
+        recorder.settle({robot: before})
+        result = summarize(list(recorder.answers.values()), before, recorder.statuses[robot], ds.unscored)
+    fmt = lambda v, f: "-" if v is None else format(v, f)  # noqa: E731
+    typer.echo(f"{robot}: {result['scans_sent']} sent, {result['poses']} poses, {result['rejected']} rejected "
+               f"{result['errors'] or ''}, {result['dropped']} dropped, {result['unanswered']} unanswered; latency "
+               f"p50 {fmt(result['latency_p50_ms'], '.1f')} ms, p99 {fmt(result['latency_p99_ms'], '.1f')} ms"
+               + (f"; ATE RMSE {result['ate_rmse_m']:.3f} m, max {result['max_err_m']:.3f} m over "
+                  f"{result['scored']} scored scans" if "ate_rmse_m" in result else ""))
+    if json_out:
+        atomic_write_text(json_out, json.dumps(result, indent=2) + "\n")
+
+
+@app.command("bench-service")
+def bench_service(dataset: Optional[Path] = typer.Option(None, help="Default: $FIELDLOC_DATA/kitti00-keyframes."),
+                  robots: int = typer.Option(4, min=1, help="Robots of the multi run."),
+                  rate: float = typer.Option(10.0, min=0.1, help="Scans per second per robot."),
+                  json_out: Optional[Path] = typer.Option(None, "--json", help="Write the results as JSON."),
+                  config: Optional[Path] = ConfigOption):
+    """The service benchmark: `fieldloc serve` in its own process; one robot replaying the odd scans at 10 Hz
+    (answers, overhead, accuracy), then 4 robots at 10 Hz (drops, latency).
+
+    Example: fieldloc bench-service --json bench-service.json
+    """
+    from .bench_service import default_dataset, format_table, run_bench_service
+
+    result = run_bench_service(dataset or default_dataset(), load_config(config), config, robots, rate,
+                               echo=typer.echo)
+    typer.echo(format_table(result))
+    if json_out:
+        atomic_write_text(json_out, json.dumps(result, indent=2) + "\n")
 
 
 def main() -> None:

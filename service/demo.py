@@ -1,20 +1,25 @@
-"""`fieldloc demo`: map, field and localisation end to end, on a simulated street or a real KITTI-like folder."""
+"""`fieldloc demo`: the service in-process on an embedded peer, and simulated robots as separate Zenoh sessions that
+publish scans at a fixed rate and print the poses they get back: on a synthetic street, or a KITTI-like folder."""
 
+import threading
 import time
 from pathlib import Path
 from typing import Callable
 
 import numpy as np
 
-from fieldloc.matching.cloud import write_pcd
+from fieldloc.matching.cloud import read_points, write_pcd
 from fieldloc.matching.config import Config
 from fieldloc.matching.field import LikelihoodField
 from fieldloc.matching.fieldcache import generated_map_file, load_field
-from fieldloc.matching.localizer import Localizer
 from fieldloc.matching.maps import merge_scans
 from fieldloc.matching.se3 import pose_error
 
-from .dataset import dataset_map, open_dataset
+from .client import Client
+from .dataset import Dataset, dataset_map, open_dataset
+from .replay import Answer, Recorder, replay, summarize
+from .server import Server, map_info, warm_up
+from .session import free_port, open_session, zenoh_config
 
 
 def _synthetic(config: Config, n_scans: int, echo: Callable):
@@ -29,39 +34,86 @@ def _synthetic(config: Config, n_scans: int, echo: Callable):
     field = LikelihoodField.build(map_points, config.field)
     echo(f"map of the even scans: {len(map_points)} points; field built in {time.perf_counter() - t0:.1f} s, "
          f"{field.nbytes / 1e6:.1f} MB")
-    return field, [(f"sim{i:03d}", scans[i], poses[i]) for i in range(1, len(scans), 2)]
+    return field, map_points, [(i, scans[i], 0.1 * i, poses[i]) for i in range(1, len(scans), 2)]
 
 
-def _dataset(config: Config, root: Path, echo: Callable):
-    ds = open_dataset(root)
+def even_scans_map(ds: Dataset, config: Config) -> Path:
+    """The map of a dataset's even scans, built once into FIELDLOC_CACHE (the demo's and bench-service's map)."""
     pre = config.preprocess
     map_path = generated_map_file("demo", ds.root.resolve(), len(ds), config.map.voxel, pre.min_range, pre.max_range)
     if not map_path.is_file():
         write_pcd(map_path, dataset_map(ds, range(0, len(ds), 2), config.map.voxel, pre.min_range, pre.max_range))
+    return map_path
+
+
+def _dataset(config: Config, root: Path, echo: Callable):
+    ds = open_dataset(root)
+    map_path = even_scans_map(ds, config)
     field, info = load_field(map_path, config.field)
     echo(f"map {map_path} ({'cached' if info['cached'] else 'built'}); field "
          f"{'loaded' if info['cached'] else 'built'} in {info['seconds']:.1f} s, {field.nbytes / 1e6:.1f} MB")
-    queries = [i for i in range(1, len(ds), 2)]
-    return field, ((ds.scan_files[i].name, ds.scan(i), ds.poses[i]) for i in queries)
+    queries = [(i, ds.scan(i), ds.stamp(i), ds.poses[i]) for i in range(1, len(ds), 2)]
+    return field, read_points(map_path), queries
 
 
-def run_demo(config: Config, dataset: Path | None, n_scans: int, echo: Callable) -> dict:
-    """Localise the odd scans against the map of the even ones, from the first one's ground truth; print errors."""
-    field, queries = _synthetic(config, n_scans, echo) if dataset is None else _dataset(config, dataset, echo)
-    localizer = Localizer(field, config)
-    errors, step_ms = [], []
-    echo(f"{'scan':<12} {'err m':>7} {'err deg':>8} {'inliers':>8} {'step ms':>8} state")
-    for k, (name, points, T_gt) in enumerate(queries):
-        if k == 0:
-            localizer.reset(T_gt)
-        est = localizer.step(points, name=name)
-        e = pose_error(T_gt, est.T_map_lidar)
-        errors.append(e)
-        step_ms.append(est.step_ms)
-        echo(f"{name:<12} {e[0]:>7.3f} {e[1]:>8.2f} {est.match.inlier_fraction:>8.1%} {est.step_ms:>8.1f} {est.state}")
-    e = np.array(errors)
-    summary = {"scans": len(e), "ate_rmse_m": float(np.sqrt(np.mean(e[:, 0] ** 2))), "max_err_m": float(e[:, 0].max()),
-               "mean_rot_deg": float(e[:, 1].mean()), "median_step_ms": float(np.median(step_ms))}
-    echo(f"summary: {summary['scans']} scans, ATE RMSE {summary['ate_rmse_m']:.3f} m, max {summary['max_err_m']:.3f} m, "
-         f"mean rotation error {summary['mean_rot_deg']:.2f} deg, median step {summary['median_step_ms']:.1f} ms")
+def run_demo(config: Config, dataset: Path | None, n_scans: int, echo: Callable, robots: int = 1,
+             rate: float = 10.0) -> dict:
+    """Start the service, let `robots` robots replay the odd scans against the map of the even ones (from the
+    first one's ground truth) at `rate` Hz, print every answer and a summary."""
+    field, map_points, queries = _synthetic(config, n_scans, echo) if dataset is None else _dataset(config, dataset, echo)
+    warm_up(field, config, map_points)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    names = [f"robot{k}" for k in range(robots)]
+    lock = threading.Lock()
+
+    def show(a: Answer) -> None:
+        state = a.status["state"]
+        if a.error is not None:
+            line = f"{a.robot:<8} {a.index:>5} {'-':>7} {'-':>8} {'-':>8} {'-':>8} {state} {a.error['code']}"
+        else:
+            e = pose_error(a.T_gt, a.pose.T_map_base)
+            line = (f"{a.robot:<8} {a.index:>5} {e[0]:>7.3f} {e[1]:>8.2f} {a.latency_ms:>8.1f} "
+                    f"{a.status['step_ms']:>8.1f} {state}")
+        with lock:
+            echo(line)
+
+    with open_session(zenoh_config("peer", listen=[endpoint])) as session, \
+            Server(session, field, config, map_info(map_points, field)):
+        echo(f"service: embedded peer on {endpoint}; {robots} robot(s) at {rate:g} Hz, each its own Zenoh session")
+        clients = [Client(endpoint, robot=name, prefix=config.service.prefix) for name in names]
+        try:
+            recorders = [Recorder(c, show) for c in clients]
+            clients[0].wait_for_service()
+            echo(f"{'robot':<8} {'scan':>5} {'err m':>7} {'err deg':>8} {'lat ms':>8} {'step ms':>8} state")
+            baselines = {n: r.start(c, n, queries[0][3]) for n, c, r in zip(names, clients, recorders)}
+            threads = [threading.Thread(target=replay, args=(c, n, queries, rate, r))
+                       for n, c, r in zip(names, clients, recorders)]
+            for t in threads:
+                t.start()
+            for t in threads:
+                t.join()
+            summaries = {}
+            for n, r in zip(names, recorders):
+                r.settle({n: baselines[n]})
+                summaries[n] = summarize(list(r.answers.values()), baselines[n], r.statuses[n])
+        finally:
+            for c in clients:
+                c.close()
+    answers = [a for r in recorders for a in r.answers.values() if a.pose is not None]
+    e = np.array([pose_error(a.T_gt, a.pose.T_map_base) for a in answers]).reshape(-1, 2)
+    latency = [a.latency_ms for a in answers]
+    sent = sum(s["scans_sent"] for s in summaries.values())
+    summary = {"scans": len(e), "sent": sent, "dropped": sum(s["dropped"] for s in summaries.values()),
+               "rejected": sum(s["rejected"] for s in summaries.values()),
+               "unanswered": sum(s["unanswered"] for s in summaries.values()),
+               "ate_rmse_m": float(np.sqrt(np.mean(e[:, 0] ** 2))) if len(e) else None,
+               "max_err_m": float(e[:, 0].max()) if len(e) else None,
+               "latency_p50_ms": float(np.percentile(latency, 50)) if latency else None,
+               "latency_p99_ms": float(np.percentile(latency, 99)) if latency else None}
+    if not len(e):
+        echo(f"summary: 0 of {sent} scans answered with a pose")
+        return summary
+    echo(f"summary: {summary['scans']} scans, ATE RMSE {summary['ate_rmse_m']:.3f} m, max {summary['max_err_m']:.3f} m; "
+         f"{sent} sent, {summary['dropped']} dropped, {summary['rejected']} rejected, {summary['unanswered']} "
+         f"unanswered; latency p50 {summary['latency_p50_ms']:.1f} ms, p99 {summary['latency_p99_ms']:.1f} ms")
     return summary

@@ -1,0 +1,161 @@
+"""`fieldloc bench-service`: `fieldloc serve` in its own process, robots as Zenoh clients in this one. `single`: the
+odd scans of kitti00-keyframes as one robot at 10 Hz against the map of the even ones; `multi`: 4 robots at 10 Hz,
+each replaying all scans in order. Latency is send to pose received, on this machine's monotonic clock."""
+
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+from tqdm import tqdm
+
+from fieldloc.matching.config import Config
+from fieldloc.matching.errors import FieldlocError
+from fieldloc.matching.fieldcache import load_field
+
+from .client import Client
+from .dataset import open_dataset
+from .demo import even_scans_map
+from .replay import Recorder, replay, summarize
+from .session import free_port
+
+SINGLE_KEYS = ("scans_sent", "answered", "unanswered", "rejected", "overhead_median_ms", "latency_p50_ms",
+               "latency_p99_ms", "ate_rmse_m", "dropped", "lost_in_transport", "max_err_m", "step_median_ms",
+               "overhead_unqueued_median_ms")
+
+
+def default_dataset() -> Path:
+    """$FIELDLOC_DATA/kitti00-keyframes, FIELDLOC_DATA defaulting to ../shared/data."""
+    return Path(os.environ.get("FIELDLOC_DATA", "../shared/data")) / "kitti00-keyframes"
+
+
+class ServiceProcess:
+    """`fieldloc serve` as a child process on a free local port; stopped with SIGTERM, its log kept in a file."""
+
+    def __init__(self, map_file: Path, config_file: Path | None, prefix: str):
+        self.endpoint = f"tcp/127.0.0.1:{free_port()}"
+        self.log = tempfile.NamedTemporaryFile("w+", prefix="fieldloc-serve-", suffix=".log", delete=False)
+        args = ["serve", "--map", str(map_file), "--listen", self.endpoint]
+        if config_file is not None:
+            args += ["--config", str(config_file)]
+        self.proc = subprocess.Popen([sys.executable, "-c", "from fieldloc.service.cli import main; main()", *args],
+                                     stdout=self.log, stderr=subprocess.STDOUT)
+        end = time.monotonic() + 120.0
+        while True:  # a Zenoh client cannot open before the service listens
+            try:
+                with Client(self.endpoint, prefix=prefix) as client:
+                    client.wait_for_service(timeout=10.0)
+                return
+            except FieldlocError:
+                if self.proc.poll() is not None or time.monotonic() > end:
+                    self.stop()
+                    raise FieldlocError("SERVICE_UNREACHABLE", f"fieldloc serve did not come up on {self.endpoint}; "
+                                                               f"its log: {self.log.name}") from None
+                time.sleep(0.5)
+
+    def stop(self) -> int:
+        self.proc.send_signal(signal.SIGTERM)
+        try:
+            return self.proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            return self.proc.wait()
+
+
+def _run_robots(client_factory: Callable[[str], Client], names: list[str], streams: list[list], rate: float,
+                T0: np.ndarray, stagger: bool) -> dict[str, tuple[list, dict, dict]]:
+    """Each robot its own Zenoh session and thread, replaying its stream of scans at `rate` Hz (phases staggered
+    over one period when `stagger`); returns robot -> (answers, status before, status after)."""
+    clients = [client_factory(n) for n in names]
+    try:
+        recorders = [Recorder(c) for c in clients]
+        baselines = {n: r.start(c, n, T0) for n, c, r in zip(names, clients, recorders)}
+
+        def run(k: int) -> None:
+            if stagger:
+                time.sleep(k / (rate * len(names)))
+            replay(clients[k], names[k], streams[k], rate, recorders[k])
+
+        threads = [threading.Thread(target=run, args=(k,)) for k in range(len(names))]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        out = {}
+        for n, r in zip(names, recorders):
+            r.settle({n: baselines[n]})
+            out[n] = (list(r.answers.values()), baselines[n], r.statuses[n])
+        return out
+    finally:
+        for c in clients:
+            c.close()
+
+
+def run_bench_service(dataset: Path, config: Config, config_file: Path | None = None, robots: int = 4,
+                      rate: float = 10.0, progress: bool = True, echo: Callable = print) -> dict:
+    """Both runs; returns the benchmark JSON (SPEC shape, plus a few extra keys)."""
+    ds = open_dataset(dataset)
+    if ds.poses is None:
+        raise FieldlocError("POSES_MISSING", f"{ds.root}: bench-service needs poses.txt (ground truth)")
+    map_file = even_scans_map(ds, config)
+    load_field(map_file, config.field)  # build and cache now, so the service only loads it
+    points = [ds.scan(i) for i in tqdm(range(len(ds)), desc="reading scans", disable=not progress)]
+    prefix = config.service.prefix
+    service = ServiceProcess(map_file, config_file, prefix)
+    echo(f"service: fieldloc serve (pid {service.proc.pid}) on {service.endpoint}, log {service.log.name}")
+    try:
+        factory = lambda name: Client(service.endpoint, robot=name, prefix=prefix)  # noqa: E731
+        odd = [(i, points[i], ds.stamp(i), ds.poses[i]) for i in range(1, len(ds), 2)]
+        echo(f"single: {len(odd)} odd scans, one robot at {rate:g} Hz")
+        answers, before, after = _run_robots(factory, ["single"], [odd], rate, ds.poses[1], False)["single"]
+        s = summarize(answers, before, after, ds.unscored)
+        single = {k: s.get(k) for k in SINGLE_KEYS}
+
+        names = [f"multi{k}" for k in range(robots)]
+        echo(f"multi: {robots} robots at {rate:g} Hz, {len(ds)} scans each ({len(ds) / rate:g} s)")
+        streams = [[(i, points[i], 1000.0 * (k + 1) + i / rate, ds.poses[i]) for i in range(len(ds))]
+                   for k in range(robots)]
+        runs = _run_robots(factory, names, streams, rate, ds.poses[0], True)
+        parts = [summarize(*runs[n]) for n in names]
+        latency = [a.latency_ms for n in names for a in runs[n][0] if a.pose is not None]
+        sent = sum(p["scans_sent"] for p in parts)
+        dropped = sum(p["dropped"] for p in parts)
+        multi = {"robots": robots, "rate_hz": rate, "seconds": len(ds) / rate, "scans_sent": sent, "dropped": dropped,
+                 "drop_rate": dropped / sent if sent else None, "unanswered": sum(p["unanswered"] for p in parts),
+                 "latency_p50_ms": float(np.percentile(latency, 50)) if latency else None,
+                 "latency_p99_ms": float(np.percentile(latency, 99)) if latency else None,
+                 "answered": sum(p["answered"] for p in parts), "rejected": sum(p["rejected"] for p in parts),
+                 "lost_in_transport": sum(p["lost_in_transport"] for p in parts),
+                 "step_median_ms": float(np.median([p["step_median_ms"] for p in parts if p["step_median_ms"]])),
+                 "per_robot_dropped": [p["dropped"] for p in parts]}
+    finally:
+        code = service.stop()
+    if code != 0:
+        echo(f"warning: fieldloc serve exited with {code}; its log: {service.log.name}")
+    else:
+        os.unlink(service.log.name)
+    return {"single": single, "multi": multi, "service_exit_code": code}
+
+
+def format_table(result: dict) -> str:
+    """The benchmark as a plain-text table."""
+    s, m = result["single"], result["multi"]
+    f = lambda v, spec: "-" if v is None else format(v, spec)  # noqa: E731
+    return "\n".join([
+        f"{'run':<16} {'sent':>6} {'answered':>8} {'unans':>6} {'rejected':>8} {'dropped':>8} {'p50 ms':>7} "
+        f"{'p99 ms':>7} {'overhead':>8} {'step ms':>7} {'ATE m':>6}",
+        f"{'single 1x%gHz' % m['rate_hz']:<16} {s['scans_sent']:>6} {s['answered']:>8} {s['unanswered']:>6} {s['rejected']:>8} "
+        f"{s['dropped']:>8} {f(s['latency_p50_ms'], '7.1f')} {f(s['latency_p99_ms'], '7.1f')} "
+        f"{f(s['overhead_median_ms'], '8.1f')} {f(s['step_median_ms'], '7.1f')} {f(s['ate_rmse_m'], '6.3f')}",
+        f"{'multi %dx%gHz' % (m['robots'], m['rate_hz']):<16} {m['scans_sent']:>6} "
+        f"{m['answered']:>8} {m['unanswered']:>6} {m['rejected']:>8} "
+        f"{m['dropped']:>8} {f(m['latency_p50_ms'], '7.1f')} {f(m['latency_p99_ms'], '7.1f')} {'-':>8} "
+        f"{f(m['step_median_ms'], '7.1f')} {'-':>6}",
+        f"multi drop rate {m['drop_rate']:.1%}; single overhead = latency - service step (median); without the wait "
+        f"in the robot's slot: {f(s['overhead_unqueued_median_ms'], '.1f')} ms"])
