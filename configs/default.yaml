@@ -22,7 +22,7 @@ model:
 matcher:
   query_voxel: 1.0        # m, the scan is voxel-downsampled to this before matching
   max_iterations: 30      # LM iterations per level at most
-  lambda_init: 0.001      # initial LM damping (Marquardt, relative to diag H)
+  lambda_init: 1.0        # initial LM damping (Marquardt, relative to diag H); 1e-3 overshot: bench P1 8.9 ms vs 5.0 ms, same success
   min_step: 0.0005        # converged when every tangent component of a step is below this (rad, m)
   inlier_sigmas: 3.0      # a point within this many sigma_hit of the map counts as an inlier
   covariance_inflation: 6.5  # match covariance = inv(H) * this; measured: P2 NEES mean 39 at 1.0, 6 (= dof) at 6.5

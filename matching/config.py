@@ -53,7 +53,7 @@ class ModelConfig(_Section):
 class MatcherConfig(_Section):
     query_voxel: float = 1.0
     max_iterations: int = 30
-    lambda_init: float = 1e-3
+    lambda_init: float = 1.0
     min_step: float = 5e-4
     inlier_sigmas: float = 3.0
     covariance_inflation: float = 6.5

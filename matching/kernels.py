@@ -167,8 +167,8 @@ def levenberg_marquardt(points_lidar, weights, T, origin, inv_res, block_index, 
                         c_rand, inlier_d, max_iterations, lambda_init, min_step):
     """LM on SE(3) at one level from T (4, 4): steps T <- T Exp(delta), (H + lambda diag H) delta = -b.
 
-    Returns (T, cost, inliers, H, converged, iterations); converged when a step is below min_step or no damping
-    finds a step downhill.
+    Returns (T, cost, inliers, H, converged, iterations); converged when a step, taken or not, is below min_step,
+    or no damping finds a step downhill.
     """
     H, b = np.empty((6, 6)), np.empty(6)
     H_new, b_new = np.empty((6, 6)), np.empty(6)
@@ -192,11 +192,15 @@ def levenberg_marquardt(points_lidar, weights, T, origin, inv_res, block_index, 
             T, cost, inliers = T_new, cost_new, inliers_new
             H, H_new = H_new, H
             b, b_new = b_new, b
-            lam = max(lam * 0.3, 1e-7)
+            lam = max(lam * 0.5, 1e-7)
             if np.abs(delta).max() < min_step:
                 converged = True
                 break
         else:
+            # a step below min_step that does not go downhill: the minimum is within the tolerance already
+            if np.abs(delta).max() < min_step:
+                converged = True
+                break
             lam *= 10.0
             if lam > 1e4:
                 converged = True

@@ -34,11 +34,13 @@ class ScanMatcher:
         self.model = model
 
     def _refine(self, grid: FieldGrid, points: np.ndarray, weights: np.ndarray, T: np.ndarray):
-        """Levenberg-Marquardt at one level; returns (T, cost, inliers, H, converged, iterations)."""
+        """Levenberg-Marquardt at one level; returns (T, cost, inliers, H, converged, iterations). A coarse level
+        stops at a step proportionally coarser (the finer levels refine it)."""
+        min_step = self.config.min_step * grid.resolution / self.field.levels[-1].resolution
         return kernels.levenberg_marquardt(points, weights, T, *grid.args(), grid.sigma_hit, self.model.z_hit,
                                            self.model.z_rand / self.model.z_max,
                                            self.config.inlier_sigmas * grid.sigma_hit, self.config.max_iterations,
-                                           self.config.lambda_init, self.config.min_step)
+                                           self.config.lambda_init, min_step)
 
     def match(self, points_lidar: np.ndarray, T_map_lidar_init: np.ndarray,
               counts: np.ndarray | None = None) -> MatchResult:

@@ -11,13 +11,13 @@ import numpy as np
 import typer
 from tqdm import tqdm
 
+from fieldloc.landmarks.fused import make_localizer
+from fieldloc.landmarks.observations import load_observations
 from fieldloc.matching.atomic import atomic_write_text
 from fieldloc.matching.cloud import write_pcd
 from fieldloc.matching.config import config_to_yaml, load_config
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.fieldcache import load_field
-from fieldloc.landmarks.fused import make_localizer
-from fieldloc.landmarks.observations import load_observations
 from fieldloc.matching.se3 import pose_error, pose_from_xyzrpy
 
 from .dataset import dataset_map, open_dataset, write_kitti_poses
@@ -51,6 +51,20 @@ def parse_initial_pose(text: str) -> np.ndarray:
     except ValueError:
         raise FieldlocError("INITIAL_POSE_INVALID", f"--initial-pose {text!r}: expected 'x y z roll pitch yaw'") from None
     return pose_from_xyzrpy(x, y, z, *np.radians([roll, pitch, yaw]))
+
+
+def _selection(dataset: Path, every: int, offset: int, initial_pose: str | None):
+    """(dataset, the selected scan indices, the initial pose): --initial-pose, else the first selected scan's
+    ground truth."""
+    ds = open_dataset(dataset)
+    selected = list(range(offset, len(ds), every))
+    if not selected:
+        raise FieldlocError("DATASET_EMPTY", f"{ds.root}: no scans selected (offset {offset}, every {every})")
+    if initial_pose is not None:
+        return ds, selected, parse_initial_pose(initial_pose)
+    if ds.poses is not None:
+        return ds, selected, ds.poses[selected[0]]
+    raise FieldlocError("INITIAL_POSE_MISSING", f"{ds.root}: no poses.txt; give --initial-pose")
 
 
 @map_app.command("build")
@@ -100,16 +114,7 @@ def localize(dataset: Path, map_file: Path = typer.Option(..., "--map", help="Pr
     Example: fieldloc localize ../shared/data/kitti00-keyframes --map map.pcd --every 2 --offset 1 -o traj.txt
     """
     cfg = load_config(config)
-    ds = open_dataset(dataset)
-    selected = list(range(offset, len(ds), every))
-    if not selected:
-        raise FieldlocError("DATASET_EMPTY", f"{ds.root}: no scans selected (offset {offset}, every {every})")
-    if initial_pose is not None:
-        T0 = parse_initial_pose(initial_pose)
-    elif ds.poses is not None:
-        T0 = ds.poses[selected[0]]
-    else:
-        raise FieldlocError("INITIAL_POSE_MISSING", f"{ds.root}: no poses.txt; give --initial-pose")
+    ds, selected, T0 = _selection(dataset, every, offset, initial_pose)
     messages = load_observations(landmarks) if landmarks is not None else []
     field, _ = load_field(map_file, cfg.field)
     localizer = make_localizer(field, cfg)
@@ -246,16 +251,7 @@ def replay(dataset: Path, connect: list[str] = typer.Option(["tcp/127.0.0.1:7447
     from .replay import Recorder, replay as run_replay, summarize
 
     cfg = load_config(config)
-    ds = open_dataset(dataset)
-    selected = list(range(offset, len(ds), every))
-    if not selected:
-        raise FieldlocError("DATASET_EMPTY", f"{ds.root}: no scans selected (offset {offset}, every {every})")
-    if initial_pose is not None:
-        T0 = parse_initial_pose(initial_pose)
-    elif ds.poses is not None:
-        T0 = ds.poses[selected[0]]
-    else:
-        raise FieldlocError("INITIAL_POSE_MISSING", f"{ds.root}: no poses.txt; give --initial-pose")
+    ds, selected, T0 = _selection(dataset, every, offset, initial_pose)
     with Client(connect, robot=robot, prefix=cfg.service.prefix, zenoh_config_file=zenoh_config_file) as client:
         client.wait_for_service()
         recorder = Recorder(client)
