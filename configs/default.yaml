@@ -34,6 +34,8 @@ odometry:
   min_range: 1.5          # m
 localizer:
   lost_inlier_fraction: 0.3   # state LOST when fewer query points than this fraction are inliers
+  seed_disagreement_m: 1.0    # when KISS-ICP's prediction and the track's constant velocity differ by more than this
+  seed_disagreement_deg: 5.0  # ... or this, the scan is matched from both and the likelier kept (needs stamps)
 motion:                   # motion models: noise of odometry between-factors and of dead reckoning
   odometry_alpha: [0.1, 0.01, 0.1, 0.01]   # alpha1..4 of the odometry model (rot from rot, rot from trans, trans from trans, trans from rot); `fieldloc calibrate motion` fits them
   velocity_alpha: [0.01, 0.01, 0.01, 0.01, 0.01, 0.01]   # alpha1..6 of the velocity model (variances per v^2, w^2)

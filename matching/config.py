@@ -69,6 +69,8 @@ class OdometryConfig(_Section):
 
 class LocalizerConfig(_Section):
     lost_inlier_fraction: float = 0.3
+    seed_disagreement_m: float = 1.0
+    seed_disagreement_deg: float = 5.0
 
 
 def _nonnegative(n: int):

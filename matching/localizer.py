@@ -5,13 +5,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .config import Config
+from .config import Config, LocalizerConfig
 from .errors import FieldlocError
 from .field import LikelihoodField
 from .matcher import MatchResult, ScanMatcher
 from .odometry import KissOdometry
 from .preprocess import clean_and_crop, voxel_centroids
-from .se3 import inverse
+from .se3 import inverse, se3_exp, se3_log
 
 WAITING_FOR_POSE, TRACKING, LOST = "WAITING_FOR_POSE", "TRACKING", "LOST"
 
@@ -43,6 +43,7 @@ class Localizer:
         self._T_map_lidar: np.ndarray | None = None
         self._T_odom_lidar: np.ndarray | None = None
         self._odometry: KissOdometry | None = None
+        self.odometry_restarts = 0
 
     def reset(self, T_map_lidar: np.ndarray, covariance: np.ndarray | None = None) -> None:
         """(Re)start tracking: the next scan is matched from T_map_lidar, with a fresh odometry. The matcher needs
@@ -50,7 +51,17 @@ class Localizer:
         self._T_map_lidar = np.asarray(T_map_lidar, dtype=np.float64).copy()
         self._T_odom_lidar = None
         self._odometry = KissOdometry(self.config.odometry)
+        self._previous: tuple[np.ndarray | None, float | None] = (None, None)
+        self._stamp: float | None = None
         self.state = TRACKING
+
+    def _constant_velocity(self, stamp: float | None) -> np.ndarray | None:
+        """The pose at `stamp` if the track kept the velocity of its last two scans (None without two stamped)."""
+        T_prev, t_prev = self._previous
+        if T_prev is None or stamp is None or t_prev is None or self._stamp is None or not self._stamp > t_prev:
+            return None
+        xi = se3_log(inverse(T_prev) @ self._T_map_lidar) * (stamp - self._stamp) / (self._stamp - t_prev)
+        return self._T_map_lidar @ se3_exp(xi)
 
     def correct(self, T_map_lidar: np.ndarray) -> None:
         """Replace the last estimate (e.g. by a fused one) without restarting the odometry: the next scan is
@@ -84,8 +95,28 @@ class Localizer:
             T_pred = self._T_map_lidar @ inverse(self._T_odom_lidar) @ T_odom_lidar
         t2 = time.perf_counter()
         match = self.matcher.match(query, T_pred, counts)
+        T_cv = self._constant_velocity(stamp)
+        if T_cv is not None and _apart(T_pred, T_cv, self.config.localizer):
+            # KISS-ICP and the track's own motion disagree (a slipped odometry, e.g. after a dropped scan): match
+            # from both, keep the likelier, and restart the odometry from this scan when it lost
+            alternative = self.matcher.match(query, T_cv, counts)
+            if alternative.score > match.score:
+                match = alternative
+                self.odometry_restarts += 1
+                self._odometry = KissOdometry(self.config.odometry)
+                T_odom_lidar = self._odometry.register(cleaned.points, times)
         t3 = time.perf_counter()
+        self._previous = (self._T_map_lidar if self._T_odom_lidar is not None else None, self._stamp)
+        self._stamp = stamp
         self._T_map_lidar, self._T_odom_lidar = match.T_map_lidar, T_odom_lidar
         self.state = TRACKING if match.inlier_fraction >= self.config.localizer.lost_inlier_fraction else LOST
         return Estimate(match.T_map_lidar, match.covariance, match, self.state, (t3 - t0) * 1e3, (t1 - t0) * 1e3,
                         (t3 - t2) * 1e3, cleaned.dropped_nonfinite, stamp, T_odom_lidar)
+
+
+def _apart(T_a: np.ndarray, T_b: np.ndarray, config: LocalizerConfig) -> bool:
+    """Whether two predictions differ by more than the configured translation (m) or rotation (deg)."""
+    d = inverse(T_a) @ T_b
+    angle = np.degrees(np.arccos(np.clip((np.trace(d[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)))
+    return bool(np.linalg.norm(d[:3, 3]) > config.seed_disagreement_m or angle > config.seed_disagreement_deg)
+

@@ -75,3 +75,20 @@ def test_make_localizer_follows_the_config(street, tmp_path):
     with pytest.raises(FieldlocError) as e:
         tracker.localizer.reset(np.eye(4)) or tracker.step(street[1][0], "s")
     assert e.value.code == "STAMP_MISSING"
+
+
+def test_localizer_falls_back_to_constant_velocity_when_kiss_slips(street):
+    """KISS-ICP sees almost no motion along this street (the synthetic corridor); with stamps, the Localizer
+    matches from the track's constant velocity too, keeps the likelier match and restarts the odometry. A dropped
+    scan (a gap of two intervals) is bridged the same way."""
+    field, scans, poses = street
+    keep = [0, 1, 2, 4, 5, 6]  # scan 3 dropped
+    for stamps in (True, False):
+        localizer = Localizer(field, Config())
+        localizer.reset(poses[0])
+        errors = [pose_error(poses[k], localizer.step(scans[k], f"sim{k}", 0.2 * k if stamps else None).T_map_lidar)[0]
+                  for k in keep]
+        if stamps:
+            assert max(errors) < 0.3 and localizer.odometry_restarts >= 1, errors
+        else:
+            assert localizer.odometry_restarts == 0  # without stamps there is no velocity to fall back on
