@@ -61,10 +61,18 @@ def _deserialize(payload: bytes, typename: str, name: str):
         raise FieldlocError("DECODE_FAILED", f"{name}: not a {typename} ({type(e).__name__}: {e})") from None
 
 
+class _Stamped:
+    """`stamp` in seconds from a decoded message's exact header stamp (sec, nanosec)."""
+
+    @property
+    def stamp(self) -> float:
+        return time_to_stamp(self.sec, self.nanosec)
+
+
 # ---- PointCloud2 ----
 
 @dataclass
-class Scan:
+class Scan(_Stamped):
     """A decoded scan: points (N, 3) float32 in the lidar frame, per-point times (N,) float64 s or None, and the
     header stamp both exact (sec, nanosec) and in seconds."""
 
@@ -73,10 +81,6 @@ class Scan:
     sec: int
     nanosec: int
     frame_id: str
-
-    @property
-    def stamp(self) -> float:
-        return time_to_stamp(self.sec, self.nanosec)
 
 
 def encode_scan(points: np.ndarray, stamp: float | tuple[int, int], times: np.ndarray | None = None,
@@ -160,7 +164,7 @@ def covariance_from_ros(R_map_base: np.ndarray, covariance_ros: np.ndarray) -> n
 
 
 @dataclass
-class Pose:
+class Pose(_Stamped):
     """A decoded PoseWithCovarianceStamped: T (4, 4) of the frame in `frame_id`, covariance (6, 6) in ROS order."""
 
     T: np.ndarray
@@ -168,10 +172,6 @@ class Pose:
     sec: int
     nanosec: int
     frame_id: str
-
-    @property
-    def stamp(self) -> float:
-        return time_to_stamp(self.sec, self.nanosec)
 
 
 def encode_pose(T_map_base: np.ndarray, covariance_ros: np.ndarray, stamp: float | tuple[int, int],
