@@ -5,6 +5,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .errors import FieldlocError
+from .kernels import voxel_sums
 
 
 @dataclass(frozen=True)
@@ -39,10 +40,6 @@ def voxel_centroids(points: np.ndarray, voxel: float) -> tuple[np.ndarray, np.nd
     """Centroids (M, 3) of the occupied voxels of edge `voxel` m and how many points each holds (M,)."""
     if voxel <= 0 or len(points) == 0:
         return points, np.ones(len(points), dtype=np.int64)
-    keys = np.floor(points / voxel).astype(np.int64)
-    keys -= keys.min(axis=0)
-    span = keys.max(axis=0) + 1
-    linear = (keys[:, 0] * span[1] + keys[:, 1]) * span[2] + keys[:, 2]
-    _, inverse, counts = np.unique(linear, return_inverse=True, return_counts=True)
-    sums = np.stack([np.bincount(inverse, weights=points[:, k], minlength=len(counts)) for k in range(3)], axis=1)
-    return (sums / counts[:, None]).astype(points.dtype), counts
+    unique, sums, counts = voxel_sums(points, float(voxel))  # a hash table: np.unique's sort took ~10 ms a scan
+    order = np.argsort(unique)  # voxels in key order, as np.unique gave them
+    return (sums[order] / counts[order, None]).astype(points.dtype), counts[order]
