@@ -1,4 +1,5 @@
-"""KITTI-like dataset folders: scans/ (one cloud a file), optional poses.txt, times.txt, unscored.txt."""
+"""Dataset folders: KITTI-like (scans/ one cloud a file, optional poses.txt, times.txt, unscored.txt) and the
+KITTI odometry layout (sequences/NN/velodyne/*.bin, times.txt, calib.txt, and poses/NN.txt beside sequences/)."""
 
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -59,18 +60,54 @@ def write_kitti_poses(path: Path, poses: list[np.ndarray]) -> None:
     atomic_write_text(path, "".join(" ".join(f"{v:.9g}" for v in T[:3, :].ravel()) + "\n" for T in poses))
 
 
+def read_kitti_calib_tr(path: Path) -> np.ndarray:
+    """Tr (4, 4) of a KITTI odometry calib.txt: the velodyne-to-camera-0 transform, T_cam0_velo."""
+    for line in path.read_text().splitlines():
+        if line.startswith("Tr:"):
+            try:
+                values = [float(v) for v in line[3:].split()]
+            except ValueError:
+                break
+            if len(values) == 12 and np.all(np.isfinite(values)):
+                T = np.eye(4)
+                T[:3, :] = np.reshape(values, (3, 4))
+                return T
+            break
+    raise FieldlocError("CALIB_INVALID", f"{path}: no line 'Tr:' with 12 finite numbers")
+
+
+def _kitti_odometry_poses(root: Path, path: Path) -> list[np.ndarray] | None:
+    """A KITTI odometry sequence's ground truth as T_world_lidar: poses/NN.txt (camera 0 poses) moved to the
+    velodyne with calib.txt's Tr, inv(Tr) T_cam0(0)_cam0(k) Tr, as KISS-ICP's dataloader does."""
+    if not path.is_file():
+        return None
+    calib = root / "calib.txt"
+    if not calib.is_file():
+        raise FieldlocError("CALIB_INVALID", f"{calib}: needed to move {path} to the velodyne frame")
+    Tr = read_kitti_calib_tr(calib)
+    Tr_inv = np.linalg.inv(Tr)
+    return [Tr_inv @ T @ Tr for T in read_kitti_poses(path)]
+
+
 def open_dataset(root: str | Path) -> Dataset:
-    """Open a KITTI-like folder; a poses.txt or times.txt whose line count differs from the scans is an error."""
+    """Open a KITTI-like folder, or a KITTI odometry sequence folder (with velodyne/); a poses or times file whose
+    line count differs from the scans is an error."""
     root = Path(root)
-    scan_dir = root / "scans"
+    odometry_layout = (root / "velodyne").is_dir() and not (root / "scans").is_dir()
+    scan_dir = root / ("velodyne" if odometry_layout else "scans")
     if not scan_dir.is_dir():
-        raise FieldlocError("DATASET_INVALID", f"{root}: no scans/ folder")
+        raise FieldlocError("DATASET_INVALID", f"{root}: no scans/ folder (or velodyne/ of a KITTI sequence)")
     files = sorted(p for p in scan_dir.iterdir() if p.suffix.lower() in SUFFIXES)
     if not files:
         raise FieldlocError("DATASET_EMPTY", f"{scan_dir}: no scan files ({', '.join(SUFFIXES)})")
-    poses = read_kitti_poses(root / "poses.txt") if (root / "poses.txt").is_file() else None
+    if odometry_layout:
+        poses_file = root.parent.parent / "poses" / f"{root.name}.txt"
+        poses = _kitti_odometry_poses(root, poses_file)
+    else:
+        poses_file = root / "poses.txt"
+        poses = read_kitti_poses(poses_file) if poses_file.is_file() else None
     if poses is not None and len(poses) != len(files):
-        raise FieldlocError("POSES_MISMATCH", f"{root / 'poses.txt'}: {len(poses)} poses for {len(files)} scans")
+        raise FieldlocError("POSES_MISMATCH", f"{poses_file}: {len(poses)} poses for {len(files)} scans")
     times = None
     if (root / "times.txt").is_file():
         try:

@@ -138,3 +138,28 @@ def test_cli_demo_synthetic():
     summary = [line for line in r.stdout.splitlines() if line.startswith("summary")][0]
     ate = float(summary.split("ATE RMSE ")[1].split()[0])
     assert ate < 0.2
+
+
+def test_kitti_odometry_layout(tmp_path):
+    """sequences/NN/velodyne/*.bin with calib.txt's Tr and poses/NN.txt (camera poses) beside sequences/."""
+    seq = tmp_path / "sequences" / "07"
+    (seq / "velodyne").mkdir(parents=True)
+    (tmp_path / "poses").mkdir()
+    rng = np.random.default_rng(0)
+    clouds = [rng.normal(0, 10, (50, 4)).astype(np.float32) for _ in range(3)]
+    for k, c in enumerate(clouds):
+        c.tofile(seq / "velodyne" / f"{k:06d}.bin")
+    Tr = np.array([[0, -1, 0, 0.1], [0, 0, -1, -0.05], [1, 0, 0, -0.3], [0, 0, 0, 1.0]])  # velodyne -> camera 0
+    (seq / "calib.txt").write_text("P0: " + " ".join(["0"] * 12) + "\nTr: " + " ".join(map(str, Tr[:3].ravel())) + "\n")
+    cam = [np.eye(4), np.eye(4), np.eye(4)]
+    cam[1][2, 3], cam[2][2, 3] = 1.0, 2.0  # the camera drives along its z (forward)
+    (tmp_path / "poses" / "07.txt").write_text("".join(" ".join(map(str, T[:3].ravel())) + "\n" for T in cam))
+    (seq / "times.txt").write_text("0.0\n0.1\n0.2\n")
+    ds = open_dataset(seq)
+    assert len(ds) == 3 and ds.stamp(2) == pytest.approx(0.2)
+    np.testing.assert_allclose(ds.scan(1), clouds[1][:, :3])
+    np.testing.assert_allclose(ds.poses[2][:3, 3], [2.0, 0.0, 0.0], atol=1e-12)  # forward is the velodyne's x
+    (seq / "calib.txt").write_text("P0: 1 2 3\n")
+    with pytest.raises(FieldlocError) as e:
+        open_dataset(seq)
+    assert e.value.code == "CALIB_INVALID" and "calib.txt" in e.value.message
