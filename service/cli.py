@@ -290,6 +290,30 @@ def bench_service(dataset: Optional[Path] = typer.Option(None, help="Default: $F
         atomic_write_text(json_out, json.dumps(result, indent=2) + "\n")
 
 
+@app.command("eval")
+def eval_(spec: Path = typer.Argument(..., metavar="SPEC.yaml", help="The runs to execute (see the README)."),
+          out: Optional[Path] = typer.Option(None, "--out", help="Results folder (default: eval-results/<spec name>)."),
+          workers: int = typer.Option(1, "--workers", min=1, help="Processes of the local pool.")):
+    """Execute the runs of SPEC.yaml in a process pool, score each with evo (APE, RPE per 100 m) as bench scores P2,
+    write OUT/<run>/ and OUT/report.json, OUT/report.md; finished runs are skipped on a re-run.
+
+    Example: fieldloc eval configs/eval/kitti00-shared.yaml --out eval-results/kitti00 --workers 2
+    """
+    from .evalspec import load_spec
+    from .evaluate import run_eval
+
+    runs = load_spec(spec)
+    out = out or Path("eval-results") / spec.stem
+    report = run_eval(runs, out, workers)
+    fmt = lambda v, f: "-" if v is None else format(v, f)  # noqa: E731
+    for r in report["runs"]:
+        typer.echo(f"{r['name']}: {r['status']}" + (f" ({r['error']})" if r["error"] else
+                   f"; APE {fmt(r['ape_trans_rmse_m'], '.3f')} m, {fmt(r['ape_rot_mean_deg'], '.3f')} deg, RPE "
+                   f"{fmt(r['rpe_trans_pct'], '.2f')} %, diverged {r['diverged']}, median {fmt(r['median_ms'], '.1f')}"
+                   f" ms, p95 {fmt(r['p95_ms'], '.1f')} ms"))
+    typer.echo(f"{out / 'report.json'}, {out / 'report.md'}")
+
+
 def main() -> None:
     """Console entry point: FieldlocError becomes one line on stderr and exit status 2."""
     try:

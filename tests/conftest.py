@@ -1,4 +1,7 @@
 import os
+import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -21,3 +24,23 @@ def plane_points(n: int = 2000, seed: int = 0) -> np.ndarray:
     uv = rng.uniform(0, 10, (n, 2))
     zeros = np.zeros(n)
     return np.concatenate([np.c_[zeros, uv], np.c_[uv[:, 0], zeros, uv[:, 1]], np.c_[uv, zeros]])
+
+
+def fieldloc(*args, cwd=ROOT):
+    """Run the CLI as a user would (a fresh process); returns the CompletedProcess."""
+    return subprocess.run([sys.executable, "-c", "from fieldloc.service.cli import main; main()", *map(str, args)],
+                          capture_output=True, text=True, cwd=cwd)
+
+
+@pytest.fixture(scope="session")
+def kitti12(tmp_path_factory):
+    """12 real KITTI scans (30..41) with their poses and stamps, copied into a temporary folder."""
+    root = tmp_path_factory.mktemp("kitti12")
+    (root / "scans").mkdir()
+    lines = (KITTI / "poses.txt").read_text().splitlines()[30:42]
+    times = (KITTI / "times.txt").read_text().splitlines()[30:42]
+    for k, i in enumerate(range(30, 42)):
+        shutil.copy(KITTI / "scans" / f"{i:06d}.laz", root / "scans" / f"{k:06d}.laz")
+    (root / "poses.txt").write_text("\n".join(lines) + "\n")
+    (root / "times.txt").write_text("\n".join(times) + "\n")
+    return root

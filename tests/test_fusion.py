@@ -208,7 +208,7 @@ def small_mrclam(tmp_path_factory):
 
 @pytest.mark.skipif(not MRCLAM.is_dir(), reason="shared MRCLAM data not found")
 def test_cli_bench_landmarks_and_calibrate(small_mrclam, tmp_path):
-    from test_io_cli import fieldloc
+    from conftest import fieldloc
 
     out = fieldloc("bench-landmarks", small_mrclam, "--robot", 2, "--json", tmp_path / "b.json",
                    "--plot", tmp_path / "b.png")

@@ -2,24 +2,17 @@
 
 import json
 import shutil
-import subprocess
-import sys
 
 import laspy
 import numpy as np
 import pytest
 
-from conftest import KITTI, ROOT, plane_points
+from conftest import fieldloc, plane_points
 from fieldloc.matching.cloud import read_points, write_pcd
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.preprocess import clean_and_crop, voxel_downsample
 from fieldloc.matching.o3d import o3d
 from fieldloc.service.dataset import open_dataset, read_kitti_poses
-
-
-def fieldloc(*args, cwd=ROOT):
-    return subprocess.run([sys.executable, "-c", "from fieldloc.service.cli import main; main()", *map(str, args)],
-                          capture_output=True, text=True, cwd=cwd)
 
 
 def test_readers_agree(tmp_path):
@@ -63,24 +56,10 @@ def test_voxel_downsample_centroids():
     assert len(out) == 2 and np.allclose(sorted(out[:, 0]), [0.2, 1.5])
 
 
-@pytest.fixture(scope="module")
-def small_dataset(tmp_path_factory):
-    """12 real KITTI scans (30..41) with their poses and stamps, copied into a temporary folder."""
-    root = tmp_path_factory.mktemp("kitti12")
-    (root / "scans").mkdir()
-    lines = (KITTI / "poses.txt").read_text().splitlines()[30:42]
-    times = (KITTI / "times.txt").read_text().splitlines()[30:42]
-    for k, i in enumerate(range(30, 42)):
-        shutil.copy(KITTI / "scans" / f"{i:06d}.laz", root / "scans" / f"{k:06d}.laz")
-    (root / "poses.txt").write_text("\n".join(lines) + "\n")
-    (root / "times.txt").write_text("\n".join(times) + "\n")
-    return root
-
-
-def test_poses_mismatch(small_dataset, tmp_path):
+def test_poses_mismatch(kitti12, tmp_path):
     bad = tmp_path / "bad"
-    shutil.copytree(small_dataset, bad)
-    (bad / "poses.txt").write_text("\n".join((small_dataset / "poses.txt").read_text().splitlines()[:5]) + "\n")
+    shutil.copytree(kitti12, bad)
+    (bad / "poses.txt").write_text("\n".join((kitti12 / "poses.txt").read_text().splitlines()[:5]) + "\n")
     with pytest.raises(FieldlocError) as e:
         open_dataset(bad)
     assert e.value.code == "POSES_MISMATCH"
@@ -89,10 +68,10 @@ def test_poses_mismatch(small_dataset, tmp_path):
     assert not (tmp_path / "m.pcd").exists()
 
 
-def test_cli_map_field_localize(small_dataset, tmp_path):
+def test_cli_map_field_localize(kitti12, tmp_path):
     assert fieldloc("--version").stdout.startswith("fieldloc ")
     map_file = tmp_path / "map.pcd"
-    r = fieldloc("map", "build", small_dataset, "--every", "2", "--offset", "0", "--voxel", "0.2", "-o", map_file)
+    r = fieldloc("map", "build", kitti12, "--every", "2", "--offset", "0", "--voxel", "0.2", "-o", map_file)
     assert r.returncode == 0, r.stderr
     assert len(read_points(map_file)) > 50_000
     r = fieldloc("field", "build", map_file)
@@ -100,13 +79,13 @@ def test_cli_map_field_localize(small_dataset, tmp_path):
     r = fieldloc("field", "build", map_file)
     assert "loaded" in r.stdout
     traj = tmp_path / "traj.txt"
-    r = fieldloc("localize", small_dataset, "--map", map_file, "--every", "2", "--offset", "1", "-o", traj)
+    r = fieldloc("localize", kitti12, "--map", map_file, "--every", "2", "--offset", "1", "-o", traj)
     assert r.returncode == 0, r.stderr
     est = read_kitti_poses(traj)
-    gt = read_kitti_poses(small_dataset / "poses.txt")[1::2]
+    gt = read_kitti_poses(kitti12 / "poses.txt")[1::2]
     assert len(est) == 6
     assert max(np.linalg.norm(a[:3, 3] - b[:3, 3]) for a, b in zip(est, gt)) < 0.25
-    r = fieldloc("localize", small_dataset, "--map", tmp_path / "none.pcd", "-o", tmp_path / "t2.txt")
+    r = fieldloc("localize", kitti12, "--map", tmp_path / "none.pcd", "-o", tmp_path / "t2.txt")
     assert r.returncode == 2 and "none.pcd" in r.stderr and not (tmp_path / "t2.txt").exists()
 
 
@@ -119,9 +98,9 @@ def test_cli_empty_map_and_bad_config(tmp_path):
     assert r.returncode == 2 and "matcher.nope: unknown key" in r.stderr
 
 
-def test_cli_bench_smoke(small_dataset, tmp_path):
+def test_cli_bench_smoke(kitti12, tmp_path):
     out = tmp_path / "bench.json"
-    r = fieldloc("bench", small_dataset, "--limit", "3", "--peers", "small_vgicp", "--json", out)
+    r = fieldloc("bench", kitti12, "--limit", "3", "--peers", "small_vgicp", "--json", out)
     assert r.returncode == 0, r.stderr
     result = json.loads(out.read_text())
     assert result["queries_scored"] == 3 and set(result["methods"]) == {"fieldloc", "small_vgicp"}

@@ -1,0 +1,251 @@
+"""`fieldloc eval`: the runs of a spec (service/evalspec.py) executed in a local process pool, each scored with evo
+as `fieldloc bench` scores P2 (no alignment, the dataset's unscored.txt left out), written to OUT/<run>/, then
+compared in OUT/report.json and OUT/report.md. A run whose metrics.json exists is skipped on a re-run."""
+
+import json
+import multiprocessing
+import time
+import traceback
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures.process import BrokenProcessPool
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from fieldloc.matching.atomic import atomic_write_text
+from fieldloc.matching.errors import FieldlocError
+
+from .evalspec import RunSpec
+
+DIVERGED_M = 1.0  # as bench: any scored scan more than 1 m off
+RPE_DELTA_M = 100.0
+REPORT_KEYS = ("ape_trans_rmse_m", "ape_rot_mean_deg", "rpe_trans_pct", "diverged", "median_ms", "p95_ms")
+
+
+def score(truth: list[np.ndarray], estimate: list[np.ndarray]) -> dict:
+    """evo's APE (translation RMSE m, rotation mean deg) and RPE (translation over all pairs 100 m apart, RMSE
+    / 100 m in %, None when the path is shorter) of paired poses; per-pose translation errors for plots."""
+    from evo.core import filters, metrics
+    from evo.core.trajectory import PosePath3D
+
+    ref, est = PosePath3D(poses_se3=list(truth)), PosePath3D(poses_se3=list(estimate))
+    ape_t = metrics.APE(metrics.PoseRelation.translation_part)
+    ape_t.process_data((ref, est))
+    ape_r = metrics.APE(metrics.PoseRelation.rotation_angle_deg)
+    ape_r.process_data((ref, est))
+    rpe = None
+    try:
+        r = metrics.RPE(metrics.PoseRelation.translation_part, delta=RPE_DELTA_M, delta_unit=metrics.Unit.meters,
+                        all_pairs=True)
+        r.process_data((ref, est))
+        rpe = float(r.get_statistic(metrics.StatisticsType.rmse)) / RPE_DELTA_M * 100.0
+    except (metrics.MetricsException, filters.FilterException):  # no pair 100 m apart
+        pass
+    errors = np.asarray(ape_t.error, dtype=float)
+    return {"ape_trans_rmse_m": float(ape_t.get_statistic(metrics.StatisticsType.rmse)),
+            "ape_rot_mean_deg": float(ape_r.get_statistic(metrics.StatisticsType.mean)),
+            "rpe_trans_pct": rpe, "diverged": bool(errors.max() > DIVERGED_M),
+            "scans_over_1m": int((errors > DIVERGED_M).sum()), "max_err_m": float(errors.max())}, errors
+
+
+def _map_file(run: RunSpec, cfg, ds) -> Path:
+    """The run's map: its file, or the dataset's every-Nth scans merged (cached in FIELDLOC_CACHE by inputs)."""
+    from fieldloc.matching.cloud import write_pcd
+    from fieldloc.matching.fieldcache import generated_map_file
+
+    from .dataset import dataset_map
+
+    if run.map_file:
+        return Path(run.map_file)
+    pre = cfg.preprocess
+    path = generated_map_file("eval", ds.root.resolve(), len(ds), run.map_every, run.map_offset, cfg.map.voxel,
+                              pre.min_range, pre.max_range)
+    if not path.is_file():
+        write_pcd(path, dataset_map(ds, range(run.map_offset, len(ds), run.map_every), cfg.map.voxel,
+                                    pre.min_range, pre.max_range, progress=False))
+    return path
+
+
+def plot_eval_run(folder: Path, name: str, map_points: np.ndarray, truth_xyz: np.ndarray, est_xyz: np.ndarray,
+                  scored_scans: list[int], errors: np.ndarray, step_ms: list[float]) -> None:
+    """trajectory.png (top view over the map, with ground truth), error.png (APE along the trajectory) and
+    time.png (per-scan step time histogram) in `folder`."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from fieldloc.matching.atomic import atomic_write
+
+    def save(fig, png):
+        with atomic_write(folder / png, "wb") as f:
+            fig.savefig(f, format="png", bbox_inches="tight")
+        plt.close(fig)
+
+    fig, ax = plt.subplots(figsize=(8, 8), dpi=110)
+    lo, hi = np.minimum(truth_xyz.min(0), est_xyz.min(0)) - 30, np.maximum(truth_xyz.max(0), est_xyz.max(0)) + 30
+    near = map_points[(map_points[:, 0] > lo[0]) & (map_points[:, 0] < hi[0]) & (map_points[:, 1] > lo[1])
+                      & (map_points[:, 1] < hi[1])]
+    step = max(1, len(near) // 200_000)
+    ax.scatter(near[::step, 0], near[::step, 1], s=0.05, c="0.75", linewidths=0, rasterized=True, label="map")
+    ax.plot(truth_xyz[:, 0], truth_xyz[:, 1], color="0.2", lw=1.2, label="ground truth")
+    ax.plot(est_xyz[:, 0], est_xyz[:, 1], color="tab:blue", lw=0.9, ls="--", label="fieldloc")
+    ax.set_aspect("equal")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_title(f"{name}: trajectory (top view)")
+    ax.legend(loc="best", fontsize=8, markerscale=40)
+    save(fig, "trajectory.png")
+
+    fig, ax = plt.subplots(figsize=(9, 3.5), dpi=110)
+    ax.plot(scored_scans, errors, color="tab:red", lw=0.9, marker=".", ms=3)
+    ax.axhline(DIVERGED_M, color="0.5", ls=":", lw=0.8, label=f"divergence ({DIVERGED_M:g} m)")
+    ax.set_xlabel("scan")
+    ax.set_ylabel("APE translation [m]")
+    ax.set_title(f"{name}: error along the trajectory")
+    ax.set_ylim(bottom=0)
+    ax.legend(loc="best", fontsize=8)
+    ax.grid(alpha=0.3)
+    save(fig, "error.png")
+
+    fig, ax = plt.subplots(figsize=(6, 3.5), dpi=110)
+    ax.hist(step_ms, bins=40, color="tab:green")
+    ax.axvline(np.median(step_ms), color="k", lw=0.8, label=f"median {np.median(step_ms):.1f} ms")
+    ax.axvline(np.percentile(step_ms, 95), color="k", ls="--", lw=0.8,
+               label=f"p95 {np.percentile(step_ms, 95):.1f} ms")
+    ax.set_xlabel("per-scan step time [ms]")
+    ax.set_ylabel("scans")
+    ax.set_title(f"{name}: time per scan")
+    ax.legend(fontsize=8)
+    save(fig, "time.png")
+
+
+def execute_run(run: RunSpec, out_dir: str, position: int = 1) -> dict:
+    """Run one spec entry and write OUT/<name>/: trajectory.txt (KITTI), config.yaml, the plots and, last,
+    metrics.json. Returns the report row; an error is a failed row, never an exception."""
+    from fieldloc.landmarks.fused import make_localizer
+    from fieldloc.matching.config import Config, config_to_yaml
+    from fieldloc.matching.fieldcache import load_field
+    from fieldloc.matching.maps import load_map
+    from fieldloc.matching.se3 import pose_from_xyzrpy
+
+    from .dataset import open_dataset, write_kitti_poses
+
+    folder = Path(out_dir) / run.name
+    t_start = time.perf_counter()
+    try:
+        cfg = Config.model_validate(run.config)
+        atomic_write_text(folder / "config.yaml", config_to_yaml(cfg))
+        ds = open_dataset(run.dataset)
+        selected = list(range(run.offset, len(ds), run.every))
+        if not selected:
+            raise FieldlocError("DATASET_EMPTY", f"{ds.root}: no scans selected (offset {run.offset}, "
+                                                 f"every {run.every})")
+        if ds.poses is None:
+            raise FieldlocError("POSES_MISSING", f"{ds.root}: eval needs poses.txt (ground truth)")
+        if run.initial_pose is not None:
+            x, y, z, roll, pitch, yaw = run.initial_pose
+            T0 = pose_from_xyzrpy(x, y, z, *np.radians([roll, pitch, yaw]))
+        else:
+            T0 = ds.poses[selected[0]]
+        map_path = _map_file(run, cfg, ds)
+        field, _ = load_field(map_path, cfg.field)
+        localizer = make_localizer(field, cfg)
+        localizer.reset(T0)
+        poses, step_ms = [], []
+        for i in tqdm(selected, desc=run.name, position=position, leave=False):
+            est = localizer.step(ds.scan(i), name=str(ds.scan_files[i]))
+            poses.append(est.T_map_lidar)
+            step_ms.append(est.step_ms)
+        write_kitti_poses(folder / "trajectory.txt", poses)
+        scored = [k for k, i in enumerate(selected) if i not in ds.unscored]
+        if not scored:
+            raise FieldlocError("EVAL_EMPTY", f"{ds.root}: no scored scans among those localised")
+        metrics, errors = score([ds.poses[selected[k]] for k in scored], [poses[k] for k in scored])
+        metrics.update(median_ms=float(np.median(step_ms)), p95_ms=float(np.percentile(step_ms, 95)))
+        points = load_map(map_path)
+        plot_eval_run(folder, run.name, points, np.array([ds.poses[i][:3, 3] for i in selected]),
+                      np.array([T[:3, 3] for T in poses]), [selected[k] for k in scored], errors, step_ms)
+        row = {"name": run.name, "status": "ok", "error": None, **{k: metrics[k] for k in REPORT_KEYS}}
+        detail = {**row, **metrics, "dataset": str(ds.root), "map": str(map_path), "scans": len(selected),
+                  "scored": len(scored), "wall_s": time.perf_counter() - t_start, "run": asdict(run)}
+        atomic_write_text(folder / "metrics.json", json.dumps(detail, indent=2) + "\n")
+        return row
+    except Exception as e:  # a failing run is reported, the others go on
+        error = str(e) if isinstance(e, FieldlocError) else f"{type(e).__name__}: {e}"
+        atomic_write_text(folder / "error.txt", error + "\n" + traceback.format_exc())
+        return _failed(run.name, error)
+
+
+def _failed(name: str, error: str) -> dict:
+    return {"name": name, "status": "failed", "error": error, **{k: None for k in REPORT_KEYS}}
+
+
+def finished_row(out: Path, name: str) -> dict | None:
+    """The report row of a run finished earlier (its metrics.json), else None."""
+    path = out / name / "metrics.json"
+    if not path.is_file():
+        return None
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
+    return {"name": name, "status": "ok", "error": None, **{k: data.get(k) for k in REPORT_KEYS}}
+
+
+def run_eval(runs: list[RunSpec], out: str | Path, workers: int = 1, progress: bool = True) -> dict:
+    """Execute the runs not finished yet in a pool of `workers` processes (a run whose worker dies is retried
+    once in a fresh pool), write OUT/report.json and OUT/report.md; returns the report."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    rows = {r.name: finished_row(out, r.name) for r in runs}
+    todo = [r for r in runs if rows[r.name] is None]
+    skipped = len(runs) - len(todo)
+    overall = tqdm(total=len(runs), initial=skipped, desc="eval runs", position=0, disable=not progress)
+    ctx = multiprocessing.get_context("spawn")  # open3d / numba threads do not survive fork
+    for attempt in range(2):
+        if not todo:
+            break
+        broken = []
+        with ProcessPoolExecutor(max_workers=max(1, min(workers, len(todo))), mp_context=ctx) as pool:
+            futures = {pool.submit(execute_run, r, str(out), 1 + k % max(workers, 1)): r for k, r in enumerate(todo)}
+            for f in as_completed(futures):
+                r = futures[f]
+                try:
+                    rows[r.name] = f.result()
+                except BrokenProcessPool as e:
+                    broken.append(r)
+                    rows[r.name] = _failed(r.name, f"worker died: {e}")
+                except Exception as e:
+                    rows[r.name] = _failed(r.name, f"{type(e).__name__}: {e}")
+                if r not in broken or attempt == 1:
+                    overall.update(1)
+        todo = broken
+    overall.close()
+    report = {"runs": [rows[r.name] for r in runs]}
+    atomic_write_text(out / "report.json", json.dumps(report, indent=2) + "\n")
+    atomic_write_text(out / "report.md", format_report(report, out))
+    return report
+
+
+def format_report(report: dict, out: Path) -> str:
+    """report.md: one table row per run, then each ok run's plots."""
+    fmt = lambda v, f: "-" if v is None else format(v, f)  # noqa: E731
+    lines = ["# fieldloc eval", "",
+             "| run | status | APE trans RMSE m | APE rot mean deg | RPE trans % | diverged | median ms | p95 ms | error |",
+             "|---|---|---:|---:|---:|---|---:|---:|---|"]
+    for r in report["runs"]:
+        err = (r["error"] or "").replace("|", "\\|").replace("\n", " ")
+        lines.append(f"| {r['name']} | {r['status']} | {fmt(r['ape_trans_rmse_m'], '.3f')} | "
+                     f"{fmt(r['ape_rot_mean_deg'], '.3f')} | {fmt(r['rpe_trans_pct'], '.2f')} | "
+                     f"{fmt(r['diverged'], '')} | {fmt(r['median_ms'], '.1f')} | {fmt(r['p95_ms'], '.1f')} | {err} |")
+    for r in report["runs"]:
+        if r["status"] != "ok":
+            continue
+        lines += ["", f"## {r['name']}", ""]
+        for png, title in (("trajectory.png", "trajectory"), ("error.png", "error"), ("time.png", "time")):
+            if (out / r["name"] / png).is_file():
+                lines.append(f"![{r['name']} {title}]({r['name']}/{png})")
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,100 @@
+"""`fieldloc eval`: spec checking, a failing run beside a good one, resume, scoring as bench does."""
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from conftest import KITTI, fieldloc
+from fieldloc.matching.errors import FieldlocError
+from fieldloc.matching.se3 import pose_error, pose_from_xyzrpy
+from fieldloc.service.evalspec import load_spec
+from fieldloc.service.evaluate import REPORT_KEYS, run_eval, score
+
+
+@pytest.fixture(scope="module")
+def small_dataset(tmp_path_factory, kitti12):
+    """kitti12 with scan 3 unscored."""
+    root = tmp_path_factory.mktemp("kitti12u") / "data"
+    shutil.copytree(kitti12, root)
+    (root / "unscored.txt").write_text("3\n")
+    return root
+
+
+def test_score_matches_bench_errors():
+    rng = np.random.default_rng(1)
+    truth = [pose_from_xyzrpy(2.0 * k, 0.3 * k, 0, 0, 0, 0.01 * k) for k in range(80)]
+    est = [T @ pose_from_xyzrpy(*rng.normal(0, 0.05, 3), *rng.normal(0, 0.002, 3)) for T in truth]
+    m, errors = score(truth, est)
+    e = np.array([pose_error(a, b) for a, b in zip(truth, est)])
+    assert m["ape_trans_rmse_m"] == pytest.approx(np.sqrt(np.mean(e[:, 0] ** 2)), rel=1e-9)
+    assert m["ape_rot_mean_deg"] == pytest.approx(e[:, 1].mean(), rel=1e-6)
+    assert np.allclose(errors, e[:, 0])
+    assert m["rpe_trans_pct"] is not None and 0 < m["rpe_trans_pct"] < 1  # 160 m of path, pairs 100 m apart
+    assert m["diverged"] is False
+
+
+def _spec(path, text):
+    path.write_text(text)
+    return path
+
+
+def test_spec_refused_naming_line_and_key(small_dataset, tmp_path, monkeypatch):
+    good = f"runs:\n  - name: a\n    dataset: {small_dataset}\n"
+    with pytest.raises(FieldlocError) as e:
+        load_spec(_spec(tmp_path / "s1.yaml", good + "    localise: {every: 2}\n"))
+    assert e.value.code == "SPEC_INVALID" and "s1.yaml:4: runs[0].localise: unknown key" in str(e.value)
+    with pytest.raises(FieldlocError) as e:
+        load_spec(_spec(tmp_path / "s2.yaml", good + "    config:\n      matcher: {query_voxl: 1.0}\n"))
+    assert "s2.yaml:5: runs[0].config.matcher.query_voxl: unknown key" in str(e.value)
+    with pytest.raises(FieldlocError) as e:
+        load_spec(_spec(tmp_path / "s3.yaml", good + "    map: {file: nowhere.pcd}\n"))
+    assert "s3.yaml:4: runs[0].map.file:" in str(e.value) and "no such map file" in str(e.value)
+    # relative paths resolve against the spec's folder, ${FIELDLOC_DATA} is expanded
+    monkeypatch.setenv("FIELDLOC_DATA", str(KITTI.parent))
+    runs = load_spec(_spec(tmp_path / "s4.yaml", "runs:\n  - name: k\n    dataset: ${FIELDLOC_DATA}/kitti00-keyframes\n"))
+    assert runs[0].dataset == str(KITTI.resolve()) and (runs[0].every, runs[0].offset) == (2, 1)
+    # the CLI refuses before anything runs: one line, exit 2, no output folder
+    spec = _spec(tmp_path / "s5.yaml", good + f"  - name: b\n    dataset: {tmp_path / 'missing'}\n")
+    r = fieldloc("eval", spec, "--out", tmp_path / "out")
+    assert r.returncode == 2 and r.stderr.strip().count("\n") == 0
+    assert "s5.yaml:5: runs[1].dataset:" in r.stderr and "no such dataset" in r.stderr
+    assert not (tmp_path / "out").exists()
+
+
+def test_eval_failed_run_and_resume(small_dataset, tmp_path):
+    bad_map = tmp_path / "broken.pcd"
+    bad_map.write_text("not a point cloud\n")
+    spec = _spec(tmp_path / "spec.yaml", f"""runs:
+  - name: good
+    dataset: {small_dataset}
+    map: {{every: 2, offset: 0}}
+    localize: {{every: 2, offset: 1}}
+  - name: bad
+    dataset: {small_dataset}
+    map: {{file: broken.pcd}}
+""")
+    out = tmp_path / "out"
+    r = fieldloc("eval", spec, "--out", out, "--workers", "2")
+    assert r.returncode == 0, r.stderr
+    report = json.loads((out / "report.json").read_text())
+    good, bad = report["runs"]
+    assert set(good) == {"name", "status", "error", *REPORT_KEYS}
+    assert good["status"] == "ok" and good["error"] is None and good["ape_trans_rmse_m"] < 0.3
+    assert good["diverged"] is False and good["rpe_trans_pct"] is None  # 60 m of path: no pair 100 m apart
+    assert good["median_ms"] > 0 and good["p95_ms"] >= good["median_ms"]
+    assert bad["status"] == "failed" and "broken.pcd" in bad["error"] and bad["ape_trans_rmse_m"] is None
+    folder = out / "good"
+    for name in ("trajectory.txt", "metrics.json", "config.yaml", "trajectory.png", "error.png", "time.png"):
+        assert (folder / name).is_file(), name
+    assert len((folder / "trajectory.txt").read_text().splitlines()) == 6
+    metrics = json.loads((folder / "metrics.json").read_text())
+    assert metrics["scored"] == 5  # scan 3 is in unscored.txt
+    md = (out / "report.md").read_text()
+    assert "| good | ok |" in md and "| bad | failed |" in md and "](good/trajectory.png)" in md
+    # resume: the finished run is skipped (its files untouched), the failed one runs again
+    stamp = (folder / "metrics.json").stat().st_mtime_ns
+    report2 = run_eval(load_spec(spec), out, workers=1, progress=False)
+    assert (folder / "metrics.json").stat().st_mtime_ns == stamp
+    assert report2["runs"][0] == good and report2["runs"][1]["status"] == "failed"
