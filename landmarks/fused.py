@@ -15,13 +15,13 @@ from fieldloc.matching.config import Config
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.field import LikelihoodField
 from fieldloc.matching.localizer import TRACKING, WAITING_FOR_POSE, Estimate, Localizer
-from fieldloc.matching.motion import increment_covariance, normalize_angle
+from fieldloc.matching.motion import increment_covariance
 from fieldloc.matching.se3 import inverse, pose_from_xyzrpy, se3_log
 
 from .fusion import Fusion
 from .landmark_map import LandmarkMap, load_landmark_map
 from .observations import LandmarkMessage, Observation
-from .triangulation import triangulate_bearings
+from .triangulation import bearing_residuals, triangulate_bearings
 
 DEFAULT_INITIAL_COVARIANCE = np.diag([0.01**2] * 3 + [0.1**2] * 3)  # rad, m: a pose given to about 0.1 m
 # an odometry increment the match contradicts keeps the chain connected, and no more: 1 rad, 10 m
@@ -118,7 +118,7 @@ def pose_from_sightings(observations: list[Observation], landmark_map: LandmarkM
         return None
     d = m - x[:2]
     q = np.sum(d**2, axis=1)
-    residual = normalize_angle(np.arctan2(d[:, 1], d[:, 0]) - x[2] - bearings)
+    residual = bearing_residuals(x, m, bearings)
     sigma = config.landmarks.bearing.sigma + config.landmarks.bearing.sigma_correlated
     if np.any(np.abs(residual) > 3 * sigma):
         return None

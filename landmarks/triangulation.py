@@ -57,7 +57,8 @@ def triangulate_distances(
     return p + centroid
 
 
-def _bearing_residuals(pose: np.ndarray, m: np.ndarray, bearings: np.ndarray) -> np.ndarray:
+def bearing_residuals(pose: np.ndarray, m: np.ndarray, bearings: np.ndarray) -> np.ndarray:
+    """Predicted minus measured bearings (K,) of landmarks m (K, 2) from the planar pose (x, y, theta)."""
     return normalize_angle(np.arctan2(m[:, 1] - pose[1], m[:, 0] - pose[0]) - pose[2] - bearings)
 
 
@@ -96,12 +97,12 @@ def triangulate_bearings(
         theta = np.arctan2(sn, cs)
         p = np.array([cs * aa - sn * bb, sn * aa + cs * bb])
         candidates.append(np.array([p[0], p[1], theta]))
-    pose = min(candidates, key=lambda q: float(np.sum(_bearing_residuals(q, m, bearings) ** 2)))
+    pose = min(candidates, key=lambda q: float(np.sum(bearing_residuals(q, m, bearings) ** 2)))
     for _ in range(iterations):
         dx, dy = m[:, 0] - pose[0], m[:, 1] - pose[1]
         q = np.maximum(dx**2 + dy**2, np.finfo(float).tiny)
         J = np.stack([dy / q, -dx / q, -np.ones(K)], axis=1)
-        step = np.linalg.lstsq(J, -_bearing_residuals(pose, m, bearings), rcond=None)[0]
+        step = np.linalg.lstsq(J, -bearing_residuals(pose, m, bearings), rcond=None)[0]
         pose = pose + step
         if np.linalg.norm(step) <= tol * (1.0 + np.linalg.norm(pose[:2])):
             break

@@ -11,7 +11,7 @@ from .field import LikelihoodField
 from .matcher import MatchResult, ScanMatcher
 from .odometry import KissOdometry
 from .preprocess import clean_and_crop, voxel_centroids
-from .se3 import inverse, se3_exp, se3_log
+from .se3 import inverse, pose_error, se3_exp, se3_log
 
 WAITING_FOR_POSE, TRACKING, LOST = "WAITING_FOR_POSE", "TRACKING", "LOST"
 
@@ -116,7 +116,6 @@ class Localizer:
 
 def _apart(T_a: np.ndarray, T_b: np.ndarray, config: LocalizerConfig) -> bool:
     """Whether two predictions differ by more than the configured translation (m) or rotation (deg)."""
-    d = inverse(T_a) @ T_b
-    angle = np.degrees(np.arccos(np.clip((np.trace(d[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)))
-    return bool(np.linalg.norm(d[:3, 3]) > config.seed_disagreement_m or angle > config.seed_disagreement_deg)
+    meters, degrees = pose_error(T_a, T_b)
+    return meters > config.seed_disagreement_m or degrees > config.seed_disagreement_deg
 

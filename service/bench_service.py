@@ -7,7 +7,6 @@ import signal
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
 from typing import Callable
@@ -22,7 +21,7 @@ from fieldloc.matching.fieldcache import load_field
 from .client import Client
 from .dataset import open_dataset
 from .demo import even_scans_map
-from .replay import Recorder, replay, summarize
+from .replay import Recorder, replay_robots, summarize
 from .session import free_port
 
 SINGLE_KEYS = ("scans_sent", "answered", "unanswered", "rejected", "overhead_median_ms", "latency_p50_ms",
@@ -74,24 +73,7 @@ def _run_robots(client_factory: Callable[[str], Client], names: list[str], strea
     over one period when `stagger`); returns robot -> (answers, status before, status after)."""
     clients = [client_factory(n) for n in names]
     try:
-        recorders = [Recorder(c) for c in clients]
-        baselines = {n: r.start(c, n, T0) for n, c, r in zip(names, clients, recorders)}
-
-        def run(k: int) -> None:
-            if stagger:
-                time.sleep(k / (rate * len(names)))
-            replay(clients[k], names[k], streams[k], rate, recorders[k])
-
-        threads = [threading.Thread(target=run, args=(k,)) for k in range(len(names))]
-        for t in threads:
-            t.start()
-        for t in threads:
-            t.join()
-        out = {}
-        for n, r in zip(names, recorders):
-            r.settle({n: baselines[n]})
-            out[n] = (list(r.answers.values()), baselines[n], r.statuses[n])
-        return out
+        return replay_robots(clients, names, streams, rate, [Recorder(c) for c in clients], T0, stagger)
     finally:
         for c in clients:
             c.close()

@@ -17,7 +17,7 @@ from fieldloc.matching.se3 import pose_error
 
 from .client import Client
 from .dataset import Dataset, dataset_map, open_dataset
-from .replay import Answer, Recorder, replay, summarize
+from .replay import Answer, Recorder, replay_robots, summarize
 from .server import Server, map_info, warm_up
 from .session import free_port, open_session, zenoh_config
 
@@ -85,17 +85,8 @@ def run_demo(config: Config, dataset: Path | None, n_scans: int, echo: Callable,
             recorders = [Recorder(c, show) for c in clients]
             clients[0].wait_for_service()
             echo(f"{'robot':<8} {'scan':>5} {'err m':>7} {'err deg':>8} {'lat ms':>8} {'step ms':>8} state")
-            baselines = {n: r.start(c, n, queries[0][3]) for n, c, r in zip(names, clients, recorders)}
-            threads = [threading.Thread(target=replay, args=(c, n, queries, rate, r))
-                       for n, c, r in zip(names, clients, recorders)]
-            for t in threads:
-                t.start()
-            for t in threads:
-                t.join()
-            summaries = {}
-            for n, r in zip(names, recorders):
-                r.settle({n: baselines[n]})
-                summaries[n] = summarize(list(r.answers.values()), baselines[n], r.statuses[n])
+            results = replay_robots(clients, names, [queries] * len(names), rate, recorders, queries[0][3])
+            summaries = {n: summarize(*result) for n, result in results.items()}
         finally:
             for c in clients:
                 c.close()

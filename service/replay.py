@@ -140,6 +140,29 @@ def replay(client: Client, robot: str, scans: Iterable[tuple[int, np.ndarray, fl
     return sent
 
 
+def replay_robots(clients: list[Client], names: list[str], streams: list[list], rate: float,
+                  recorders: list[Recorder], T0: np.ndarray, stagger: bool = False) -> dict[str, tuple]:
+    """Start each robot at T0, replay its stream at `rate` Hz in its own thread (phases staggered over one period
+    when `stagger`) and wait until the service accounted for every scan; robot -> (answers, status before, after)."""
+    baselines = {n: r.start(c, n, T0) for n, c, r in zip(names, clients, recorders)}
+
+    def run(k: int) -> None:
+        if stagger:
+            time.sleep(k / (rate * len(names)))
+        replay(clients[k], names[k], streams[k], rate, recorders[k])
+
+    threads = [threading.Thread(target=run, args=(k,)) for k in range(len(names))]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    out = {}
+    for n, r in zip(names, recorders):
+        r.settle({n: baselines[n]})
+        out[n] = (list(r.answers.values()), baselines[n], r.statuses[n])
+    return out
+
+
 def summarize(answers: list[Answer], before: dict, after: dict, unscored: set[int] = frozenset()) -> dict:
     """Counts (the service's counters as the change from status `before` to `after`), latency, overhead
     (latency - step_ms) and, where ground truth came along, the pose errors of the scored scans."""
