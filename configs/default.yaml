@@ -40,7 +40,7 @@ motion:                   # motion models: noise of odometry between-factors and
   odometry_alpha: [0.1, 0.01, 0.1, 0.01]   # alpha1..4 of the odometry model (rot from rot, rot from trans, trans from trans, trans from rot); `fieldloc calibrate motion` fits them
   velocity_alpha: [0.01, 0.01, 0.01, 0.01, 0.01, 0.01]   # alpha1..6 of the velocity model (variances per v^2, w^2)
   velocity_scale: [1.0, 1.0]   # true / commanded forward and angular velocity (fitted by calibrate motion)
-  sigma_z: 0.1            # m per increment, z noise beside the planar model (0.01 overrode the match on KITTI P2: 0.082 m vs 0.068)
+  sigma_z: 0.1            # m per increment, z noise beside the planar model (0.01 let KISS-ICP's z override the match: fused KITTI P2 0.082 m; 0.1: 0.069)
   sigma_roll_pitch: 0.02  # rad per increment, roll and pitch noise likewise
   floor_sigma_xy: 0.01    # m per sqrt(s), added noise so a standing robot's increment is never exact
   floor_sigma_yaw: 0.005  # rad per sqrt(s), likewise for heading
