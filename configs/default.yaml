@@ -32,6 +32,7 @@ odometry:
   voxel_size: 0.8         # m, KISS-ICP voxel size (its own default for 80 m; 0.5 and 1.0 lose a turn on 3.4 m steps)
   max_range: 80.0         # m, KISS-ICP range crop
   min_range: 1.5          # m
+  threads: 0              # KISS-ICP registration threads, 0: all cores (fieldloc eval sets cores / workers)
 localizer:
   lost_inlier_fraction: 0.3   # state LOST when fewer query points than this fraction are inliers
   seed_disagreement_m: 1.0    # when KISS-ICP's prediction and the track's constant velocity differ by more than this

@@ -3,7 +3,7 @@
 from pathlib import Path
 
 import yaml
-from pydantic import BaseModel, ConfigDict, ValidationError, field_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from .errors import FieldlocError
 
@@ -65,6 +65,7 @@ class OdometryConfig(_Section):
     voxel_size: float = 0.8
     max_range: float = 80.0
     min_range: float = 1.5
+    threads: int = Field(0, ge=0)  # KISS-ICP's registration threads; 0: all cores
 
 
 class LocalizerConfig(_Section):

@@ -233,6 +233,32 @@ def serve(map_file: Path = typer.Option(..., "--map", help="Prior map (.pcd/.ply
 
 
 @app.command()
+def router(listen: list[str] = ListenOption, connect: list[str] = ConnectOption,
+           zenoh_config_file: Optional[Path] = ZenohConfigOption):
+    """A plain Zenoh router (no map, no service) until SIGINT/SIGTERM, e.g. the site router of docker/compose.yaml
+    (default: configs/zenoh/router.json5, tcp/0.0.0.0:7447, multicast scouting off).
+
+    Example: fieldloc router --listen tcp/0.0.0.0:7447
+    """
+    import signal
+    import threading
+
+    from .session import endpoints, open_session, zenoh_config
+
+    zconfig = zenoh_config("router", listen, connect, zenoh_config_file)
+    stop = threading.Event()
+    for s in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(s, lambda *_: stop.set())
+    with open_session(zconfig):
+        typer.echo(f"fieldloc router listening on {', '.join(endpoints(zconfig, 'listen')) or 'nothing'}"
+                   + (f"; connecting to {', '.join(endpoints(zconfig, 'connect'))}" if endpoints(zconfig, "connect")
+                      else ""))
+        while not stop.wait(0.2):
+            pass
+    typer.echo("stopped")
+
+
+@app.command()
 def replay(dataset: Path, connect: list[str] = typer.Option(["tcp/127.0.0.1:7447"], "--connect",
                                                            help="The service's (or site router's) endpoint."),
            robot: str = typer.Option("robot0", help="Robot id to publish as."),
@@ -293,9 +319,12 @@ def bench_service(dataset: Optional[Path] = typer.Option(None, help="Default: $F
 @app.command("eval")
 def eval_(spec: Path = typer.Argument(..., metavar="SPEC.yaml", help="The runs to execute (see the README)."),
           out: Optional[Path] = typer.Option(None, "--out", help="Results folder (default: eval-results/<spec name>)."),
-          workers: int = typer.Option(1, "--workers", min=1, help="Processes of the local pool.")):
-    """Execute the runs of SPEC.yaml in a process pool, score each with evo (APE, RPE per 100 m) as bench scores P2,
-    write OUT/<run>/ and OUT/report.json, OUT/report.md; finished runs are skipped on a re-run.
+          workers: int = typer.Option(1, "--workers", min=1, help="Processes of the local pool."),
+          scheduler: Optional[str] = typer.Option(None, "--scheduler", metavar="tcp://HOST:8786",
+                                                  help="Run on this Dask scheduler's workers instead.")):
+    """Execute the runs of SPEC.yaml in a process pool (or on a Dask cluster), score each with evo (APE, RPE per
+    100 m) as bench scores P2, write OUT/<run>/ and OUT/report.json, OUT/report.md; finished runs are skipped on a
+    re-run.
 
     Example: fieldloc eval configs/eval/kitti00-shared.yaml --out eval-results/kitti00 --workers 2
     """
@@ -304,13 +333,14 @@ def eval_(spec: Path = typer.Argument(..., metavar="SPEC.yaml", help="The runs t
 
     runs = load_spec(spec)
     out = out or Path("eval-results") / spec.stem
-    report = run_eval(runs, out, workers)
+    report = run_eval(runs, out, workers, scheduler)
     fmt = lambda v, f: "-" if v is None else format(v, f)  # noqa: E731
     for r in report["runs"]:
         typer.echo(f"{r['name']}: {r['status']}" + (f" ({r['error']})" if r["error"] else
                    f"; APE {fmt(r['ape_trans_rmse_m'], '.3f')} m, {fmt(r['ape_rot_mean_deg'], '.3f')} deg, RPE "
-                   f"{fmt(r['rpe_trans_pct'], '.2f')} %, diverged {r['diverged']}, median {fmt(r['median_ms'], '.1f')}"
-                   f" ms, p95 {fmt(r['p95_ms'], '.1f')} ms"))
+                   f"{fmt(r['rpe_trans_pct'], '.2f')} %, diverged {r['diverged']}, success "
+                   f"{fmt(r['success_rate'], '.1%')}, median {fmt(r['median_ms'], '.1f')} ms, p95 "
+                   f"{fmt(r['p95_ms'], '.1f')} ms"))
     typer.echo(f"{out / 'report.json'}, {out / 'report.md'}")
 
 

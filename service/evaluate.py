@@ -1,15 +1,19 @@
-"""`fieldloc eval`: the runs of a spec (service/evalspec.py) executed in a local process pool, each scored with evo
-as `fieldloc bench` scores P2 (no alignment, the dataset's unscored.txt left out), written to OUT/<run>/, then
-compared in OUT/report.json and OUT/report.md. A run whose metrics.json exists is skipped on a re-run."""
+"""`fieldloc eval`: the runs of a spec (service/evalspec.py) executed in a local process pool or on a Dask cluster,
+each scored with evo as `fieldloc bench` scores P2 (no alignment, the dataset's unscored.txt left out), written to
+OUT/<run>/, then compared in OUT/report.json and OUT/report.md. A run whose metrics.json exists is skipped on a
+re-run."""
 
 import json
 import multiprocessing
+import os
 import time
 import traceback
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import asdict
 from pathlib import Path
+from typing import Callable, Iterator
+from uuid import uuid4
 
 import numpy as np
 from tqdm import tqdm
@@ -17,16 +21,19 @@ from tqdm import tqdm
 from fieldloc.matching.atomic import atomic_write_text
 from fieldloc.matching.errors import FieldlocError
 
+from .bench import DIVERGED_M, SUCCESS_DEG, SUCCESS_M
 from .evalspec import RunSpec
 
-DIVERGED_M = 1.0  # as bench: any scored scan more than 1 m off
 RPE_DELTA_M = 100.0
 REPORT_KEYS = ("ape_trans_rmse_m", "ape_rot_mean_deg", "rpe_trans_pct", "diverged", "median_ms", "p95_ms")
+TABLE_KEYS = REPORT_KEYS + ("success_rate", "scans_over_1m")  # report.md and metrics.json; report.json as SPEC
+PROGRESS_TOPIC = "fieldloc-eval-progress"
 
 
 def score(truth: list[np.ndarray], estimate: list[np.ndarray]) -> dict:
     """evo's APE (translation RMSE m, rotation mean deg) and RPE (translation over all pairs 100 m apart, RMSE
-    / 100 m in %, None when the path is shorter) of paired poses; per-pose translation errors for plots."""
+    / 100 m in %, None when the path is shorter) of paired poses, the success rate (share of poses within bench's
+    P1 bounds, 0.25 m and 1 deg); per-pose translation errors for plots."""
     from evo.core import filters, metrics
     from evo.core.trajectory import PosePath3D
 
@@ -44,10 +51,12 @@ def score(truth: list[np.ndarray], estimate: list[np.ndarray]) -> dict:
     except (metrics.MetricsException, filters.FilterException):  # no pair 100 m apart
         pass
     errors = np.asarray(ape_t.error, dtype=float)
+    success = (errors <= SUCCESS_M) & (np.asarray(ape_r.error, dtype=float) <= SUCCESS_DEG)
     return {"ape_trans_rmse_m": float(ape_t.get_statistic(metrics.StatisticsType.rmse)),
             "ape_rot_mean_deg": float(ape_r.get_statistic(metrics.StatisticsType.mean)),
             "rpe_trans_pct": rpe, "diverged": bool(errors.max() > DIVERGED_M),
-            "scans_over_1m": int((errors > DIVERGED_M).sum()), "max_err_m": float(errors.max())}, errors
+            "scans_over_1m": int((errors > DIVERGED_M).sum()), "success_rate": float(success.mean()),
+            "max_err_m": float(errors.max())}, errors
 
 
 def _map_file(run: RunSpec, cfg, ds) -> Path:
@@ -122,9 +131,12 @@ def plot_eval_run(folder: Path, name: str, map_points: np.ndarray, truth_xyz: np
     save(fig, "time.png")
 
 
-def execute_run(run: RunSpec, out_dir: str, position: int = 1) -> dict:
+def execute_run(run: RunSpec, out_dir: str, position: int = 1, threads: int = 0,
+                progress: Callable[[str, int, int], None] | None = None) -> dict:
     """Run one spec entry and write OUT/<name>/: trajectory.txt (KITTI), config.yaml, the plots and, last,
-    metrics.json. Returns the report row; an error is a failed row, never an exception."""
+    metrics.json. `threads` > 0 caps KISS-ICP's threads where the run's config leaves them at 0 (all cores);
+    `progress(name, done, total)` replaces the tqdm bar at `position`. Returns the report row; an error is a
+    failed row, never an exception."""
     from fieldloc.landmarks.fused import make_localizer
     from fieldloc.matching.config import Config, config_to_yaml
     from fieldloc.matching.fieldcache import load_field
@@ -137,6 +149,8 @@ def execute_run(run: RunSpec, out_dir: str, position: int = 1) -> dict:
     t_start = time.perf_counter()
     try:
         cfg = Config.model_validate(run.config)
+        if threads > 0 and cfg.odometry.threads == 0:
+            cfg = cfg.model_copy(update={"odometry": cfg.odometry.model_copy(update={"threads": threads})})
         atomic_write_text(folder / "config.yaml", config_to_yaml(cfg))
         ds = open_dataset(run.dataset)
         selected = list(range(run.offset, len(ds), run.every))
@@ -155,10 +169,13 @@ def execute_run(run: RunSpec, out_dir: str, position: int = 1) -> dict:
         localizer = make_localizer(field, cfg)
         localizer.reset(T0)
         poses, step_ms = [], []
-        for i in tqdm(selected, desc=run.name, position=position, leave=False):
+        for k, i in enumerate(tqdm(selected, desc=run.name, position=position, leave=False,
+                                   disable=progress is not None)):
             est = localizer.step(ds.scan(i), name=str(ds.scan_files[i]))
             poses.append(est.T_map_lidar)
             step_ms.append(est.step_ms)
+            if progress is not None:
+                progress(run.name, k + 1, len(selected))
         write_kitti_poses(folder / "trajectory.txt", poses)
         scored = [k for k, i in enumerate(selected) if i not in ds.unscored]
         if not scored:
@@ -168,7 +185,7 @@ def execute_run(run: RunSpec, out_dir: str, position: int = 1) -> dict:
         points = load_map(map_path)
         plot_eval_run(folder, run.name, points, np.array([ds.poses[i][:3, 3] for i in selected]),
                       np.array([T[:3, 3] for T in poses]), [selected[k] for k in scored], errors, step_ms)
-        row = {"name": run.name, "status": "ok", "error": None, **{k: metrics[k] for k in REPORT_KEYS}}
+        row = {"name": run.name, "status": "ok", "error": None, **{k: metrics[k] for k in TABLE_KEYS}}
         detail = {**row, **metrics, "dataset": str(ds.root), "map": str(map_path), "scans": len(selected),
                   "scored": len(scored), "wall_s": time.perf_counter() - t_start, "run": asdict(run)}
         atomic_write_text(folder / "metrics.json", json.dumps(detail, indent=2) + "\n")
@@ -180,7 +197,7 @@ def execute_run(run: RunSpec, out_dir: str, position: int = 1) -> dict:
 
 
 def _failed(name: str, error: str) -> dict:
-    return {"name": name, "status": "failed", "error": error, **{k: None for k in REPORT_KEYS}}
+    return {"name": name, "status": "failed", "error": error, **{k: None for k in TABLE_KEYS}}
 
 
 def finished_row(out: Path, name: str) -> dict | None:
@@ -192,56 +209,145 @@ def finished_row(out: Path, name: str) -> dict | None:
         data = json.loads(path.read_text())
     except (OSError, json.JSONDecodeError):
         return None
-    return {"name": name, "status": "ok", "error": None, **{k: data.get(k) for k in REPORT_KEYS}}
+    return {"name": name, "status": "ok", "error": None, **{k: data.get(k) for k in TABLE_KEYS}}
 
 
-def run_eval(runs: list[RunSpec], out: str | Path, workers: int = 1, progress: bool = True) -> dict:
-    """Execute the runs not finished yet in a pool of `workers` processes (a run whose worker dies is retried
-    once in a fresh pool), write OUT/report.json and OUT/report.md; returns the report."""
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    rows = {r.name: finished_row(out, r.name) for r in runs}
-    todo = [r for r in runs if rows[r.name] is None]
-    skipped = len(runs) - len(todo)
-    overall = tqdm(total=len(runs), initial=skipped, desc="eval runs", position=0, disable=not progress)
+def run_threads(workers: int) -> int:
+    """KISS-ICP threads per run when `workers` runs share this machine's cores (0: all cores, for one worker)."""
+    return 0 if workers <= 1 else max(1, (os.cpu_count() or 1) // workers)
+
+
+def _pool_rows(todo: list[RunSpec], out: Path, workers: int) -> Iterator[tuple[RunSpec, dict]]:
+    """(run, row) as the runs finish in a local pool; a run whose worker process dies is retried once in a fresh
+    pool, then reported failed."""
     ctx = multiprocessing.get_context("spawn")  # open3d / numba threads do not survive fork
     for attempt in range(2):
         if not todo:
-            break
+            return
         broken = []
         with ProcessPoolExecutor(max_workers=max(1, min(workers, len(todo))), mp_context=ctx) as pool:
-            futures = {pool.submit(execute_run, r, str(out), 1 + k % max(workers, 1)): r for k, r in enumerate(todo)}
+            futures = {pool.submit(execute_run, r, str(out), 1 + k % workers, run_threads(workers)): r
+                       for k, r in enumerate(todo)}
             for f in as_completed(futures):
                 r = futures[f]
                 try:
-                    rows[r.name] = f.result()
+                    row = f.result()
                 except BrokenProcessPool as e:
-                    broken.append(r)
-                    rows[r.name] = _failed(r.name, f"worker died: {e}")
+                    if attempt == 0:
+                        broken.append(r)
+                        continue
+                    row = _failed(r.name, f"worker died twice: {e}")
                 except Exception as e:
-                    rows[r.name] = _failed(r.name, f"{type(e).__name__}: {e}")
-                if r not in broken or attempt == 1:
-                    overall.update(1)
+                    row = _failed(r.name, f"{type(e).__name__}: {e}")
+                yield r, row
         todo = broken
-    overall.close()
-    report = {"runs": [rows[r.name] for r in runs]}
-    atomic_write_text(out / "report.json", json.dumps(report, indent=2) + "\n")
-    atomic_write_text(out / "report.md", format_report(report, out))
-    return report
 
 
-def format_report(report: dict, out: Path) -> str:
+def _report_progress(name: str, done: int, total: int) -> None:
+    """Progress of a run on a Dask worker, sent to the client as an event on PROGRESS_TOPIC."""
+    from distributed import get_worker
+
+    get_worker().log_event(PROGRESS_TOPIC, {"name": name, "done": done, "total": total})
+
+
+def dask_client(scheduler: str):
+    """A distributed.Client of the scheduler at `scheduler` (tcp://HOST:8786); SCHEDULER_UNREACHABLE if none."""
+    from distributed import Client
+
+    try:
+        return Client(scheduler, timeout="5s")
+    except (OSError, TimeoutError, ValueError) as e:
+        raise FieldlocError("SCHEDULER_UNREACHABLE", f"{scheduler}: cannot reach the Dask scheduler ({e})") from None
+
+
+def _dask_run_threads(client) -> int:
+    """KISS-ICP threads per run on a cluster: a host's cores over the Dask threads on that host (the smallest)."""
+    from urllib.parse import urlparse
+
+    cores = client.run(os.cpu_count)
+    per_host: dict[str, list[int]] = {}
+    for address, n in client.nthreads().items():
+        host = urlparse(address).hostname
+        per_host.setdefault(host, [cores.get(address) or 1, 0])[1] += n
+    return min((max(1, c // max(n, 1)) for c, n in per_host.values()), default=1)
+
+
+def _dask_rows(todo: list[RunSpec], out: Path, client, progress: bool) -> Iterator[tuple[RunSpec, dict]]:
+    """(run, row) as the runs finish on the Dask cluster of `client` (closed at the end): one task a run, the
+    machine's cores shared by the cluster's threads; a run whose worker dies is rescheduled by Dask (its
+    `allowed-failures`), then failed. The workers must see the spec's paths and OUT where this process does."""
+    from distributed import as_completed as dask_completed
+
+    bars: dict[str, tqdm] = {}
+
+    def on_event(event):
+        msg = event[1]
+        bar = bars.get(msg["name"])
+        if bar is None:
+            bar = bars[msg["name"]] = tqdm(total=msg["total"], desc=msg["name"], position=1 + len(bars), leave=False)
+        bar.n = msg["done"]
+        bar.refresh()
+
+    with client:
+        if progress:
+            client.subscribe_topic(PROGRESS_TOPIC, on_event)
+        per_task = _dask_run_threads(client)
+        futures = {client.submit(execute_run, r, str(out.resolve()), 0, per_task,
+                                 _report_progress if progress else None, key=f"fieldloc-eval-{r.name}-{uuid4().hex}",
+                                 pure=False): r for r in todo}
+        for f in dask_completed(futures):
+            r = futures[f]
+            try:
+                row = f.result()
+            except Exception as e:  # KilledWorker after Dask's retries, or the task itself failed
+                row = _failed(r.name, f"{type(e).__name__}: {e}")
+            yield r, row
+        if progress:
+            client.unsubscribe_topic(PROGRESS_TOPIC)
+    for bar in bars.values():
+        bar.close()
+
+
+def run_eval(runs: list[RunSpec], out: str | Path, workers: int = 1, scheduler: str | None = None,
+             progress: bool = True) -> dict:
+    """Execute the runs not finished yet (in a pool of `workers` processes, or on the Dask cluster at
+    `scheduler`), write OUT/report.json and OUT/report.md; returns the report's rows with success_rate and
+    scans_over_1m besides report.json's keys."""
+    out = Path(out)
+    rows = {r.name: finished_row(out, r.name) for r in runs}
+    todo = [r for r in runs if rows[r.name] is None]
+    if todo and scheduler:
+        executed = _dask_rows(todo, out, dask_client(scheduler), progress)
+    else:
+        executed = _pool_rows(todo, out, workers)
+    out.mkdir(parents=True, exist_ok=True)
+    with tqdm(total=len(runs), initial=len(runs) - len(todo), desc="eval runs", position=0,
+              disable=not progress) as overall:
+        for r, row in executed:
+            rows[r.name] = row
+            overall.update(1)
+    table = [rows[r.name] for r in runs]
+    shaped = {"runs": [{k: row[k] for k in ("name", "status", "error", *REPORT_KEYS)} for row in table]}
+    atomic_write_text(out / "report.json", json.dumps(shaped, indent=2) + "\n")
+    atomic_write_text(out / "report.md", format_report(table, out))
+    return {"runs": table}
+
+
+def format_report(rows: list[dict], out: Path) -> str:
     """report.md: one table row per run, then each ok run's plots."""
     fmt = lambda v, f: "-" if v is None else format(v, f)  # noqa: E731
     lines = ["# fieldloc eval", "",
-             "| run | status | APE trans RMSE m | APE rot mean deg | RPE trans % | diverged | median ms | p95 ms | error |",
-             "|---|---|---:|---:|---:|---|---:|---:|---|"]
-    for r in report["runs"]:
+             "| run | status | APE trans RMSE m | APE rot mean deg | RPE trans % | diverged | scans > 1 m | success "
+             "| median ms | p95 ms | error |",
+             "|---|---|---:|---:|---:|---|---:|---:|---:|---:|---|"]
+    for r in rows:
         err = (r["error"] or "").replace("|", "\\|").replace("\n", " ")
         lines.append(f"| {r['name']} | {r['status']} | {fmt(r['ape_trans_rmse_m'], '.3f')} | "
                      f"{fmt(r['ape_rot_mean_deg'], '.3f')} | {fmt(r['rpe_trans_pct'], '.2f')} | "
-                     f"{fmt(r['diverged'], '')} | {fmt(r['median_ms'], '.1f')} | {fmt(r['p95_ms'], '.1f')} | {err} |")
-    for r in report["runs"]:
+                     f"{fmt(r['diverged'], '')} | {fmt(r.get('scans_over_1m'), 'd')} | "
+                     f"{fmt(r.get('success_rate'), '.1%')} | {fmt(r['median_ms'], '.1f')} | "
+                     f"{fmt(r['p95_ms'], '.1f')} | {err} |")
+    for r in rows:
         if r["status"] != "ok":
             continue
         lines += ["", f"## {r['name']}", ""]

@@ -97,4 +97,39 @@ def test_eval_failed_run_and_resume(small_dataset, tmp_path):
     stamp = (folder / "metrics.json").stat().st_mtime_ns
     report2 = run_eval(load_spec(spec), out, workers=1, progress=False)
     assert (folder / "metrics.json").stat().st_mtime_ns == stamp
-    assert report2["runs"][0] == good and report2["runs"][1]["status"] == "failed"
+    assert {k: report2["runs"][0][k] for k in good} == good and report2["runs"][1]["status"] == "failed"
+    assert report2["runs"][0]["success_rate"] == metrics["success_rate"] == 1.0  # all 5 within 0.25 m, 1 deg
+
+
+def test_dask_cluster_agrees_with_local_pool(small_dataset, tmp_path):
+    """The same two runs on a real distributed.LocalCluster (two worker processes) and in the local pool."""
+    from distributed import LocalCluster
+
+    spec = _spec(tmp_path / "spec.yaml", f"""runs:
+  - name: every2
+    dataset: {small_dataset}
+    localize: {{every: 2, offset: 1}}
+  - name: every4
+    dataset: {small_dataset}
+    localize: {{every: 4, offset: 1}}
+    config: {{matcher: {{query_voxel: 1.2}}}}
+""")
+    runs = load_spec(spec)
+    local = run_eval(runs, tmp_path / "local", workers=1, progress=False)
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
+        dask = run_eval(runs, tmp_path / "dask", scheduler=cluster.scheduler_address, progress=False)
+    for a, b in zip(local["runs"], dask["runs"]):
+        assert a["status"] == b["status"] == "ok", (a, b)
+        for key in ("ape_trans_rmse_m", "ape_rot_mean_deg", "success_rate", "scans_over_1m"):
+            assert b[key] == pytest.approx(a[key], rel=1e-6, abs=1e-9), key
+        traj_a = np.loadtxt(tmp_path / "local" / a["name"] / "trajectory.txt")
+        traj_b = np.loadtxt(tmp_path / "dask" / b["name"] / "trajectory.txt")
+        assert np.allclose(traj_a, traj_b, atol=1e-6)
+    assert json.loads((tmp_path / "dask" / "report.json").read_text())["runs"][1]["name"] == "every4"
+
+
+def test_unreachable_scheduler_refused_before_running(small_dataset, tmp_path):
+    spec = _spec(tmp_path / "spec.yaml", f"runs:\n  - name: a\n    dataset: {small_dataset}\n")
+    r = fieldloc("eval", spec, "--out", tmp_path / "out", "--scheduler", "tcp://127.0.0.1:9")
+    assert r.returncode == 2 and "SCHEDULER_UNREACHABLE" in r.stderr and "tcp://127.0.0.1:9" in r.stderr
+    assert not (tmp_path / "out").exists()
