@@ -28,6 +28,7 @@ matcher:
   covariance_inflation: 6.5  # match covariance = inv(H) * this; measured: P2 NEES mean 39 at 1.0, 6 (= dof) at 6.5
   count_weight_power: 0.5    # a query centroid weighs (raw points in its voxel) ** this; 0 = all equal, 1 = every beam
   coarse_spacing: 0.25       # m; a level of resolution r uses every (r / this)-th query point (all at the finest)
+  threads: 1                 # >1: the normal equations summed in this many runs on numba's threads (bench: 2, as the peers)
 odometry:
   voxel_size: 0.8         # m, KISS-ICP voxel size (its own default for 80 m; 0.5 and 1.0 lose a turn on 3.4 m steps)
   max_range: 80.0         # m, KISS-ICP range crop

@@ -59,6 +59,7 @@ class MatcherConfig(_Section):
     covariance_inflation: float = 6.5
     count_weight_power: float = 0.5
     coarse_spacing: float = 0.25
+    threads: int = Field(1, ge=1)  # >1: the normal equations summed on this many of numba's threads
 
 
 class OdometryConfig(_Section):

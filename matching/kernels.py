@@ -90,23 +90,14 @@ def distances(points, origin, inv_res, block_index, blocks, trunc, scale):
     return d, g
 
 
-@nb.njit(cache=True, fastmath=True)
-def normal_equations(points_lidar, weights, R, t, origin, inv_res, block_index, blocks, trunc, scale,
-                     sigma, z_hit, c_rand, inlier_d, H, b):
-    """Endpoint-model cost -sum v_k log(z_hit N(d_k; sigma) + c_rand) at T = [R | t], with the IRLS normal equations.
-
-    Fills H (6, 6) = sum w J^T J and b (6,) = sum w J^T r, r = d / sigma, w the hit responsibility, J the
-    derivative of r by the right perturbation (rx, ry, rz, x, y, z); v_k the per-point weights (N,).
-    Returns (cost, inliers within inlier_d).
-    """
-    H[:] = 0.0
-    b[:] = 0.0
-    cost = 0.0
-    inliers = 0
+@nb.njit(cache=True, fastmath=True, inline="always")
+def _endpoint_sums(points_lidar, weights, R, t, origin, inv_res, block_index, blocks, trunc, scale, sigma, z_hit,
+                   c_rand, inlier_d, lo, hi, a):
+    """Adds points lo..hi-1 to a (29,): H's upper triangle (21), b (6), cost, inliers (see normal_equations)."""
     norm = z_hit / (sigma * math.sqrt(2.0 * math.pi))
     inv_sigma = 1.0 / sigma
     J = np.empty(6)
-    for k in range(points_lidar.shape[0]):
+    for k in range(lo, hi):
         lx, ly, lz = points_lidar[k, 0], points_lidar[k, 1], points_lidar[k, 2]
         px = R[0, 0] * lx + R[0, 1] * ly + R[0, 2] * lz + t[0]
         py = R[1, 0] * lx + R[1, 1] * ly + R[1, 2] * lz + t[1]
@@ -114,9 +105,9 @@ def normal_equations(points_lidar, weights, R, t, origin, inv_res, block_index, 
         d, gx, gy, gz = trilinear(px, py, pz, origin, inv_res, block_index, blocks, trunc, scale)
         r = d * inv_sigma
         hit = norm * math.exp(-0.5 * r * r)
-        cost -= weights[k] * math.log(hit + c_rand)
+        a[27] -= weights[k] * math.log(hit + c_rand)
         if d < inlier_d:
-            inliers += 1
+            a[28] += 1.0
         w = weights[k] * hit / (hit + c_rand)
         if w < 1e-9:
             continue
@@ -130,15 +121,57 @@ def normal_equations(points_lidar, weights, R, t, origin, inv_res, block_index, 
         J[3] = ax
         J[4] = ay
         J[5] = az
+        u = 0
         for i in range(6):
             wi = w * J[i]
-            b[i] += wi * r
+            a[21 + i] += wi * r
             for j in range(i, 6):
-                H[i, j] += wi * J[j]
+                a[u] += wi * J[j]
+                u += 1
+
+
+@nb.njit(cache=True, fastmath=True, parallel=True)
+def _threaded_sums(points_lidar, weights, R, t, origin, inv_res, block_index, blocks, trunc, scale, sigma, z_hit,
+                   c_rand, inlier_d, chunks):
+    """The sums of `chunks` contiguous runs of the points (chunks, 29), the runs on numba's threads."""
+    n = points_lidar.shape[0]
+    acc = np.zeros((chunks, 29))
+    for c in nb.prange(chunks):
+        _endpoint_sums(points_lidar, weights, R, t, origin, inv_res, block_index, blocks, trunc, scale, sigma,
+                       z_hit, c_rand, inlier_d, c * n // chunks, (c + 1) * n // chunks, acc[c])
+    return acc
+
+
+@nb.njit(cache=True, fastmath=True)
+def normal_equations(points_lidar, weights, R, t, origin, inv_res, block_index, blocks, trunc, scale,
+                     sigma, z_hit, c_rand, inlier_d, H, b, chunks):
+    """Endpoint-model cost -sum v_k log(z_hit N(d_k; sigma) + c_rand) at T = [R | t], with the IRLS normal equations.
+
+    Fills H (6, 6) = sum w J^T J and b (6,) = sum w J^T r, r = d / sigma, w the hit responsibility, J the
+    derivative of r by the right perturbation (rx, ry, rz, x, y, z); v_k the per-point weights (N,).
+    With `chunks` > 1 the points are summed in that many contiguous runs on numba's threads, then the runs in
+    order (a result depends on `chunks`, not on the threads); 1 sums them on the calling thread with no
+    parallel region (whose barrier stalls when the cores are busy elsewhere). Returns (cost, inliers within
+    inlier_d).
+    """
+    if chunks > 1:
+        acc = _threaded_sums(points_lidar, weights, R, t, origin, inv_res, block_index, blocks, trunc, scale, sigma,
+                             z_hit, c_rand, inlier_d, chunks)
+        total = np.zeros(29)
+        for c in range(chunks):
+            total += acc[c]
+    else:
+        total = np.zeros(29)
+        _endpoint_sums(points_lidar, weights, R, t, origin, inv_res, block_index, blocks, trunc, scale, sigma, z_hit,
+                       c_rand, inlier_d, 0, points_lidar.shape[0], total)
+    u = 0
     for i in range(6):
-        for j in range(i):
-            H[i, j] = H[j, i]
-    return cost, inliers
+        b[i] = total[21 + i]
+        for j in range(i, 6):
+            H[i, j] = total[u]
+            H[j, i] = total[u]
+            u += 1
+    return total[27], int(total[28])
 
 
 @nb.njit(cache=True, fastmath=True, parallel=False)
@@ -164,7 +197,7 @@ def scores(points_lidar, Rs, ts, origin, inv_res, block_index, blocks, trunc, sc
 
 @nb.njit(cache=True)
 def levenberg_marquardt(points_lidar, weights, T, origin, inv_res, block_index, blocks, trunc, scale, sigma, z_hit,
-                        c_rand, inlier_d, max_iterations, lambda_init, min_step):
+                        c_rand, inlier_d, max_iterations, lambda_init, min_step, chunks):
     """LM on SE(3) at one level from T (4, 4): steps T <- T Exp(delta), (H + lambda diag H) delta = -b.
 
     Returns (T, cost, inliers, H, converged, iterations); converged when a step, taken or not, is below min_step,
@@ -173,7 +206,7 @@ def levenberg_marquardt(points_lidar, weights, T, origin, inv_res, block_index, 
     H, b = np.empty((6, 6)), np.empty(6)
     H_new, b_new = np.empty((6, 6)), np.empty(6)
     cost, inliers = normal_equations(points_lidar, weights, T[:3, :3].copy(), T[:3, 3].copy(), origin, inv_res,
-                                     block_index, blocks, trunc, scale, sigma, z_hit, c_rand, inlier_d, H, b)
+                                     block_index, blocks, trunc, scale, sigma, z_hit, c_rand, inlier_d, H, b, chunks)
     lam = lambda_init
     converged = False
     it = 0
@@ -187,7 +220,7 @@ def levenberg_marquardt(points_lidar, weights, T, origin, inv_res, block_index, 
         T_new = T @ se3_exp(delta)
         cost_new, inliers_new = normal_equations(points_lidar, weights, T_new[:3, :3].copy(), T_new[:3, 3].copy(),
                                                  origin, inv_res, block_index, blocks, trunc, scale, sigma, z_hit,
-                                                 c_rand, inlier_d, H_new, b_new)
+                                                 c_rand, inlier_d, H_new, b_new, chunks)
         if cost_new < cost:
             T, cost, inliers = T_new, cost_new, inliers_new
             H, H_new = H_new, H

@@ -40,7 +40,7 @@ class ScanMatcher:
         return kernels.levenberg_marquardt(points, weights, T, *grid.args(), grid.sigma_hit, self.model.z_hit,
                                            self.model.z_rand / self.model.z_max,
                                            self.config.inlier_sigmas * grid.sigma_hit, self.config.max_iterations,
-                                           self.config.lambda_init, min_step)
+                                           self.config.lambda_init, min_step, self.config.threads)
 
     def match(self, points_lidar: np.ndarray, T_map_lidar_init: np.ndarray,
               counts: np.ndarray | None = None) -> MatchResult:

@@ -91,14 +91,17 @@ def bench_map(ds: Dataset, progress: bool) -> tuple[np.ndarray, float, Path]:
     t0 = time.perf_counter()
     points = dataset_map(ds, range(0, len(ds), 2), MAP_VOXEL, *CROP, progress=progress)
     build_s = time.perf_counter() - t0
-    path = generated_map_file("bench", ds.root.resolve(), len(ds), MAP_VOXEL, CROP)
+    path = generated_map_file("bench", ds.cache_key, len(ds), MAP_VOXEL, CROP)
     write_pcd(path, points)
     return points, build_s, path
 
 
 def run_bench(dataset: str | Path, config: Config, hard: bool = False, limit: int | None = None, seed: int = 0,
-              peer_names: list[str] | None = None, peer_p2: bool = True, progress: bool = True) -> dict:
-    """Run P1 (or --hard) and P2 for fieldloc and the peers; returns the benchmark JSON (SPEC shape)."""
+              peer_names: list[str] | None = None, peer_p2: bool = True, progress: bool = True,
+              threads: int = 2) -> dict:
+    """Run P1 (or --hard) and P2 for fieldloc and the peers, every method's registration on `threads` threads
+    (fieldloc's matcher.threads, the peers' own setting); returns the benchmark JSON (SPEC shape)."""
+    config = config.model_copy(update={"matcher": config.matcher.model_copy(update={"threads": threads})})
     ds = open_dataset(dataset)
     if ds.poses is None:
         raise FieldlocError("POSES_MISSING", f"{ds.root}: bench needs poses.txt (ground truth)")
@@ -122,14 +125,15 @@ def run_bench(dataset: str | Path, config: Config, hard: bool = False, limit: in
     matcher = ScanMatcher(field_, config.matcher, config.model)
     methods = [_Method("fieldloc", lambda p: voxel_centroids(p, config.matcher.query_voxel),
                        lambda q, T: matcher.match(q[0], T, q[1]).T_map_lidar)]
-    peers, skipped = make_peers(peer_names)
+    peers, skipped = make_peers(peer_names, threads)
     for peer in peers:
         peer.prepare_map(map_points)
         methods.append(_Method(peer.name, peer.preprocess, peer.register))
 
-    cropped = {i: clean_and_crop(ds.scan(i), *CROP, name=str(ds.scan_files[i])).points for i in
+    cropped = {i: clean_and_crop(ds.scan(i), *CROP, name=ds.name(i)).points for i in
                tqdm(queries, desc="reading scans", disable=not progress)}
-    result = {"dataset": str(ds.root), "hard": hard, "queries_scored": len(scored), "unscored": sorted(ds.unscored),
+    result = {"dataset": str(ds.root), "hard": hard, "threads": threads, "queries_scored": len(scored),
+              "unscored": sorted(ds.unscored),
               "map": {"points": len(map_points), "build_s": map_s},
               "field": {"build_s": field_s, "bytes": field_.nbytes, "load_s": load_s},
               "methods": {}, "skipped": skipped}
@@ -159,7 +163,7 @@ def _run_p2(ds, queries, cropped, field_, config, methods, result, progress) -> 
             localizer = Localizer(field_, config)
             localizer.reset(ds.poses[queries[0]])
             for i in tqdm(queries, desc="P2 fieldloc", disable=not progress):
-                est = localizer.step(cropped[i], name=str(ds.scan_files[i]))
+                est = localizer.step(cropped[i], name=ds.name(i))
                 ms.append(est.match_ms)
                 step_ms.append(est.step_ms)
                 if i not in ds.unscored:

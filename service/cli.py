@@ -31,6 +31,8 @@ calibrate_app = typer.Typer(no_args_is_help=True, help="Fit model parameters fro
 app.add_typer(calibrate_app, name="calibrate")
 
 ConfigOption = typer.Option(None, "--config", help="YAML file overriding configs/default.yaml.")
+TopicOption = typer.Option(None, "--topic", help="A bag's PointCloud2 topic (default: its only one).")
+GroundtruthOption = typer.Option(None, "--groundtruth", help="A bag's ground truth: TUM or KITTI poses file.")
 
 
 def _version(value: bool) -> None:
@@ -53,10 +55,11 @@ def parse_initial_pose(text: str) -> np.ndarray:
     return pose_from_xyzrpy(x, y, z, *np.radians([roll, pitch, yaw]))
 
 
-def _selection(dataset: Path, every: int, offset: int, initial_pose: str | None):
+def _selection(dataset: Path, every: int, offset: int, initial_pose: str | None, topic: str | None = None,
+               groundtruth: Path | None = None):
     """(dataset, the selected scan indices, the initial pose): --initial-pose, else the first selected scan's
     ground truth."""
-    ds = open_dataset(dataset)
+    ds = open_dataset(dataset, topic, groundtruth)
     selected = list(range(offset, len(ds), every))
     if not selected:
         raise FieldlocError("DATASET_EMPTY", f"{ds.root}: no scans selected (offset {offset}, every {every})")
@@ -64,7 +67,8 @@ def _selection(dataset: Path, every: int, offset: int, initial_pose: str | None)
         return ds, selected, parse_initial_pose(initial_pose)
     if ds.poses is not None:
         return ds, selected, ds.poses[selected[0]]
-    raise FieldlocError("INITIAL_POSE_MISSING", f"{ds.root}: no poses.txt; give --initial-pose")
+    raise FieldlocError("INITIAL_POSE_MISSING", f"{ds.root}: no ground truth (poses.txt, --groundtruth); "
+                                                "give --initial-pose")
 
 
 @map_app.command("build")
@@ -72,13 +76,14 @@ def map_build(dataset: Path, output: Path = typer.Option(..., "-o", "--output", 
               every: Optional[int] = typer.Option(None, help="Use every N-th scan (default: config map.every)."),
               offset: Optional[int] = typer.Option(None, help="First scan (default: config map.offset)."),
               voxel: Optional[float] = typer.Option(None, help="Voxel size in m (default: config map.voxel)."),
+              topic: Optional[str] = TopicOption, groundtruth: Optional[Path] = GroundtruthOption,
               config: Optional[Path] = ConfigOption):
     """Merge scans of a KITTI-like DATASET with their poses into a map.
 
     Example: fieldloc map build ../shared/data/kitti00-keyframes --every 2 --offset 0 --voxel 0.2 -o map.pcd
     """
     cfg = load_config(config)
-    ds = open_dataset(dataset)
+    ds = open_dataset(dataset, topic, groundtruth)
     every = cfg.map.every if every is None else every
     offset = cfg.map.offset if offset is None else offset
     points = dataset_map(ds, range(offset, len(ds), every), cfg.map.voxel if voxel is None else voxel,
@@ -107,6 +112,7 @@ def localize(dataset: Path, map_file: Path = typer.Option(..., "--map", help="Pr
              initial_pose: Optional[str] = typer.Option(None, help='"x y z roll pitch yaw" (m, deg) of the first scan.'),
              landmarks: Optional[Path] = typer.Option(None, help="Landmark sightings (CSV) to fuse; needs "
                                                                  "fusion.enabled and landmarks.map in the config."),
+             topic: Optional[str] = TopicOption, groundtruth: Optional[Path] = GroundtruthOption,
              config: Optional[Path] = ConfigOption):
     """Localise the scans of DATASET against a map; writes one KITTI pose line per localised scan. With
     fusion.enabled in the config the GTSAM smoother tracks (odometry, matches and --landmarks sightings).
@@ -114,7 +120,7 @@ def localize(dataset: Path, map_file: Path = typer.Option(..., "--map", help="Pr
     Example: fieldloc localize ../shared/data/kitti00-keyframes --map map.pcd --every 2 --offset 1 -o traj.txt
     """
     cfg = load_config(config)
-    ds, selected, T0 = _selection(dataset, every, offset, initial_pose)
+    ds, selected, T0 = _selection(dataset, every, offset, initial_pose, topic, groundtruth)
     messages = load_observations(landmarks) if landmarks is not None else []
     field, _ = load_field(map_file, cfg.field)
     localizer = make_localizer(field, cfg)
@@ -125,7 +131,7 @@ def localize(dataset: Path, map_file: Path = typer.Option(..., "--map", help="Pr
     for i in tqdm(selected, desc="localising"):
         while messages and messages[0].stamp <= ds.stamp(i):
             localizer.add_landmarks(messages.pop(0))
-        est = localizer.step(ds.scan(i), name=str(ds.scan_files[i]), stamp=ds.stamp(i))
+        est = localizer.step(ds.scan(i), name=ds.name(i), stamp=ds.stamp(i), times=ds.scan_times(i))
         poses.append(est.T_map_lidar)
         if ds.poses is not None and i not in ds.unscored:
             errors.append(pose_error(ds.poses[i], est.T_map_lidar))
@@ -133,7 +139,7 @@ def localize(dataset: Path, map_file: Path = typer.Option(..., "--map", help="Pr
     msg = f"{output}: {len(poses)} poses"
     if errors:
         e = np.array(errors)
-        msg += f"; against poses.txt: ATE RMSE {np.sqrt(np.mean(e[:, 0] ** 2)):.3f} m, max {e[:, 0].max():.3f} m"
+        msg += f"; against the ground truth: ATE RMSE {np.sqrt(np.mean(e[:, 0] ** 2)):.3f} m, max {e[:, 0].max():.3f} m"
     typer.echo(msg)
 
 
@@ -144,6 +150,7 @@ def bench(dataset: Path, hard: bool = typer.Option(False, "--hard", help="4x the
           peers: Optional[str] = typer.Option(None, help="Comma-separated peers (default: all installed)."),
           no_peer_p2: bool = typer.Option(False, "--no-peer-p2", help="Run P2 for fieldloc only."),
           json_out: Optional[Path] = typer.Option(None, "--json", help="Write the results as JSON."),
+          threads: int = typer.Option(2, "--threads", min=1, help="Registration threads of every method."),
           config: Optional[Path] = ConfigOption):
     """The standard protocol (P1, P2; --hard) with fieldloc beside the peers.
 
@@ -152,7 +159,7 @@ def bench(dataset: Path, hard: bool = typer.Option(False, "--hard", help="4x the
     from .bench import format_table, run_bench
 
     names = [p for p in peers.split(",") if p] if peers is not None else None
-    result = run_bench(dataset, load_config(config), hard, limit, seed, names, not no_peer_p2)
+    result = run_bench(dataset, load_config(config), hard, limit, seed, names, not no_peer_p2, threads=threads)
     typer.echo(format_table(result))
     if json_out:
         atomic_write_text(json_out, json.dumps(result, indent=2) + "\n")
@@ -268,8 +275,10 @@ def replay(dataset: Path, connect: list[str] = typer.Option(["tcp/127.0.0.1:7447
                                                                  "first replayed scan's ground truth."),
            zenoh_config_file: Optional[Path] = ZenohConfigOption,
            json_out: Optional[Path] = typer.Option(None, "--json", help="Write the summary as JSON."),
+           wait: float = typer.Option(10.0, "--wait", min=0.1, help="Seconds to wait for the service to answer."),
+           topic: Optional[str] = TopicOption, groundtruth: Optional[Path] = GroundtruthOption,
            config: Optional[Path] = ConfigOption):
-    """Publish a dataset's scans to a running service as a robot would; report the poses against poses.txt.
+    """Publish a dataset's scans to a running service as a robot would; report the poses against the ground truth.
 
     Example: fieldloc replay ../shared/data/kitti00-keyframes --connect tcp/127.0.0.1:7447 --robot r1 --offset 1 --every 2
     """
@@ -277,9 +286,9 @@ def replay(dataset: Path, connect: list[str] = typer.Option(["tcp/127.0.0.1:7447
     from .replay import Recorder, replay as run_replay, summarize
 
     cfg = load_config(config)
-    ds, selected, T0 = _selection(dataset, every, offset, initial_pose)
+    ds, selected, T0 = _selection(dataset, every, offset, initial_pose, topic, groundtruth)
     with Client(connect, robot=robot, prefix=cfg.service.prefix, zenoh_config_file=zenoh_config_file) as client:
-        client.wait_for_service()
+        client.wait_for_service(wait)
         recorder = Recorder(client)
         before = recorder.start(client, robot, T0)
         scans = ((i, ds.scan(i), ds.stamp(i), None if ds.poses is None else ds.poses[i]) for i in selected)

@@ -1,8 +1,10 @@
 """Dataset folders: KITTI-like (scans/ one cloud a file, optional poses.txt, times.txt, unscored.txt) and the
-KITTI odometry layout (sequences/NN/velodyne/*.bin, times.txt, calib.txt, and poses/NN.txt beside sequences/)."""
+KITTI odometry layout (sequences/NN/velodyne/*.bin, times.txt, calib.txt, and poses/NN.txt beside sequences/).
+ROS 1/2 bags and MCAP files open through the same `open_dataset`; bags.py reads them."""
 
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -11,6 +13,9 @@ from tqdm import tqdm
 from fieldloc.matching.cloud import SUFFIXES, read_points
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.maps import merge_scans
+
+if TYPE_CHECKING:
+    from .bags import BagDataset
 
 
 @dataclass
@@ -33,6 +38,19 @@ class Dataset:
     def stamp(self, i: int) -> float:
         """Time stamp of scan i in seconds (0.1 s a scan when there is no times.txt)."""
         return float(self.times[i]) if self.times is not None else 0.1 * i
+
+    def name(self, i: int) -> str:
+        """The scan's name: its file path."""
+        return str(self.scan_files[i])
+
+    def scan_times(self, i: int) -> np.ndarray | None:
+        """Per-point times of scan i: none, the scan files hold none."""
+        return None
+
+    @property
+    def cache_key(self) -> str:
+        """What a map generated from this dataset is keyed by (with the scan count): the folder."""
+        return str(self.root.resolve())
 
 
 def read_kitti_poses(path: Path) -> list[np.ndarray]:
@@ -89,10 +107,19 @@ def _kitti_odometry_poses(root: Path, path: Path) -> list[np.ndarray] | None:
     return [Tr_inv @ T @ Tr for T in read_kitti_poses(path)]
 
 
-def open_dataset(root: str | Path) -> Dataset:
+def open_dataset(root: str | Path, topic: str | None = None,
+                 groundtruth: str | Path | None = None) -> "Dataset | BagDataset":
     """Open a KITTI-like folder, or a KITTI odometry sequence folder (with velodyne/); a poses or times file whose
-    line count differs from the scans is an error."""
+    line count differs from the scans is an error. A .bag, .mcap, .db3 or rosbag2 folder opens as a bag: its
+    PointCloud2 `topic`, poses from a TUM or KITTI `groundtruth` file (bags.py)."""
     root = Path(root)
+    from .bags import is_bag, open_bag  # bags.py imports this module
+
+    if is_bag(root):
+        return open_bag(root, topic, groundtruth)
+    if topic is not None or groundtruth is not None:
+        raise FieldlocError("DATASET_OPTION", f"{root}: a topic and a groundtruth file apply to bags only "
+                                              "(a folder's ground truth is its poses.txt)")
     odometry_layout = (root / "velodyne").is_dir() and not (root / "scans").is_dir()
     scan_dir = root / ("velodyne" if odometry_layout else "scans")
     if not scan_dir.is_dir():
@@ -122,10 +149,10 @@ def open_dataset(root: str | Path) -> Dataset:
     return Dataset(root, files, poses, times, unscored)
 
 
-def dataset_map(ds: Dataset, indices: range, voxel: float, min_range: float, max_range: float,
+def dataset_map(ds: "Dataset | BagDataset", indices: range, voxel: float, min_range: float, max_range: float,
                 progress: bool = True) -> np.ndarray:
     """Merge the scans `indices` of a dataset with their poses, each cropped to [min_range, max_range] m, voxelised."""
     if ds.poses is None:
-        raise FieldlocError("POSES_MISSING", f"{ds.root}: a map needs poses.txt")
+        raise FieldlocError("POSES_MISSING", f"{ds.root}: a map needs poses (poses.txt; a bag's groundtruth file)")
     scans = ((ds.scan(i), ds.poses[i]) for i in tqdm(indices, desc="merging scans", disable=not progress))
     return merge_scans(scans, voxel, min_range, max_range)

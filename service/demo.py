@@ -40,7 +40,7 @@ def _synthetic(config: Config, n_scans: int, echo: Callable):
 def even_scans_map(ds: Dataset, config: Config) -> Path:
     """The map of a dataset's even scans, built once into FIELDLOC_CACHE (the demo's and bench-service's map)."""
     pre = config.preprocess
-    map_path = generated_map_file("demo", ds.root.resolve(), len(ds), config.map.voxel, pre.min_range, pre.max_range)
+    map_path = generated_map_file("demo", ds.cache_key, len(ds), config.map.voxel, pre.min_range, pre.max_range)
     if not map_path.is_file():
         write_pcd(map_path, dataset_map(ds, range(0, len(ds), 2), config.map.voxel, pre.min_range, pre.max_range))
     return map_path

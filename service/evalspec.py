@@ -13,7 +13,9 @@ from pydantic import ValidationError
 from fieldloc.matching.config import Config
 from fieldloc.matching.errors import FieldlocError
 
-RUN_KEYS = {"name", "dataset", "map", "config", "localize", "initial_pose"}
+from .bags import is_bag
+
+RUN_KEYS = {"name", "dataset", "topic", "groundtruth", "map", "config", "localize", "initial_pose"}
 MAP_KEYS = {"file", "every", "offset"}
 LOCALIZE_KEYS = {"every", "offset"}
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
@@ -33,6 +35,8 @@ class RunSpec:
     every: int
     offset: int
     initial_pose: list[float] | None  # x y z roll pitch yaw (m, deg)
+    topic: str | None = None  # a bag's PointCloud2 topic
+    groundtruth: str | None = None  # a bag's TUM or KITTI ground truth
 
 
 def data_root() -> str:
@@ -126,8 +130,20 @@ def load_spec(path: str | Path) -> list[RunSpec]:
             raise doc.error(f"{w}.name", f"{name!r}: a run of that name comes earlier")
         names.add(name)
         dataset = _expand(str(run["dataset"]), base)
-        if not (Path(dataset) / "scans").is_dir() and not (Path(dataset) / "velodyne").is_dir():
-            raise doc.error(f"{w}.dataset", f"{dataset}: no such dataset (a folder with scans/ or velodyne/)")
+        bag = is_bag(Path(dataset))
+        if not bag and not (Path(dataset) / "scans").is_dir() and not (Path(dataset) / "velodyne").is_dir():
+            raise doc.error(f"{w}.dataset", f"{dataset}: no such dataset (a folder with scans/ or velodyne/, "
+                                            "a .bag, .mcap, .db3 or rosbag2 folder)")
+        topic, groundtruth = run.get("topic"), run.get("groundtruth")
+        if (topic is not None or groundtruth is not None) and not bag:
+            raise doc.error(f"{w}.topic" if topic is not None else f"{w}.groundtruth",
+                            "applies to bag datasets only (a folder's ground truth is its poses.txt)")
+        if topic is not None and not (isinstance(topic, str) and topic):
+            raise doc.error(f"{w}.topic", f"expected a topic name, got {topic!r}")
+        if groundtruth is not None:
+            groundtruth = _expand(str(groundtruth), base)
+            if not Path(groundtruth).is_file():
+                raise doc.error(f"{w}.groundtruth", f"{groundtruth}: no such file")
         m = _keys(doc, run.get("map", {}), f"{w}.map", MAP_KEYS)
         map_file = None
         if "file" in m:
@@ -163,5 +179,5 @@ def load_spec(path: str | Path) -> list[RunSpec]:
                            _int(doc, m.get("offset", cfg.map.offset), f"{w}.map.offset", 0),
                            overrides,
                            _int(doc, loc.get("every", 2), f"{w}.localize.every", 1),
-                           _int(doc, loc.get("offset", 1), f"{w}.localize.offset", 0), pose))
+                           _int(doc, loc.get("offset", 1), f"{w}.localize.offset", 0), pose, topic, groundtruth))
     return out

@@ -69,7 +69,7 @@ def _map_file(run: RunSpec, cfg, ds) -> Path:
     if run.map_file:
         return Path(run.map_file)
     pre = cfg.preprocess
-    path = generated_map_file("eval", ds.root.resolve(), len(ds), run.map_every, run.map_offset, cfg.map.voxel,
+    path = generated_map_file("eval", ds.cache_key, len(ds), run.map_every, run.map_offset, cfg.map.voxel,
                               pre.min_range, pre.max_range)
     if not path.is_file():
         write_pcd(path, dataset_map(ds, range(run.map_offset, len(ds), run.map_every), cfg.map.voxel,
@@ -152,13 +152,14 @@ def execute_run(run: RunSpec, out_dir: str, position: int = 1, threads: int = 0,
         if threads > 0 and cfg.odometry.threads == 0:
             cfg = cfg.model_copy(update={"odometry": cfg.odometry.model_copy(update={"threads": threads})})
         atomic_write_text(folder / "config.yaml", config_to_yaml(cfg))
-        ds = open_dataset(run.dataset)
+        ds = open_dataset(run.dataset, run.topic, run.groundtruth)
         selected = list(range(run.offset, len(ds), run.every))
         if not selected:
             raise FieldlocError("DATASET_EMPTY", f"{ds.root}: no scans selected (offset {run.offset}, "
                                                  f"every {run.every})")
         if ds.poses is None:
-            raise FieldlocError("POSES_MISSING", f"{ds.root}: eval needs poses.txt (ground truth)")
+            raise FieldlocError("POSES_MISSING", f"{ds.root}: eval needs ground truth (poses.txt, a bag's "
+                                                  "groundtruth)")
         if run.initial_pose is not None:
             x, y, z, roll, pitch, yaw = run.initial_pose
             T0 = pose_from_xyzrpy(x, y, z, *np.radians([roll, pitch, yaw]))
@@ -171,7 +172,7 @@ def execute_run(run: RunSpec, out_dir: str, position: int = 1, threads: int = 0,
         poses, step_ms = [], []
         for k, i in enumerate(tqdm(selected, desc=run.name, position=position, leave=False,
                                    disable=progress is not None)):
-            est = localizer.step(ds.scan(i), name=str(ds.scan_files[i]))
+            est = localizer.step(ds.scan(i), name=ds.name(i), stamp=ds.stamp(i), times=ds.scan_times(i))
             poses.append(est.T_map_lidar)
             step_ms.append(est.step_ms)
             if progress is not None:

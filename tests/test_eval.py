@@ -133,3 +133,42 @@ def test_unreachable_scheduler_refused_before_running(small_dataset, tmp_path):
     r = fieldloc("eval", spec, "--out", tmp_path / "out", "--scheduler", "tcp://127.0.0.1:9")
     assert r.returncode == 2 and "SCHEDULER_UNREACHABLE" in r.stderr and "tcp://127.0.0.1:9" in r.stderr
     assert not (tmp_path / "out").exists()
+
+
+def test_eval_of_a_bag_agrees_with_its_folder(kitti12, tmp_path):
+    """The 12 real scans written into an MCAP bag with the folder's poses.txt as its ground truth (TUM matching
+    is test_bags'): the spec's topic and groundtruth keys, the folder's trajectory; `fieldloc localize` on it."""
+    from rosbags.rosbag2 import StoragePlugin
+    from test_bags import stream, write_bag
+
+    from fieldloc.service.dataset import open_dataset
+
+    folder = open_dataset(kitti12)
+    stamps = 1.0e9 + np.array([folder.stamp(i) for i in range(len(folder))])
+    bag = write_bag(tmp_path / "seq.mcap.d", {"/velodyne_points": stream([folder.scan(i) for i in range(len(folder))],
+                                                                        stamps)},
+                    storage=StoragePlugin.MCAP, other_topic=True)
+    shutil.copy(kitti12 / "poses.txt", tmp_path / "gt.txt")
+    spec = _spec(tmp_path / "spec.yaml", f"""runs:
+  - name: folder
+    dataset: {kitti12}
+  - name: bag
+    dataset: {bag}
+    topic: /velodyne_points
+    groundtruth: gt.txt
+""")
+    report = run_eval(load_spec(spec), tmp_path / "out", progress=False)
+    a, b = report["runs"]
+    assert a["status"] == b["status"] == "ok", b["error"]
+    assert b["ape_trans_rmse_m"] == pytest.approx(a["ape_trans_rmse_m"], rel=1e-6) and a["ape_trans_rmse_m"] < 0.3
+    with pytest.raises(FieldlocError, match=r"spec.yaml:4: runs\[0\].topic: applies to bag datasets only"):
+        load_spec(_spec(tmp_path / "spec.yaml", f"runs:\n  - name: a\n    dataset: {kitti12}\n    topic: /x\n"))
+    metrics = json.loads((tmp_path / "out" / "bag" / "metrics.json").read_text())
+    r = fieldloc("localize", bag, "--map", metrics["map"], "-o", tmp_path / "t.txt")
+    assert r.returncode == 2 and "INITIAL_POSE_MISSING" in r.stderr  # no ground truth given, no --initial-pose
+    r = fieldloc("localize", bag, "--topic", "/chatter", "--map", metrics["map"], "-o", tmp_path / "t.txt")
+    assert r.returncode == 2 and "BAG_TOPIC" in r.stderr and "/chatter" in r.stderr
+    r = fieldloc("localize", bag, "--topic", "/velodyne_points", "--groundtruth", tmp_path / "gt.txt", "--map",
+                 metrics["map"], "--every", "2", "--offset", "1", "-o", tmp_path / "t.txt")
+    assert r.returncode == 0, r.stderr
+    assert np.allclose(np.loadtxt(tmp_path / "t.txt"), np.loadtxt(tmp_path / "out" / "bag" / "trajectory.txt"))

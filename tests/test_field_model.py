@@ -93,10 +93,14 @@ def test_normal_equations_gradient_is_the_cost_derivative():
     def cost(T):
         H, b = np.empty((6, 6)), np.empty(6)
         c, _ = kernels.normal_equations(points, weights, T[:3, :3].copy(), T[:3, 3].copy(), *grid.args(), grid.sigma_hit,
-                                        model.z_hit, model.z_rand / model.z_max, 0.6, H, b)
+                                        model.z_hit, model.z_rand / model.z_max, 0.6, H, b, chunks)
         return c, H, b
 
-    _, H, b = cost(T)
+    chunks = 1
+    c1, H1, b1 = cost(T)
+    chunks = 3  # the points summed in three runs on numba's threads: the same sums
+    c3, H, b = cost(T)
+    assert c3 == pytest.approx(c1, rel=1e-12) and np.allclose(H, H1, rtol=1e-10) and np.allclose(b, b1, rtol=1e-10)
     h = 1e-6
     numeric = np.array([(cost(T @ se3_exp(h * e))[0] - cost(T @ se3_exp(-h * e))[0]) / (2 * h) for e in np.eye(6)])
     assert np.allclose(b, numeric, rtol=1e-3, atol=1e-3)
