@@ -3,6 +3,7 @@ each scored with evo as `fieldloc bench` scores P2 (no alignment, the dataset's 
 OUT/<run>/, then compared in OUT/report.json and OUT/report.md. A run whose metrics.json exists is skipped on a
 re-run."""
 
+import ctypes
 import json
 import multiprocessing
 import os
@@ -244,6 +245,26 @@ def _pool_rows(todo: list[RunSpec], out: Path, workers: int) -> Iterator[tuple[R
         todo = broken
 
 
+def _restore_malloc() -> None:
+    """Undo the MALLOC_TRIM_THRESHOLD_ that Dask's nanny gives its workers: that setting also freezes glibc's mmap
+    threshold at 128 kB, so every scan-sized array is a fresh mmap and its page faults (measured: runs ~30% slower
+    per scan). Large blocks come from the heap again, and the heap is trimmed above 64 MB."""
+    if "MALLOC_TRIM_THRESHOLD_" not in os.environ:
+        return
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+        libc.mallopt(-3, 32 << 20)  # M_MMAP_THRESHOLD
+        libc.mallopt(-1, 64 << 20)  # M_TRIM_THRESHOLD
+    except (OSError, AttributeError):  # not glibc
+        pass
+
+
+def _dask_execute(run: RunSpec, out_dir: str, threads: int, progress: bool) -> dict:
+    """execute_run as a Dask task."""
+    _restore_malloc()
+    return execute_run(run, out_dir, 0, threads, _report_progress if progress else None)
+
+
 def _report_progress(name: str, done: int, total: int) -> None:
     """Progress of a run on a Dask worker, sent to the client as an event on PROGRESS_TOPIC."""
     from distributed import get_worker
@@ -293,9 +314,8 @@ def _dask_rows(todo: list[RunSpec], out: Path, client, progress: bool) -> Iterat
         if progress:
             client.subscribe_topic(PROGRESS_TOPIC, on_event)
         per_task = _dask_run_threads(client)
-        futures = {client.submit(execute_run, r, str(out.resolve()), 0, per_task,
-                                 _report_progress if progress else None, key=f"fieldloc-eval-{r.name}-{uuid4().hex}",
-                                 pure=False): r for r in todo}
+        futures = {client.submit(_dask_execute, r, str(out.resolve()), per_task, progress,
+                                 key=f"fieldloc-eval-{r.name}-{uuid4().hex}", pure=False): r for r in todo}
         for f in dask_completed(futures):
             r = futures[f]
             try:

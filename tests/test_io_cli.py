@@ -142,3 +142,16 @@ def test_kitti_odometry_layout(tmp_path):
     with pytest.raises(FieldlocError) as e:
         open_dataset(seq)
     assert e.value.code == "CALIB_INVALID" and "calib.txt" in e.value.message
+
+
+def test_atomic_write_mode_follows_umask(tmp_path):
+    """The renamed temporary file gets the mode a plain open() would (mkstemp makes it 0600)."""
+    import os
+
+    from fieldloc.matching.atomic import atomic_write_text
+
+    atomic_write_text(tmp_path / "a.txt", "x\n")
+    umask = os.umask(0)
+    os.umask(umask)
+    assert (tmp_path / "a.txt").stat().st_mode & 0o777 == 0o666 & ~umask
+    assert (tmp_path / "a.txt").read_text() == "x\n" and len(list(tmp_path.iterdir())) == 1
