@@ -33,6 +33,7 @@ odometry:
   voxel_size: 0.8         # m, KISS-ICP voxel size (its own default for 80 m; 0.5 and 1.0 lose a turn on 3.4 m steps)
   max_range: 80.0         # m, KISS-ICP range crop
   min_range: 1.5          # m
+  max_points_per_voxel: 5 # points a voxel of KISS-ICP's local map keeps (its default 20: P2 step 52 vs 42 ms; 3 breaks)
   threads: 0              # KISS-ICP registration threads, 0: all cores (fieldloc eval sets cores / workers)
 localizer:
   lost_inlier_fraction: 0.3   # state LOST when fewer query points than this fraction are inliers

@@ -66,6 +66,7 @@ class OdometryConfig(_Section):
     voxel_size: float = 0.8
     max_range: float = 80.0
     min_range: float = 1.5
+    max_points_per_voxel: int = Field(5, ge=1)  # KISS-ICP's local map (its default: 20)
     threads: int = Field(0, ge=0)  # KISS-ICP's registration threads; 0: all cores
 
 

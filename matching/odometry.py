@@ -16,6 +16,7 @@ class KissOdometry:
         kiss.data.min_range = config.min_range
         kiss.data.deskew = True  # KISS-ICP deskews only when times are given
         kiss.mapping.voxel_size = config.voxel_size
+        kiss.mapping.max_points_per_voxel = config.max_points_per_voxel
         kiss.registration.max_num_threads = config.threads
         self._kiss = KissICP(kiss)
 
