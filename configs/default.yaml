@@ -39,6 +39,11 @@ localizer:
   lost_inlier_fraction: 0.3   # state LOST when fewer query points than this fraction are inliers
   seed_disagreement_m: 1.0    # when KISS-ICP's prediction and the track's constant velocity differ by more than this
   seed_disagreement_deg: 5.0  # ... or this, the scan is matched from both and the likelier kept (needs stamps)
+  search_below: 0.8       # a match with fewer inliers than this fraction (good ones: 0.97-0.99) triggers a wider search:
+  search_yaw_deg: 180.0   #   the prediction turned by -180..180 deg (45: 10 of 12 drop draws kept, 180: 11) in steps of
+  search_yaw_step_deg: 15.0
+  search_shift_m: 3.0     #   and moved 0 or 3 m along x or y, ranked on the coarsest level,
+  search_refine: 3        #   the best 3 matched; the likeliest match wins (0.0 turns the search off)
 motion:                   # motion models: noise of odometry between-factors and of dead reckoning
   odometry_alpha: [0.1, 0.01, 0.1, 0.01]   # alpha1..4 of the odometry model (rot from rot, rot from trans, trans from trans, trans from rot); `fieldloc calibrate motion` fits them
   velocity_alpha: [0.01, 0.01, 0.01, 0.01, 0.01, 0.01]   # alpha1..6 of the velocity model (variances per v^2, w^2)

@@ -74,6 +74,11 @@ class LocalizerConfig(_Section):
     lost_inlier_fraction: float = 0.3
     seed_disagreement_m: float = 1.0
     seed_disagreement_deg: float = 5.0
+    search_below: float = Field(0.8, ge=0.0, le=1.0)  # inlier fraction under which a wider search runs; 0: never
+    search_yaw_deg: float = Field(180.0, ge=0.0)
+    search_yaw_step_deg: float = Field(15.0, gt=0.0)
+    search_shift_m: float = Field(3.0, ge=0.0)
+    search_refine: int = Field(3, ge=1)
 
 
 def _nonnegative(n: int):

@@ -11,7 +11,8 @@ from .field import LikelihoodField
 from .matcher import MatchResult, ScanMatcher
 from .odometry import KissOdometry
 from .preprocess import clean_and_crop, voxel_centroids
-from .se3 import inverse, pose_error, se3_exp, se3_log
+from .se3 import inverse, pose_error, pose_from_xyzrpy, se3_exp, se3_log
+from .sensor import endpoint_log_likelihoods
 
 WAITING_FOR_POSE, TRACKING, LOST = "WAITING_FOR_POSE", "TRACKING", "LOST"
 
@@ -44,6 +45,7 @@ class Localizer:
         self._T_odom_lidar: np.ndarray | None = None
         self._odometry: KissOdometry | None = None
         self.odometry_restarts = 0
+        self.searches = 0  # steps whose match came from the wider search
 
     def reset(self, T_map_lidar: np.ndarray, covariance: np.ndarray | None = None) -> None:
         """(Re)start tracking: the next scan is matched from T_map_lidar, with a fresh odometry. The matcher needs
@@ -62,6 +64,21 @@ class Localizer:
             return None
         xi = se3_log(inverse(T_prev) @ self._T_map_lidar) * (stamp - self._stamp) / (self._stamp - t_prev)
         return self._T_map_lidar @ se3_exp(xi)
+
+    def _search(self, query: np.ndarray, counts: np.ndarray, T_pred: np.ndarray) -> MatchResult:
+        """A wider search around a prediction whose match fits poorly (both predictions off, e.g. in a turn after
+        a dropped scan): the yaw and x/y offsets of the config's grid, ranked by the endpoint model on the
+        coarsest level, the `search_refine` best matched coarse to fine; returns the likeliest match."""
+        c = self.config.localizer
+        yaws = np.arange(-c.search_yaw_deg, c.search_yaw_deg + 1e-9, c.search_yaw_step_deg)
+        yaws = np.radians(np.unique(np.round((yaws + 180.0) % 360.0 - 180.0, 9)))  # -180 and 180 are one
+        shifts = [(0.0, 0.0), (c.search_shift_m, 0.0), (-c.search_shift_m, 0.0), (0.0, c.search_shift_m),
+                  (0.0, -c.search_shift_m)]
+        candidates = np.array([T_pred @ pose_from_xyzrpy(dx, dy, 0.0, 0.0, 0.0, yaw) for yaw in yaws
+                               for dx, dy in shifts])
+        scores = endpoint_log_likelihoods(query, candidates, self.matcher.field.levels[0], self.config.model)
+        matches = [self.matcher.match(query, candidates[k], counts) for k in np.argsort(-scores)[:c.search_refine]]
+        return max(matches, key=lambda m: m.score)
 
     def correct(self, T_map_lidar: np.ndarray) -> None:
         """Replace the last estimate (e.g. by a fused one) without restarting the odometry: the next scan is
@@ -103,6 +120,13 @@ class Localizer:
             if alternative.score > match.score:
                 match = alternative
                 self.odometry_restarts += 1
+                self._odometry = KissOdometry(self.config.odometry)
+                T_odom_lidar = self._odometry.register(cleaned.points, times)
+        if match.inlier_fraction < self.config.localizer.search_below:
+            searched = self._search(query, counts, T_pred)
+            if searched.score > match.score:
+                match = searched
+                self.searches += 1
                 self._odometry = KissOdometry(self.config.odometry)
                 T_odom_lidar = self._odometry.register(cleaned.points, times)
         t3 = time.perf_counter()
