@@ -1,12 +1,15 @@
 """The fused tracker: a matching.Localizer whose KISS-ICP increments, scan matches and the landmark sightings
 received since the last scan go through the GTSAM smoother; the matcher is seeded from the fused pose.
 
-Sightings are taken at the next scan's pose (a 10 Hz scan stream puts them at most 0.1 s off), seen from the
-tracked lidar frame. An odometry increment that the scan match contradicts (outside the chi-square gate of both
-covariances: KISS-ICP can slip in a corridor) is kept only as a loose link and counted.
+Sightings are fused at the next scan's pose, seen from the tracked lidar frame: each is first moved from where the
+sensor was when it was taken (its message's stamp minus `landmarks.latency`) into that scan's frame, along the
+motion from the last estimate to this scan's match, interpolated in the tangent (constant velocity between scans).
+An odometry increment that the scan match contradicts (outside the chi-square gate of both covariances: KISS-ICP
+can slip in a corridor) is kept only as a loose link and counted.
 """
 
 from collections import Counter
+from dataclasses import replace
 
 import gtsam
 import numpy as np
@@ -16,7 +19,7 @@ from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.field import LikelihoodField
 from fieldloc.matching.localizer import TRACKING, WAITING_FOR_POSE, Estimate, Localizer
 from fieldloc.matching.motion import increment_covariance
-from fieldloc.matching.se3 import inverse, pose_from_xyzrpy, se3_log
+from fieldloc.matching.se3 import inverse, pose_from_xyzrpy, se3_exp, se3_log
 
 from .fusion import Fusion
 from .landmark_map import LandmarkMap, load_landmark_map
@@ -35,7 +38,7 @@ class FusedLocalizer:
         self.config = config
         self.localizer = Localizer(field, config)
         self.fusion = Fusion(config, landmark_map)
-        self._pending: list[Observation] = []
+        self._pending: list[tuple[float, list[Observation]]] = []  # (stamp, sightings) of queued messages
         self._last: Estimate | None = None
         self.odometry_rejected = 0
         self._stamp = -np.inf
@@ -64,7 +67,7 @@ class FusedLocalizer:
         elif message.stamp < self._stamp:
             rejected["OUT_OF_ORDER"] += len(message.observations)
         else:
-            self._pending.extend(message.observations)
+            self._pending.append((message.stamp, message.observations))
         return dict(rejected)
 
     def step(self, points_lidar: np.ndarray, name: str = "scan", stamp: float | None = None,
@@ -74,8 +77,15 @@ class FusedLocalizer:
         if stamp < self._stamp:
             raise FieldlocError("OUT_OF_ORDER", f"{name}: stamp {stamp} is before the last scan's {self._stamp}")
         est = self.localizer.step(points_lidar, name, stamp, times)
+        sightings = [o for _, observations in self._pending for o in observations]
         if self._last is not None:
             T_inc = inverse(self._last.T_odom_lidar) @ est.T_odom_lidar
+            if stamp > self._stamp:  # the motion since the last estimate: to this scan's match (KISS-ICP may restart)
+                motion = inverse(self._last.T_map_lidar) @ est.T_map_lidar
+                sightings = []
+                for t, observations in self._pending:
+                    a = np.clip((t - self.config.landmarks.latency - self._stamp) / (stamp - self._stamp), -1.0, 1.0)
+                    sightings += sightings_in_frame(observations, inverse(motion) @ se3_exp(a * se3_log(motion)))
             cov_inc = increment_covariance(T_inc, stamp - self._stamp, self.config.motion)
             if est.state == TRACKING and not self._odometry_agrees(T_inc, cov_inc, est):
                 self.odometry_rejected += 1
@@ -83,7 +93,7 @@ class FusedLocalizer:
             self.fusion.predict(T_inc, cov_inc, stamp)
         if est.state == TRACKING:
             self.fusion.add_match(est.T_map_lidar, est.covariance)
-        self.fusion.observe(self._pending)
+        self.fusion.observe(sightings)
         self._pending = []
         T, covariance = self.fusion.update()
         self.localizer.correct(T)
@@ -98,6 +108,22 @@ class FusedLocalizer:
         S = Ad @ self.fusion.covariance @ Ad.T + cov_inc + est.covariance
         xi = se3_log(inverse(self.fusion.T @ T_inc) @ est.T_map_lidar)
         return float(xi @ np.linalg.solve(S, xi)) <= self.config.fusion.odometry_gate_chi2
+
+
+def sightings_in_frame(observations: list[Observation], T_frame_seen: np.ndarray) -> list[Observation]:
+    """The sightings taken from sensor pose `seen`, as seen from `frame` (T_frame_seen: seen's pose in frame);
+    without an elevation a sighting is planar (its point at the sensor's height). Sigmas are kept."""
+    out = []
+    for o in observations:
+        e = 0.0 if o.elevation is None else o.elevation
+        p = T_frame_seen[:3, :3] @ (o.range * np.array([np.cos(e) * np.cos(o.bearing), np.cos(e) * np.sin(o.bearing),
+                                                        np.sin(e)])) + T_frame_seen[:3, 3]
+        if o.elevation is None:
+            out.append(replace(o, range=float(np.hypot(p[0], p[1])), bearing=float(np.arctan2(p[1], p[0]))))
+        else:
+            r = float(np.linalg.norm(p))
+            out.append(replace(o, range=r, bearing=float(np.arctan2(p[1], p[0])), elevation=float(np.arcsin(p[2] / r))))
+    return out
 
 
 def pose_from_sightings(observations: list[Observation], landmark_map: LandmarkMap | None,

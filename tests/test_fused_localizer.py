@@ -92,3 +92,30 @@ def test_localizer_falls_back_to_constant_velocity_when_kiss_slips(street):
             assert max(errors) < 0.3 and localizer.odometry_restarts >= 1, errors
         else:
             assert localizer.odometry_restarts == 0  # without stamps there is no velocity to fall back on
+
+
+def test_sightings_moved_into_the_scan_frame():
+    """A sighting taken from pose A, moved into pose B's frame, equals the sighting taken from B (planar and 3D)."""
+    from fieldloc.landmarks.fused import sightings_in_frame
+    from fieldloc.matching.se3 import pose_from_xyzrpy
+
+    landmark = np.array([12.0, 4.0, 1.5])
+    A = pose_from_xyzrpy(1.0, 0.5, 1.5, 0.0, 0.0, 0.3)
+    B = A @ pose_from_xyzrpy(1.2, 0.1, 0.0, 0.0, 0.0, 0.08)  # 0.1 s later at 12 m/s, turning
+
+    def seen(T, elevation):
+        p = inverse(T) @ np.append(landmark, 1.0)
+        if not elevation:
+            return Observation("l", float(np.hypot(p[0], p[1])), float(np.arctan2(p[1], p[0])))
+        r = float(np.linalg.norm(p[:3]))
+        return Observation("l", r, float(np.arctan2(p[1], p[0])), float(np.arcsin(p[2] / r)))
+
+    for elevation in (False, True):
+        moved = sightings_in_frame([seen(A, elevation)], inverse(B) @ A)[0]
+        direct = seen(B, elevation)
+        assert moved.range == pytest.approx(direct.range, abs=1e-9)
+        assert moved.bearing == pytest.approx(direct.bearing, abs=1e-12)
+        assert moved.id == "l" and (moved.elevation is None) == (not elevation)
+        if elevation:
+            assert moved.elevation == pytest.approx(direct.elevation, abs=1e-12)
+    assert abs(seen(A, False).bearing - seen(B, False).bearing) > 0.05  # the motion matters
