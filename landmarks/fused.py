@@ -77,15 +77,9 @@ class FusedLocalizer:
         if stamp < self._stamp:
             raise FieldlocError("OUT_OF_ORDER", f"{name}: stamp {stamp} is before the last scan's {self._stamp}")
         est = self.localizer.step(points_lidar, name, stamp, times)
-        sightings = [o for _, observations in self._pending for o in observations]
+        sightings = self._sightings_at(stamp, est.T_map_lidar)
         if self._last is not None:
             T_inc = inverse(self._last.T_odom_lidar) @ est.T_odom_lidar
-            if stamp > self._stamp:  # the motion since the last estimate: to this scan's match (KISS-ICP may restart)
-                motion = inverse(self._last.T_map_lidar) @ est.T_map_lidar
-                sightings = []
-                for t, observations in self._pending:
-                    a = np.clip((t - self.config.landmarks.latency - self._stamp) / (stamp - self._stamp), -1.0, 1.0)
-                    sightings += sightings_in_frame(observations, inverse(motion) @ se3_exp(a * se3_log(motion)))
             cov_inc = increment_covariance(T_inc, stamp - self._stamp, self.config.motion)
             if est.state == TRACKING and not self._odometry_agrees(T_inc, cov_inc, est):
                 self.odometry_rejected += 1
@@ -101,6 +95,19 @@ class FusedLocalizer:
         est.T_map_lidar, est.covariance = T, covariance
         return est
 
+
+    def _sightings_at(self, stamp: float, T_map_lidar: np.ndarray) -> list[Observation]:
+        """The queued sightings moved into the frame of the scan at `stamp` matched at T_map_lidar, each from
+        where it was taken, at constant velocity from the last estimate (not KISS-ICP's increment: it may have
+        restarted); as they are before the first scan."""
+        if self._last is None or not stamp > self._stamp:
+            return [o for _, observations in self._pending for o in observations]
+        motion = inverse(self._last.T_map_lidar) @ T_map_lidar
+        moved = []
+        for t, observations in self._pending:
+            a = np.clip((t - self.config.landmarks.latency - self._stamp) / (stamp - self._stamp), -1.0, 1.0)
+            moved += sightings_in_frame(observations, inverse(motion) @ se3_exp(a * se3_log(motion)))
+        return moved
 
     def _odometry_agrees(self, T_inc: np.ndarray, cov_inc: np.ndarray, est: Estimate) -> bool:
         """Whether the match lies within the chi-square gate of the odometry's prediction (both uncertain)."""

@@ -80,6 +80,11 @@ class Localizer:
         matches = [self.matcher.match(query, candidates[k], counts) for k in np.argsort(-scores)[:c.search_refine]]
         return max(matches, key=lambda m: m.score)
 
+    def _restart_odometry(self, points: np.ndarray, times: np.ndarray | None) -> np.ndarray:
+        """A fresh KISS-ICP from this scan (its prediction was dropped for another); returns its T_odom_lidar."""
+        self._odometry = KissOdometry(self.config.odometry)
+        return self._odometry.register(points, times)
+
     def correct(self, T_map_lidar: np.ndarray) -> None:
         """Replace the last estimate (e.g. by a fused one) without restarting the odometry: the next scan is
         predicted from it."""
@@ -120,15 +125,13 @@ class Localizer:
             if alternative.score > match.score:
                 match = alternative
                 self.odometry_restarts += 1
-                self._odometry = KissOdometry(self.config.odometry)
-                T_odom_lidar = self._odometry.register(cleaned.points, times)
+                T_odom_lidar = self._restart_odometry(cleaned.points, times)
         if match.inlier_fraction < self.config.localizer.search_below:
             searched = self._search(query, counts, T_pred)
             if searched.score > match.score:
                 match = searched
                 self.searches += 1
-                self._odometry = KissOdometry(self.config.odometry)
-                T_odom_lidar = self._odometry.register(cleaned.points, times)
+                T_odom_lidar = self._restart_odometry(cleaned.points, times)
         t3 = time.perf_counter()
         self._previous = (self._T_map_lidar if self._T_odom_lidar is not None else None, self._stamp)
         self._stamp = stamp

@@ -107,6 +107,13 @@ def _kitti_odometry_poses(root: Path, path: Path) -> list[np.ndarray] | None:
     return [Tr_inv @ T @ Tr for T in read_kitti_poses(path)]
 
 
+def is_dataset(path: Path) -> bool:
+    """Whether `path` looks like a dataset open_dataset reads: a folder with scans/ or velodyne/, or a bag."""
+    from .bags import is_bag
+
+    return is_bag(path) or (path / "scans").is_dir() or (path / "velodyne").is_dir()
+
+
 def open_dataset(root: str | Path, topic: str | None = None,
                  groundtruth: str | Path | None = None) -> "Dataset | BagDataset":
     """Open a KITTI-like folder, or a KITTI odometry sequence folder (with velodyne/); a poses or times file whose

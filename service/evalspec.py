@@ -14,6 +14,7 @@ from fieldloc.matching.config import Config
 from fieldloc.matching.errors import FieldlocError
 
 from .bags import is_bag
+from .dataset import is_dataset
 
 RUN_KEYS = {"name", "dataset", "topic", "groundtruth", "map", "config", "localize", "initial_pose"}
 MAP_KEYS = {"file", "every", "offset"}
@@ -131,7 +132,7 @@ def load_spec(path: str | Path) -> list[RunSpec]:
         names.add(name)
         dataset = _expand(str(run["dataset"]), base)
         bag = is_bag(Path(dataset))
-        if not bag and not (Path(dataset) / "scans").is_dir() and not (Path(dataset) / "velodyne").is_dir():
+        if not is_dataset(Path(dataset)):
             raise doc.error(f"{w}.dataset", f"{dataset}: no such dataset (a folder with scans/ or velodyne/, "
                                             "a .bag, .mcap, .db3 or rosbag2 folder)")
         topic, groundtruth = run.get("topic"), run.get("groundtruth")
