@@ -135,8 +135,8 @@ def sightings_in_frame(observations: list[Observation], T_frame_seen: np.ndarray
 
 def pose_from_sightings(observations: list[Observation], landmark_map: LandmarkMap | None,
                         config: Config) -> tuple[np.ndarray, np.ndarray] | None:
-    """A level pose (T_map_base at the landmarks' mean height) and its (6, 6) covariance from the bearings of three or more
-    sightings of known landmarks, or None when they do not fix it (too few, degenerate, or inconsistent)."""
+    """A level pose (T_map_base at the landmarks' mean height) and its (6, 6) covariance from the bearings of three
+    or more sightings of known landmarks, or None when they do not fix it (too few, degenerate, or inconsistent)."""
     if landmark_map is None:
         return None
     rows = [(landmark_map.index(o.id), o.bearing) for o in observations if o.id is not None]
