@@ -95,6 +95,7 @@ service:
   log_interval: 5.0       # s between the service's per-robot log lines (rate, latency, state)
   max_robots: 64          # messages naming further robots are logged and ignored
   inbox: 32               # initial poses and landmark messages queued per robot at most (more are dropped, counted)
-  workers: 2              # threads that take ready robots in turn; a slow robot holds one of them at most
+  workers: 2              # with processes 0: threads that take ready robots in turn (a slow robot holds one at most)
+  processes: 2            # child processes holding the trackers, robots spread over them (4 robots: 66-71% vs 83% dropped)
 robot:
   T_base_lidar: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]  # x y z (m) roll pitch yaw (deg) of the lidar in the base frame

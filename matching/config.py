@@ -154,7 +154,8 @@ class ServiceConfig(_Section):
     log_interval: float = 5.0
     max_robots: int = 64
     inbox: int = 32
-    workers: int = 2
+    workers: int = Field(2, ge=1)  # threads taking ready robots in turn (with processes: one per process)
+    processes: int = Field(2, ge=0)  # >0: the trackers live in this many child processes, robots spread over them
 
 
 class RobotConfig(_Section):
@@ -205,3 +206,10 @@ def load_config(path: str | Path | None = None) -> Config:
 def config_to_yaml(config: Config) -> str:
     """The configuration as YAML (for writing a fitted or effective config)."""
     return yaml.safe_dump(config.model_dump(), sort_keys=False)
+
+
+def with_odometry_threads(config: Config, threads: int) -> Config:
+    """`config` with KISS-ICP's threads set to `threads` (> 0) where it leaves them at 0 (all cores)."""
+    if threads <= 0 or config.odometry.threads != 0:
+        return config
+    return config.model_copy(update={"odometry": config.odometry.model_copy(update={"threads": threads})})

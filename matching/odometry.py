@@ -1,5 +1,7 @@
 """The odometry seed: KISS-ICP on the incoming scans, T_odom_lidar per scan."""
 
+import os
+
 import numpy as np
 from kiss_icp.config import KISSConfig
 from kiss_icp.kiss_icp import KissICP
@@ -28,3 +30,8 @@ class KissOdometry:
             stamps = (times - times.min()) / np.ptp(times)  # KISS-ICP wants them normalised to [0, 1]
         self._kiss.register_frame(np.asarray(points_lidar, dtype=np.float64), stamps)
         return self._kiss.last_pose.copy()
+
+
+def threads_per_worker(workers: int) -> int:
+    """KISS-ICP threads for each of `workers` trackers sharing this machine's cores (0: all cores, for one)."""
+    return 0 if workers <= 1 else max(1, (os.cpu_count() or 1) // workers)

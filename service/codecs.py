@@ -4,6 +4,7 @@ the JSON of status and landmark messages, key expressions, and the one covarianc
 import json
 import math
 import re
+import struct
 from dataclasses import dataclass
 
 import numpy as np
@@ -45,6 +46,15 @@ def stamp_to_time(stamp: float) -> tuple[int, int]:
 def time_to_stamp(sec: int, nanosec: int) -> float:
     """Seconds of a builtin_interfaces/Time."""
     return sec + nanosec * 1e-9
+
+
+def peek_stamp(payload: bytes) -> float | None:
+    """The header stamp of a little-endian CDR message with a std_msgs/Header first (PointCloud2, pose), read
+    without decoding the rest: for answering an input whose decoding failed elsewhere. None if it has none."""
+    if len(payload) < 12 or payload[0] != 0 or payload[1] != 1:
+        return None
+    sec, nanosec = struct.unpack_from("<iI", payload, 4)
+    return time_to_stamp(sec, nanosec)
 
 
 def _header(sec: int, nanosec: int, frame_id: str):

@@ -18,7 +18,7 @@ from fieldloc.matching.se3 import pose_error
 from .client import Client
 from .dataset import Dataset, dataset_map, open_dataset
 from .replay import Answer, Recorder, replay_robots, summarize
-from .server import Server, map_info, warm_up
+from .server import Server, map_info
 from .session import free_port, open_session, zenoh_config
 
 
@@ -61,7 +61,6 @@ def run_demo(config: Config, dataset: Path | None, n_scans: int, echo: Callable,
     """Start the service, let `robots` robots replay the odd scans against the map of the even ones (from the
     first one's ground truth) at `rate` Hz, print every answer and a summary."""
     field, map_points, queries = _synthetic(config, n_scans, echo) if dataset is None else _dataset(config, dataset, echo)
-    warm_up(field, config, map_points)
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     names = [f"robot{k}" for k in range(robots)]
     lock = threading.Lock()
@@ -78,7 +77,7 @@ def run_demo(config: Config, dataset: Path | None, n_scans: int, echo: Callable,
             echo(line)
 
     with open_session(zenoh_config("peer", listen=[endpoint])) as session, \
-            Server(session, field, config, map_info(map_points, field)):
+            Server(session, field, config, map_info(map_points, field), map_points):
         echo(f"service: embedded peer on {endpoint}; {robots} robot(s) at {rate:g} Hz, each its own Zenoh session")
         clients = [Client(endpoint, robot=name, prefix=config.service.prefix) for name in names]
         try:

@@ -21,6 +21,7 @@ from tqdm import tqdm
 
 from fieldloc.matching.atomic import atomic_write_text
 from fieldloc.matching.errors import FieldlocError
+from fieldloc.matching.odometry import threads_per_worker
 
 from .bench import DIVERGED_M, SUCCESS_DEG, SUCCESS_M
 from .evalspec import RunSpec
@@ -139,7 +140,7 @@ def execute_run(run: RunSpec, out_dir: str, position: int = 1, threads: int = 0,
     `progress(name, done, total)` replaces the tqdm bar at `position`. Returns the report row; an error is a
     failed row, never an exception."""
     from fieldloc.landmarks.fused import make_localizer
-    from fieldloc.matching.config import Config, config_to_yaml
+    from fieldloc.matching.config import Config, config_to_yaml, with_odometry_threads
     from fieldloc.matching.fieldcache import load_field
     from fieldloc.matching.maps import load_map
     from fieldloc.matching.se3 import pose_from_xyzrpy
@@ -150,8 +151,7 @@ def execute_run(run: RunSpec, out_dir: str, position: int = 1, threads: int = 0,
     t_start = time.perf_counter()
     try:
         cfg = Config.model_validate(run.config)
-        if threads > 0 and cfg.odometry.threads == 0:
-            cfg = cfg.model_copy(update={"odometry": cfg.odometry.model_copy(update={"threads": threads})})
+        cfg = with_odometry_threads(cfg, threads)
         atomic_write_text(folder / "config.yaml", config_to_yaml(cfg))
         ds = open_dataset(run.dataset, run.topic, run.groundtruth)
         selected = list(range(run.offset, len(ds), run.every))
@@ -214,11 +214,6 @@ def finished_row(out: Path, name: str) -> dict | None:
     return {"name": name, "status": "ok", "error": None, **{k: data.get(k) for k in TABLE_KEYS}}
 
 
-def run_threads(workers: int) -> int:
-    """KISS-ICP threads per run when `workers` runs share this machine's cores (0: all cores, for one worker)."""
-    return 0 if workers <= 1 else max(1, (os.cpu_count() or 1) // workers)
-
-
 def _pool_rows(todo: list[RunSpec], out: Path, workers: int) -> Iterator[tuple[RunSpec, dict]]:
     """(run, row) as the runs finish in a local pool; a run whose worker process dies is retried once in a fresh
     pool, then reported failed."""
@@ -228,7 +223,7 @@ def _pool_rows(todo: list[RunSpec], out: Path, workers: int) -> Iterator[tuple[R
             return
         broken = []
         with ProcessPoolExecutor(max_workers=max(1, min(workers, len(todo))), mp_context=ctx) as pool:
-            futures = {pool.submit(execute_run, r, str(out), 1 + k % workers, run_threads(workers)): r
+            futures = {pool.submit(execute_run, r, str(out), 1 + k % workers, threads_per_worker(workers)): r
                        for k, r in enumerate(todo)}
             for f in as_completed(futures):
                 r = futures[f]

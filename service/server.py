@@ -1,6 +1,7 @@
-"""The localisation service: one Zenoh session, one shared likelihood field, per robot a tracker (made by
-landmarks.make_localizer from the config), a latest-only scan slot and counters, and a few worker threads that take
-the robots in turn. Zenoh callbacks only hand payloads over; decoding and tracking run in the workers."""
+"""The localisation service: one Zenoh session, one shared likelihood field, per robot a latest-only scan slot,
+an inbox, counters and a track (service/track.py) in one of the server's lanes (service/trackers.py: this process or
+a tracker process), and worker threads that take the robots in turn. Zenoh callbacks only hand payloads over;
+decoding and tracking run in the lanes."""
 
 import json
 import logging
@@ -11,23 +12,19 @@ from collections import Counter, deque
 from pathlib import Path
 from typing import Callable
 
-import gtsam
 import numpy as np
 import zenoh
 
-from fieldloc.landmarks import make_localizer
-from fieldloc.landmarks.observations import parse_landmark_message
 from fieldloc.matching.config import Config
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.field import LikelihoodField
 from fieldloc.matching.fieldcache import load_field
-from fieldloc.matching.localizer import WAITING_FOR_POSE
 from fieldloc.matching.maps import load_map
-from fieldloc.matching.se3 import inverse, pose_from_xyzrpy
 
-from .codecs import (check_robot_id, covariance_from_ros, covariance_to_ros, decode_json, decode_pose, decode_scan,
-                     encode_json, encode_pose, encode_scan, key)
+from .codecs import check_robot_id, encode_json, key, peek_stamp
 from .session import endpoints, open_session
+from .track import Outcome, warm_up_scan
+from .trackers import LocalTracks, TrackerProcess
 
 log = logging.getLogger("fieldloc")
 
@@ -45,55 +42,27 @@ def map_info(points_map: np.ndarray, field: LikelihoodField) -> dict:
             "field_bytes": int(field.nbytes)}
 
 
-def lidar_to_base(T_map_lidar: np.ndarray, cov_lidar: np.ndarray,
-                  T_base_lidar: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(T_map_base, its (6, 6) GTSAM-order covariance) from T_map_lidar's: Σ_base = Ad Σ Adᵀ, Ad the adjoint of
-    T_base_lidar. With inverse(T_base_lidar) it goes back from base to lidar."""
-    Ad = gtsam.Pose3(T_base_lidar).AdjointMap()
-    return T_map_lidar @ inverse(T_base_lidar), Ad @ cov_lidar @ Ad.T
-
-
-def warm_up(field: LikelihoodField, config: Config, points_map: np.ndarray) -> float:
-    """Run a throwaway tracker over a piece of the map, so the first robot's first scans do not pay for loading
-    compiled kernels; returns the seconds it took."""
-    t0 = time.perf_counter()
-    T = np.eye(4)
-    T[:3, 3] = points_map[len(points_map) // 2] + [0.0, 0.0, 1.5]
-    near = points_map[np.linalg.norm(points_map - T[:3, 3], axis=1) < config.preprocess.max_range / 2]
-    scan = (near[:: max(1, len(near) // 20_000)] - T[:3, 3]).astype(np.float32)
-    decode_scan(encode_scan(scan, 0.0))  # rosbags builds its (de)serialisers on first use
-    decode_pose(encode_pose(T, np.eye(6), 0.0))
-    tracker = make_localizer(field, config)
-    tracker.reset(T)
-    for k in range(2):  # the odometry registers from the second scan on
-        try:
-            tracker.step(scan, name="warm-up", stamp=0.1 * k)
-        except FieldlocError as e:  # a map too small to make a scan of: nothing to warm up
-            log.info("warm-up skipped: %s", e)
-            break
-    return time.perf_counter() - t0
-
-
 def _number(value) -> float | None:
     return float(value) if value is not None and np.isfinite(value) else None
 
 
 class Robot:
-    """One robot: its tracker, a latest-only slot for scans, a bounded inbox for initial poses and landmarks, and
-    its counters. The server's workers take its inputs one at a time (never two workers on one robot)."""
+    """One robot: a latest-only slot for scans, a bounded inbox for initial poses and landmarks, its counters and
+    publishers. Its track lives in one of the server's lanes (`lane`); the server's workers take its inputs one at
+    a time (never two workers on one robot)."""
 
-    def __init__(self, robot: str, server: "Server"):
-        self.robot, self.server = robot, server
+    def __init__(self, robot: str, server: "Server", lane: int):
+        self.robot, self.server, self.lane = robot, server, lane
         self.counts = Counter(scans_received=0, scans_processed=0, scans_dropped=0, scans_rejected=0,
                               messages_rejected=0, messages_dropped=0)
         self.landmarks_rejected: Counter = Counter()
         self.last_status: dict | None = None
         self.latencies: deque = deque(maxlen=1000)  # (monotonic s, latency ms) of processed scans, for the log
-        self.tracker = None  # made, with the publishers, by the first worker that takes this robot
+        self.state = "starting"  # the track's state after the robot's last input
+        self.started = False  # publishers declared, by the first worker that takes this robot
         self.scheduled = False  # in the server's ready queue or being worked on
         self._scan = None  # (payload, receipt time): the newest scan not yet taken
         self._inbox: deque = deque()
-        self._last_stamp: float | None = None
 
     # ---- under the server's lock ----
 
@@ -123,84 +92,51 @@ class Robot:
 
     def start(self) -> None:
         session, prefix = self.server.session, self.server.prefix
-        self.tracker = make_localizer(self.server.field, self.server.config)
         self._pose_pub = session.declare_publisher(key(prefix, self.robot, "pose"), **POSE_QOS)
         self._status_pub = session.declare_publisher(key(prefix, self.robot, "status"), **STATUS_QOS)
+        self.started = True
 
     def close(self) -> None:
-        if self.tracker is not None:
+        if self.started:
             self._pose_pub.undeclare()
             self._status_pub.undeclare()
 
     def handle(self, kind: str, payload: zenoh.ZBytes, t_received: float) -> None:
-        """Process one input; every failure becomes one error status, so an accepted scan is always answered."""
-        name = f"{self.robot}/{kind}"
-        try:
-            if kind == "scan":
-                self._process_scan(payload.to_bytes(), name, t_received)
-            elif kind == "initialpose":
-                self._process_initial_pose(payload.to_bytes(), name)
-            else:
-                self._process_landmarks(payload.to_bytes(), name)
-        except FieldlocError as e:
-            self._reject(kind, e, None)
-        except Exception as e:  # a bug or a library failure must not kill the robot's worker: report it, go on
-            log.exception("%s: internal error", name)
-            self._reject(kind, FieldlocError("INTERNAL_ERROR", f"{name}: {type(e).__name__}: {e}"), None)
-
-    def _process_scan(self, payload: bytes, name: str, t_received: float) -> None:
+        """Process one input in the robot's lane and publish its answer: a processed scan gets a pose and a status,
+        every failure one error status, so an accepted scan is always answered."""
         wait_ms = (time.monotonic() - t_received) * 1e3  # in the slot, while this robot's previous input ran
-        scan = decode_scan(payload, name, self.server.config.preprocess.max_points)
-        stamp = scan.stamp
+        data = payload.to_bytes()
         try:
-            if self._last_stamp is not None and stamp <= self._last_stamp:
-                raise FieldlocError("STAMP_BACKWARDS", f"{name}: stamp {stamp:.9f} s is not after "
-                                                       f"{self._last_stamp:.9f} s")
-            self._last_stamp = stamp
-            if self.tracker.state == WAITING_FOR_POSE:
-                raise FieldlocError("NO_INITIAL_POSE", f"{name}: no initial pose yet; publish one to "
-                                                       f"{key(self.server.prefix, self.robot, 'initialpose')}")
-            est = self.tracker.step(scan.points, name=name, stamp=stamp, times=scan.times)
-        except FieldlocError as e:  # answered with the scan's stamp, so the robot knows which scan failed
-            self._reject("scan", e, stamp)
-            return
-        T_map_base, cov_base = lidar_to_base(est.T_map_lidar, est.covariance, self.server.T_base_lidar)
-        pose = encode_pose(T_map_base, covariance_to_ros(T_map_base[:3, :3], cov_base), (scan.sec, scan.nanosec))
-        latency_ms = (time.monotonic() - t_received) * 1e3
-        self._pose_pub.put(pose)
-        with self.server.lock:
-            self.counts["scans_processed"] += 1
-        self.latencies.append((time.monotonic(), latency_ms))
-        self._publish_status("scan", stamp, None, est.match.score, est.match.inlier_fraction, latency_ms, est.step_ms,
-                             wait_ms)
-
-    def _process_initial_pose(self, payload: bytes, name: str) -> None:
-        pose = decode_pose(payload, name)
-        if pose.frame_id not in ("map", ""):
-            raise FieldlocError("POSE_FRAME", f"{name}: frame_id {pose.frame_id!r}, expected 'map'")
-        cov_base = covariance_from_ros(pose.T[:3, :3], pose.covariance)
-        T_map_lidar, cov_lidar = lidar_to_base(pose.T, cov_base, inverse(self.server.T_base_lidar))
-        self.tracker.reset(T_map_lidar, cov_lidar)
-        self._last_stamp = None  # a new run may replay earlier stamps
-        self._publish_status("initialpose", pose.stamp)
-
-    def _process_landmarks(self, payload: bytes, name: str) -> None:
-        message = parse_landmark_message(decode_json(payload, "LANDMARKS_INVALID", name), name)
-        if not hasattr(self.tracker, "add_landmarks"):
-            raise FieldlocError("LANDMARKS_UNUSED", f"{name}: landmarks need the fused tracker (config fusion)")
-        self.landmarks_rejected.update(self.tracker.add_landmarks(message))
-
-    def _reject(self, kind: str, error: FieldlocError, stamp: float | None) -> None:
-        with self.server.lock:
-            self.counts["scans_rejected" if kind == "scan" else "messages_rejected"] += 1
-        self._publish_status(kind, stamp, {"code": error.code, "message": error.message})
+            outcome = self.server.lanes[self.lane].handle(self.robot, kind, data)
+        except Exception as e:  # a bug must not kill the robot's worker: report it, go on
+            log.exception("%s/%s: internal error", self.robot, kind)
+            outcome = Outcome(self.state, error={"code": "INTERNAL_ERROR",
+                                                 "message": f"{self.robot}/{kind}: {type(e).__name__}: {e}"})
+        if kind == "scan" and outcome.error is not None and outcome.error["code"] in ("TRACKER_DIED", "INTERNAL_ERROR"):
+            outcome.stamp = outcome.stamp if outcome.stamp is not None else peek_stamp(data)  # failed undecoded
+        self.state = outcome.state
+        self.landmarks_rejected.update(outcome.landmarks_rejected)
+        if outcome.error is not None:
+            with self.server.lock:
+                self.counts["scans_rejected" if kind == "scan" else "messages_rejected"] += 1
+            self._publish_status(kind, outcome.stamp, outcome.error)
+        elif outcome.pose is not None:
+            latency_ms = (time.monotonic() - t_received) * 1e3
+            self._pose_pub.put(outcome.pose)
+            with self.server.lock:
+                self.counts["scans_processed"] += 1
+            self.latencies.append((time.monotonic(), latency_ms))
+            self._publish_status(kind, outcome.stamp, None, outcome.score, outcome.inlier_fraction, latency_ms,
+                                 outcome.step_ms, wait_ms)
+        elif kind == "initialpose":
+            self._publish_status(kind, outcome.stamp)
 
     def _publish_status(self, kind: str, stamp: float | None, error: dict | None = None, score=None,
                         inlier_fraction=None, latency_ms=None, step_ms=None, wait_ms=None) -> None:
         """The status JSON; all but the state and counters describe the input it answers (`input`, `stamp`)."""
         with self.server.lock:
             counts = dict(self.counts)
-        status = {"robot": self.robot, "state": self.tracker.state, "input": kind, "stamp": stamp,
+        status = {"robot": self.robot, "state": self.state, "input": kind, "stamp": stamp,
                   "score": _number(score), "inlier_fraction": _number(inlier_fraction),
                   "latency_ms": _number(latency_ms), "step_ms": _number(step_ms), "wait_ms": _number(wait_ms),
                   **counts, "last_error": error}
@@ -213,24 +149,43 @@ class Robot:
 class Server:
     """Serves any number of robots over one Zenoh session against one likelihood field; use as a context manager.
 
-    `service.workers` threads take ready robots in turn (round robin), one input at a time, so a robot never
-    waits behind another robot's backlog and a slow robot holds at most one worker."""
+    The robots' tracks live in lanes: with `service.processes` 0 one lane in this process, worked by
+    `service.workers` threads; else one tracker process per lane, each worked by one thread, and a new robot joins
+    the lane with the fewest robots. A lane's workers take its ready robots in turn (round robin), one input at a
+    time, so a robot never waits behind another robot's backlog and a slow robot holds at most one worker.
+    `warm_up_points` (the map's points) warms every lane up before the first input."""
 
     TOPICS = ("scan", "initialpose", "landmarks")
 
-    def __init__(self, session: zenoh.Session, field: LikelihoodField, config: Config, info: dict):
-        self.session, self.field, self.config, self.info = session, field, config, info
+    def __init__(self, session: zenoh.Session, field: LikelihoodField, config: Config, info: dict,
+                 warm_up_points: np.ndarray | None = None):
+        self.session, self.config, self.info = session, config, info
         self.prefix = config.service.prefix
-        x, y, z, roll, pitch, yaw = config.robot.T_base_lidar
-        self.T_base_lidar = pose_from_xyzrpy(x, y, z, *np.radians([roll, pitch, yaw]))
+        warm = warm_up_scan(warm_up_points, config) if warm_up_points is not None else None
+        t0 = time.perf_counter()
+        n = config.service.processes
+        if n:
+            self.lanes = [TrackerProcess(k, field, config, warm) for k in range(n)]
+            for lane in self.lanes:
+                lane.ready()
+            workers = list(range(n))
+            log.info("%d tracker processes (pids %s) ready in %.1f s", n, ", ".join(str(p.pid) for p in self.lanes),
+                     time.perf_counter() - t0)
+        else:
+            self.lanes = [LocalTracks(field, config)]
+            if warm is not None:
+                self.lanes[0].warm_up(*warm)
+            workers = [0] * config.service.workers
+            if warm is not None:
+                log.info("warmed up in %.1f s", time.perf_counter() - t0)
         self.robots: dict[str, Robot] = {}
         self.invalid_ids: Counter = Counter()
-        self.lock = threading.Lock()  # guards robots, their slots, inboxes and counters, and the ready queue
-        self._ready_cond = threading.Condition(self.lock)
-        self._ready: deque[Robot] = deque()
+        self.lock = threading.Lock()  # guards robots, their slots, inboxes and counters, and the ready queues
+        self._ready = [deque() for _ in self.lanes]  # per lane, the robots with input waiting
+        self._ready_cond = [threading.Condition(self.lock) for _ in self.lanes]
         self._stopped = threading.Event()
-        self._threads = [threading.Thread(target=self._work, name=f"fieldloc-worker-{k}", daemon=True)
-                         for k in range(config.service.workers)]
+        self._threads = [threading.Thread(target=self._work, args=(lane,), name=f"fieldloc-worker-{k}", daemon=True)
+                         for k, lane in enumerate(workers)]
         self._threads.append(threading.Thread(target=self._log_loop, name="fieldloc-log", daemon=True))
         for t in self._threads:
             t.start()
@@ -247,37 +202,41 @@ class Server:
         self.close()
 
     def close(self) -> None:
-        """Stop taking input, let the workers finish the inputs they hold, stop the log."""
+        """Stop taking input, let the workers finish the inputs they hold, stop the log and the lanes."""
         for d in self._declared:
             d.undeclare()
         self._declared = []
         with self.lock:
             self._stopped.set()
-            self._ready_cond.notify_all()
+            for cond in self._ready_cond:
+                cond.notify_all()
         for t in self._threads:
             t.join()
         for robot in self.robots.values():
             robot.close()
+        for lane in self.lanes:
+            lane.close()
 
     # ---- the workers ----
 
-    def _work(self) -> None:
+    def _work(self, lane: int) -> None:
+        ready, cond = self._ready[lane], self._ready_cond[lane]
         while True:
             with self.lock:
-                while not self._ready and not self._stopped.is_set():
-                    self._ready_cond.wait()
+                while not ready and not self._stopped.is_set():
+                    cond.wait()
                 if self._stopped.is_set():
                     return
-                robot = self._ready.popleft()
+                robot = ready.popleft()
                 kind, payload, t_received = robot.take()
-            if robot.tracker is None:
+            if not robot.started:
                 robot.start()
             robot.handle(kind, payload, t_received)
             with self.lock:
                 robot.scheduled = robot.pending()
                 if robot.scheduled:  # to the back of the queue: robots take turns
-                    self._ready.append(robot)
-                    self._ready_cond.notify()
+                    ready.append(robot)
+                    cond.notify()
 
     # ---- Zenoh callbacks: hand over, never work ----
 
@@ -296,8 +255,10 @@ class Server:
             if self.invalid_ids[robot_id] in (1, 10, 100) or self.invalid_ids[robot_id] % 1000 == 0:
                 log.warning("%s (%d messages so far, ignored)", e, self.invalid_ids[robot_id])
             return None
-        robot = self.robots[robot_id] = Robot(robot_id, self)
-        log.info("robot %s: first message", robot_id)
+        members = Counter(r.lane for r in self.robots.values())
+        lane = min(range(len(self.lanes)), key=lambda k: members[k])
+        robot = self.robots[robot_id] = Robot(robot_id, self, lane)
+        log.info("robot %s: first message%s", robot_id, f"; tracker process {lane}" if len(self.lanes) > 1 else "")
         return robot
 
     def _callback(self, topic: str):
@@ -310,8 +271,8 @@ class Server:
                 robot.offer(topic, sample.payload, t_received)
                 if not robot.scheduled:
                     robot.scheduled = True
-                    self._ready.append(robot)
-                    self._ready_cond.notify()
+                    self._ready[robot.lane].append(robot)
+                    self._ready_cond[robot.lane].notify()
         return on_sample
 
     def _reply_map_info(self, query: zenoh.Query) -> None:
@@ -348,7 +309,7 @@ class Server:
                        if recent else "no poses")
                 c = dict(robot.counts)
                 log.info("robot %s: %.1f Hz, %s, %s; received %d, processed %d, dropped %d, rejected %d", robot_id,
-                         len(recent) / interval, lat, robot.tracker.state if robot.tracker else "starting",
+                         len(recent) / interval, lat, robot.state,
                          c["scans_received"], c["scans_processed"], c["scans_dropped"], c["scans_rejected"])
 
 def serve(map_file: Path, config: Config, zconfig: zenoh.Config, echo: Callable[[str], None]) -> None:
@@ -357,11 +318,10 @@ def serve(map_file: Path, config: Config, zconfig: zenoh.Config, echo: Callable[
     points = load_map(map_file)
     echo(f"{map_file}: {len(points)} points; field {'loaded' if info['cached'] else 'built'} in "
          f"{info['seconds']:.1f} s ({info['cache']}), {field.nbytes / 1e6:.1f} MB")
-    log.info("warmed up in %.1f s", warm_up(field, config, points))
     stop = threading.Event()
     previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
-        with open_session(zconfig) as session, Server(session, field, config, map_info(points, field)):
+        with open_session(zconfig) as session, Server(session, field, config, map_info(points, field), points):
             mode = json.loads(zconfig.get_json("mode"))
             echo(f"fieldloc service ({mode}) listening on {', '.join(endpoints(zconfig, 'listen')) or 'nothing'}"
                  f"{'; connecting to ' + ', '.join(endpoints(zconfig, 'connect')) if endpoints(zconfig, 'connect') else ''}"

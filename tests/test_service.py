@@ -189,8 +189,10 @@ def test_every_bad_input_gets_a_code_and_the_service_goes_on(street, caplog):
         assert sum(s["input"] == "scan" for s in statuses) == 12 and len(raw.samples) == 2
 
 
-def test_robots_at_once_and_latest_only(street):
-    with service(street) as (endpoint, server), ExitStack() as stack:
+@pytest.mark.parametrize("processes", [0, 2])  # the trackers in the service's process, or in two children
+def test_robots_at_once_and_latest_only(street, processes):
+    config = Config.model_validate({"service": {"processes": processes}})
+    with service(street, config) as (endpoint, server), ExitStack() as stack:
         clients = {name: stack.enter_context(Client(endpoint, robot=name)) for name in ("a", "b", "c")}
         recorders = {name: Recorder(c) for name, c in clients.items()}
         c_statuses = []
@@ -227,6 +229,47 @@ def test_robots_at_once_and_latest_only(street):
         assert c["stamp"] == pytest.approx(100.11)  # the newest scan is never the one dropped
         scan_statuses = [s for s in c_statuses if s["input"] == "scan"]
         assert len(scan_statuses) == c["scans_processed"] == 12 - c["scans_dropped"]  # one answer each
+    assert not [t for t in threading.enumerate() if t.name.startswith("fieldloc-")]
+
+
+def test_tracker_processes_and_one_dying(street):
+    """service.processes 2: two robots tracked in two child processes; killing one child answers that robot's
+    next scan TRACKER_DIED, restarts the child (the robot needs an initial pose again) and leaves the other alone."""
+    config = Config.model_validate({"service": {"processes": 2}})
+    with service(street, config) as (endpoint, server), ExitStack() as stack:
+        clients = {n: stack.enter_context(Client(endpoint, robot=n)) for n in ("a", "b")}
+        statuses = {n: [] for n in clients}
+        for n, c in clients.items():
+            c.on_status(statuses[n].append)
+        clients["a"].wait_for_service()
+        assert len({lane.pid for lane in server.lanes}) == 2
+
+        def send(n, i, stamp, expect):
+            count = len(statuses[n])
+            clients[n].publish_scan(street.scans[i], stamp)
+            wait_for(lambda: len(statuses[n]) > count)
+            s = statuses[n][-1]
+            assert (s["last_error"] or {}).get("code") == expect and s["stamp"] == pytest.approx(stamp), s
+            return s
+
+        for n, first in (("a", 1), ("b", 2)):
+            clients[n].set_initial_pose(street.poses[first])
+            wait_for(lambda: statuses[n] and statuses[n][-1]["state"] == "TRACKING")
+            for k, i in enumerate(range(first, 12, 2)):
+                send(n, i, 1.0 + k, None)
+        assert {server.robots["a"].lane, server.robots["b"].lane} == {0, 1}
+        lane = server.lanes[server.robots["a"].lane]
+        old_pid = lane.pid
+        os.kill(old_pid, signal.SIGKILL)
+        died = send("a", 5, 10.0, "TRACKER_DIED")
+        assert died["state"] == "WAITING_FOR_POSE" and lane.pid != old_pid
+        send("a", 7, 11.0, "NO_INITIAL_POSE")
+        send("b", 10, 10.0, None)  # the other process kept its track
+        clients["a"].set_initial_pose(street.poses[9])
+        wait_for(lambda: statuses["a"][-1]["state"] == "TRACKING")
+        send("a", 9, 12.0, None)
+        s = statuses["a"][-1]
+        assert s["scans_rejected"] == 2 and s["scans_processed"] == 7
     assert not [t for t in threading.enumerate() if t.name.startswith("fieldloc-")]
 
 

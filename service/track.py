@@ -1,0 +1,138 @@
+"""One robot's tracking, wherever its tracker lives (a worker thread of the service, or a tracker process): decode
+an input, check it, step or reset the tracker, encode the pose. Every answer is a plain, picklable `Outcome`."""
+
+import logging
+import time
+from dataclasses import dataclass, field
+
+import gtsam
+import numpy as np
+
+from fieldloc.landmarks import make_localizer
+from fieldloc.landmarks.observations import parse_landmark_message
+from fieldloc.matching.config import Config
+from fieldloc.matching.errors import FieldlocError
+from fieldloc.matching.field import LikelihoodField
+from fieldloc.matching.localizer import WAITING_FOR_POSE
+from fieldloc.matching.se3 import inverse, pose_from_xyzrpy
+
+from .codecs import (covariance_from_ros, covariance_to_ros, decode_json, decode_pose, decode_scan, encode_pose,
+                     encode_scan, key)
+
+log = logging.getLogger("fieldloc")
+
+
+@dataclass
+class Outcome:
+    """What one input gave: the state after it, the stamp it answers (None when it has none), and either an
+    error {"code", "message"} or, for a processed scan, the encoded pose and the match's figures."""
+    state: str
+    stamp: float | None = None
+    error: dict | None = None
+    pose: bytes | None = None
+    score: float | None = None
+    inlier_fraction: float | None = None
+    step_ms: float | None = None
+    landmarks_rejected: dict = field(default_factory=dict)
+
+
+def lidar_to_base(T_map_lidar: np.ndarray, cov_lidar: np.ndarray,
+                  T_base_lidar: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(T_map_base, its (6, 6) GTSAM-order covariance) from T_map_lidar's: Σ_base = Ad Σ Adᵀ, Ad the adjoint of
+    T_base_lidar. With inverse(T_base_lidar) it goes back from base to lidar."""
+    Ad = gtsam.Pose3(T_base_lidar).AdjointMap()
+    return T_map_lidar @ inverse(T_base_lidar), Ad @ cov_lidar @ Ad.T
+
+
+def base_lidar(config: Config) -> np.ndarray:
+    """config.robot.T_base_lidar (x y z m, roll pitch yaw deg) as a 4x4 matrix."""
+    x, y, z, roll, pitch, yaw = config.robot.T_base_lidar
+    return pose_from_xyzrpy(x, y, z, *np.radians([roll, pitch, yaw]))
+
+
+class Track:
+    """A robot's tracker (made by landmarks.make_localizer from the config) and the stamp of its last scan."""
+
+    def __init__(self, robot: str, field: LikelihoodField, config: Config):
+        self.robot, self.config = robot, config
+        self.tracker = make_localizer(field, config)
+        self.T_base_lidar = base_lidar(config)
+        self._last_stamp: float | None = None
+
+    def handle(self, kind: str, payload: bytes) -> Outcome:
+        """Process one input ("scan", "initialpose" or "landmarks"); every failure is an Outcome with an error."""
+        name = f"{self.robot}/{kind}"
+        try:
+            if kind == "scan":
+                return self._scan(payload, name)
+            if kind == "initialpose":
+                return self._initial_pose(payload, name)
+            return self._landmarks(payload, name)
+        except FieldlocError as e:
+            return self.failed(e)
+        except Exception as e:  # a bug or a library failure must not kill the robot's worker: report it, go on
+            log.exception("%s: internal error", name)
+            return self.failed(FieldlocError("INTERNAL_ERROR", f"{name}: {type(e).__name__}: {e}"))
+
+    def failed(self, error: FieldlocError, stamp: float | None = None) -> Outcome:
+        return Outcome(self.tracker.state, stamp, {"code": error.code, "message": error.message})
+
+    def _scan(self, payload: bytes, name: str) -> Outcome:
+        scan = decode_scan(payload, name, self.config.preprocess.max_points)
+        stamp = scan.stamp
+        try:
+            if self._last_stamp is not None and stamp <= self._last_stamp:
+                raise FieldlocError("STAMP_BACKWARDS", f"{name}: stamp {stamp:.9f} s is not after "
+                                                       f"{self._last_stamp:.9f} s")
+            self._last_stamp = stamp
+            if self.tracker.state == WAITING_FOR_POSE:
+                raise FieldlocError("NO_INITIAL_POSE", f"{name}: no initial pose yet; publish one to "
+                                                       f"{key(self.config.service.prefix, self.robot, 'initialpose')}")
+            est = self.tracker.step(scan.points, name=name, stamp=stamp, times=scan.times)
+        except FieldlocError as e:  # answered with the scan's stamp, so the robot knows which scan failed
+            return self.failed(e, stamp)
+        T_map_base, cov_base = lidar_to_base(est.T_map_lidar, est.covariance, self.T_base_lidar)
+        pose = encode_pose(T_map_base, covariance_to_ros(T_map_base[:3, :3], cov_base), (scan.sec, scan.nanosec))
+        return Outcome(self.tracker.state, stamp, pose=pose, score=est.match.score,
+                       inlier_fraction=est.match.inlier_fraction, step_ms=est.step_ms)
+
+    def _initial_pose(self, payload: bytes, name: str) -> Outcome:
+        pose = decode_pose(payload, name)
+        if pose.frame_id not in ("map", ""):
+            raise FieldlocError("POSE_FRAME", f"{name}: frame_id {pose.frame_id!r}, expected 'map'")
+        cov_base = covariance_from_ros(pose.T[:3, :3], pose.covariance)
+        T_map_lidar, cov_lidar = lidar_to_base(pose.T, cov_base, inverse(self.T_base_lidar))
+        self.tracker.reset(T_map_lidar, cov_lidar)
+        self._last_stamp = None  # a new run may replay earlier stamps
+        return Outcome(self.tracker.state, pose.stamp)
+
+    def _landmarks(self, payload: bytes, name: str) -> Outcome:
+        message = parse_landmark_message(decode_json(payload, "LANDMARKS_INVALID", name), name)
+        if not hasattr(self.tracker, "add_landmarks"):
+            raise FieldlocError("LANDMARKS_UNUSED", f"{name}: landmarks need the fused tracker (config fusion)")
+        return Outcome(self.tracker.state, landmarks_rejected=dict(self.tracker.add_landmarks(message)))
+
+
+def warm_up_scan(points_map: np.ndarray, config: Config) -> tuple[np.ndarray, np.ndarray]:
+    """(T_map_lidar, scan): a scan made of the map around its middle point, for `warm_up`."""
+    T = np.eye(4)
+    T[:3, 3] = points_map[len(points_map) // 2] + [0.0, 0.0, 1.5]
+    near = points_map[np.linalg.norm(points_map - T[:3, 3], axis=1) < config.preprocess.max_range / 2]
+    return T, (near[:: max(1, len(near) // 20_000)] - T[:3, 3]).astype(np.float32)
+
+
+def warm_up(field: LikelihoodField, config: Config, T: np.ndarray, scan: np.ndarray) -> float:
+    """Run a throwaway tracker on `scan` at T (from warm_up_scan) and one scan/pose encode and decode, so a robot's
+    first scans do not pay for loading compiled kernels and rosbags' serialisers; returns the seconds it took."""
+    t0 = time.perf_counter()
+    decode_scan(encode_scan(scan, 0.0))
+    decode_pose(encode_pose(T, np.eye(6), 0.0))
+    tracker = make_localizer(field, config)
+    tracker.reset(T)
+    for k in range(2):  # the odometry registers from the second scan on
+        try:
+            tracker.step(scan, name="warm-up", stamp=0.1 * k)
+        except FieldlocError as e:  # a map too small to make a scan of: nothing to warm up
+            log.info("warm-up skipped: %s", e)
+            break
+    return time.perf_counter() - t0

@@ -1,0 +1,138 @@
+"""Where the robots' trackers live. `LocalTracks`: in the service's own process, so its worker threads share one GIL.
+`TrackerProcess`: a spawned child process that holds the tracks of the robots assigned to it and answers one input
+at a time over a pipe; the service's Zenoh callbacks then never wait for a tracker's GIL, and the trackers of
+different processes run on different cores. Both answer `handle(robot, kind, payload)` with a track.Outcome."""
+
+import logging
+import multiprocessing
+import signal
+from multiprocessing.shared_memory import SharedMemory
+
+import numpy as np
+
+from fieldloc.matching.config import Config
+from fieldloc.matching.errors import FieldlocError
+from fieldloc.matching.field import LikelihoodField
+from fieldloc.matching.localizer import WAITING_FOR_POSE
+
+from .track import Outcome, Track, warm_up
+
+log = logging.getLogger("fieldloc")
+
+
+class LocalTracks:
+    """The tracks of this process, one per robot, made on the robot's first input."""
+
+    def __init__(self, field: LikelihoodField, config: Config):
+        self.field, self.config = field, config
+        self._tracks: dict[str, Track] = {}
+
+    def handle(self, robot: str, kind: str, payload: bytes) -> Outcome:
+        track = self._tracks.get(robot)
+        if track is None:
+            track = self._tracks[robot] = Track(robot, self.field, self.config)
+        return track.handle(kind, payload)
+
+    def warm_up(self, T: np.ndarray, scan: np.ndarray) -> float:
+        return warm_up(self.field, self.config, T, scan)
+
+    def close(self) -> None:
+        self._tracks.clear()
+
+
+def _child(conn, config: dict) -> None:
+    """A tracker process: receive the field and the warm-up scan, then answer (robot, kind, shared memory block,
+    payload size) until None."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the service stops its children itself, after its last inputs
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(processName)s %(message)s")
+    field, T, scan = conn.recv()
+    tracks = LocalTracks(field, Config.model_validate(config))
+    conn.send(tracks.warm_up(T, scan) if scan is not None else 0.0)
+    shm = None
+    while (message := conn.recv()) is not None:
+        robot, kind, name, size = message
+        if shm is None or shm.name != name:  # the service made a larger block
+            if shm is not None:
+                shm.close()
+            shm = SharedMemory(name)
+        conn.send(tracks.handle(robot, kind, bytes(shm.buf[:size])))
+    if shm is not None:
+        shm.close()
+
+
+class TrackerProcess:
+    """One child process, its pipe and a shared memory block that carries the payloads (a pipe and pickle cost
+    about 1.8 ms per 1.4 MB scan, a copy into shared memory a tenth of that). If the child dies, the input in hand
+    is answered TRACKER_DIED and a fresh child starts: its robots' tracks are gone, so they wait for an initial
+    pose again."""
+
+    _context = multiprocessing.get_context("spawn")  # numba's, open3d's and zenoh's threads do not survive fork
+
+    def __init__(self, index: int, field: LikelihoodField, config: Config,
+                 warm: tuple[np.ndarray, np.ndarray] | None):
+        self.index, self.field, self.config, self.warm = index, field, config, warm
+        self._shm: SharedMemory | None = None
+        self._start()
+
+    def _start(self) -> None:
+        self._conn, child = self._context.Pipe()
+        self._proc = self._context.Process(target=_child, args=(child, self.config.model_dump()),
+                                           name=f"fieldloc-tracker-{self.index}", daemon=True)
+        self._proc.start()
+        child.close()
+        T, scan = self.warm if self.warm is not None else (None, None)
+        self._conn.send((self.field, T, scan))
+
+    def ready(self) -> float:
+        """Wait until the child has the field and has warmed up; returns its warm-up seconds."""
+        try:
+            return self._conn.recv()
+        except (EOFError, OSError):
+            raise FieldlocError("TRACKER_DIED", f"tracker process {self.index} exited with {self._proc.exitcode} "
+                                                "while starting") from None
+
+    @property
+    def pid(self) -> int:
+        return self._proc.pid
+
+    def _block(self, size: int) -> SharedMemory:
+        """The shared memory block, replaced by one twice as large when `size` does not fit."""
+        if self._shm is None or self._shm.size < size:
+            if self._shm is not None:
+                self._shm.close()
+                self._shm.unlink()
+            self._shm = SharedMemory(create=True, size=max(2 * size, 1 << 20))
+        return self._shm
+
+    def handle(self, robot: str, kind: str, payload: bytes) -> Outcome:
+        shm = self._block(len(payload))
+        shm.buf[:len(payload)] = payload
+        try:
+            self._conn.send((robot, kind, shm.name, len(payload)))
+            return self._conn.recv()
+        except (EOFError, OSError):
+            self._proc.join(5.0)
+            message = (f"{robot}/{kind}: tracker process {self.index} (pid {self._proc.pid}) died "
+                       f"(exit code {self._proc.exitcode}); restarted, its robots need an initial pose again")
+            log.error(message)
+            self._conn.close()
+            self._start()
+            try:
+                self.ready()
+            except FieldlocError as e:  # the next input tries again
+                log.error("%s", e)
+            return Outcome(WAITING_FOR_POSE, error={"code": "TRACKER_DIED", "message": message})
+
+    def close(self) -> None:
+        try:
+            self._conn.send(None)
+        except OSError:
+            pass
+        self._proc.join(10.0)
+        if self._proc.is_alive():
+            self._proc.kill()
+            self._proc.join()
+        self._conn.close()
+        if self._shm is not None:
+            self._shm.close()
+            self._shm.unlink()
