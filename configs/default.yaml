@@ -42,8 +42,9 @@ localizer:
   search_below: 0.8       # a match with fewer inliers than this fraction (good ones: 0.97-0.99) triggers a wider search:
   search_yaw_deg: 180.0   #   the prediction turned by -180..180 deg (45: 10 of 12 drop draws kept, 180: 11) in steps of
   search_yaw_step_deg: 15.0
-  search_shift_m: 3.0     #   and moved 0 or 3 m along x or y, ranked on the coarsest level,
-  search_refine: 3        #   the best 3 matched; the likeliest match wins (0.0 turns the search off)
+  search_shift_m: 3.0     #   and moved on an x/y grid of this step, -2..2 steps, around both predictions when
+  search_shift_steps: 2   #   they disagree, ranked on the coarsest level (every 8th point),
+  search_refine: 3        #   the best 3 matched; the likeliest match wins (search_below 0.0 turns it off)
 motion:                   # motion models: noise of odometry between-factors and of dead reckoning
   odometry_alpha: [0.1, 0.01, 0.1, 0.01]   # alpha1..4 of the odometry model (rot from rot, rot from trans, trans from trans, trans from rot); `fieldloc calibrate motion` fits them
   velocity_alpha: [0.01, 0.01, 0.01, 0.01, 0.01, 0.01]   # alpha1..6 of the velocity model (variances per v^2, w^2)

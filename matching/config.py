@@ -78,6 +78,7 @@ class LocalizerConfig(_Section):
     search_yaw_deg: float = Field(180.0, ge=0.0)
     search_yaw_step_deg: float = Field(15.0, gt=0.0)
     search_shift_m: float = Field(3.0, ge=0.0)
+    search_shift_steps: int = Field(2, ge=0)  # x and y offsets -n..n times search_shift_m (a square grid)
     search_refine: int = Field(3, ge=1)
 
 

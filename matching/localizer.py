@@ -53,6 +53,7 @@ class Localizer:
         self._T_map_lidar = np.asarray(T_map_lidar, dtype=np.float64).copy()
         self._T_odom_lidar = None
         self._odometry = KissOdometry(self.config.odometry)
+        self._odometry_fresh = False  # no velocity to give it before the track has two poses
         self._previous: tuple[np.ndarray | None, float | None] = (None, None)
         self._stamp: float | None = None
         self.state = TRACKING
@@ -65,24 +66,28 @@ class Localizer:
         xi = se3_log(inverse(T_prev) @ self._T_map_lidar) * (stamp - self._stamp) / (self._stamp - t_prev)
         return self._T_map_lidar @ se3_exp(xi)
 
-    def _search(self, query: np.ndarray, counts: np.ndarray, T_pred: np.ndarray) -> MatchResult:
-        """A wider search around a prediction whose match fits poorly (both predictions off, e.g. in a turn after
-        a dropped scan): the yaw and x/y offsets of the config's grid, ranked by the endpoint model on the
-        coarsest level, the `search_refine` best matched coarse to fine; returns the likeliest match."""
+    def _search(self, query: np.ndarray, counts: np.ndarray, centres: list[np.ndarray]) -> MatchResult:
+        """A wider search around the predictions when the match fits poorly (both predictions off, e.g. in a turn
+        after a dropped scan): the yaw and x/y offsets of the config's grid around each centre, ranked together by
+        the endpoint model on the coarsest level, the `search_refine` best matched coarse to fine; returns the
+        likeliest match."""
         c = self.config.localizer
         yaws = np.arange(-c.search_yaw_deg, c.search_yaw_deg + 1e-9, c.search_yaw_step_deg)
         yaws = np.radians(np.unique(np.round((yaws + 180.0) % 360.0 - 180.0, 9)))  # -180 and 180 are one
-        shifts = [(0.0, 0.0), (c.search_shift_m, 0.0), (-c.search_shift_m, 0.0), (0.0, c.search_shift_m),
-                  (0.0, -c.search_shift_m)]
-        candidates = np.array([T_pred @ pose_from_xyzrpy(dx, dy, 0.0, 0.0, 0.0, yaw) for yaw in yaws
+        steps = c.search_shift_m * np.arange(-c.search_shift_steps, c.search_shift_steps + 1)
+        shifts = [(dx, dy) for dx in steps for dy in steps]
+        candidates = np.array([T @ pose_from_xyzrpy(dx, dy, 0.0, 0.0, 0.0, yaw) for T in centres for yaw in yaws
                                for dx, dy in shifts])
-        scores = endpoint_log_likelihoods(query, candidates, self.matcher.field.levels[0], self.config.model)
+        coarsest = self.matcher.field.levels[0]
+        scores = endpoint_log_likelihoods(query[::self.matcher.stride(coarsest)], candidates, coarsest,
+                                          self.config.model)
         matches = [self.matcher.match(query, candidates[k], counts) for k in np.argsort(-scores)[:c.search_refine]]
         return max(matches, key=lambda m: m.score)
 
     def _restart_odometry(self, points: np.ndarray, times: np.ndarray | None) -> np.ndarray:
         """A fresh KISS-ICP from this scan (its prediction was dropped for another); returns its T_odom_lidar."""
         self._odometry = KissOdometry(self.config.odometry)
+        self._odometry_fresh = True
         return self._odometry.register(points, times)
 
     def correct(self, T_map_lidar: np.ndarray) -> None:
@@ -109,7 +114,11 @@ class Localizer:
                 raise FieldlocError("SCAN_TIMES", f"{name}: {times.shape[0] if times.ndim else 0} times for "
                                                   f"{len(points_lidar)} points")
             times = times[cleaned.keep]
-        T_odom_lidar = self._odometry.register(cleaned.points, times)
+        T_cv = self._constant_velocity(stamp)
+        # a restarted KISS-ICP knows no velocity yet (it would predict standing still): give it the track's
+        guess = inverse(self._T_map_lidar) @ T_cv if T_cv is not None and self._odometry_fresh else None
+        T_odom_lidar = self._odometry.register(cleaned.points, times, guess)
+        self._odometry_fresh = False
         if self._T_odom_lidar is None:
             T_pred = self._T_map_lidar
         else:
@@ -117,8 +126,9 @@ class Localizer:
             T_pred = self._T_map_lidar @ inverse(self._T_odom_lidar) @ T_odom_lidar
         t2 = time.perf_counter()
         match = self.matcher.match(query, T_pred, counts)
-        T_cv = self._constant_velocity(stamp)
+        centres = [T_pred]
         if T_cv is not None and _apart(T_pred, T_cv, self.config.localizer):
+            centres.append(T_cv)
             # KISS-ICP and the track's own motion disagree (a slipped odometry, e.g. after a dropped scan): match
             # from both, keep the likelier, and restart the odometry from this scan when it lost
             alternative = self.matcher.match(query, T_cv, counts)
@@ -127,7 +137,7 @@ class Localizer:
                 self.odometry_restarts += 1
                 T_odom_lidar = self._restart_odometry(cleaned.points, times)
         if match.inlier_fraction < self.config.localizer.search_below:
-            searched = self._search(query, counts, T_pred)
+            searched = self._search(query, counts, centres)
             if searched.score > match.score:
                 match = searched
                 self.searches += 1

@@ -42,6 +42,10 @@ class ScanMatcher:
                                            self.config.inlier_sigmas * grid.sigma_hit, self.config.max_iterations,
                                            self.config.lambda_init, min_step, self.config.threads)
 
+    def stride(self, grid: FieldGrid) -> int:
+        """A coarse level needs fewer points: it uses every k-th query point, k = resolution / coarse_spacing."""
+        return max(1, int(grid.resolution / self.config.coarse_spacing))
+
     def match(self, points_lidar: np.ndarray, T_map_lidar_init: np.ndarray,
               counts: np.ndarray | None = None) -> MatchResult:
         """Register query points (N, 3, lidar frame, voxel centroids) starting from T_map_lidar_init.
@@ -56,8 +60,7 @@ class ScanMatcher:
         T = np.asarray(T_map_lidar_init, dtype=np.float64)
         iterations = 0
         for grid in self.field.levels:
-            # a coarse level needs fewer points: every k-th, k = resolution / coarse_spacing
-            k = max(1, int(grid.resolution / self.config.coarse_spacing))
+            k = self.stride(grid)
             T, cost, inliers, H, converged, its = self._refine(grid, np.ascontiguousarray(points[::k]),
                                                               np.ascontiguousarray(weights[::k]), T)
             iterations += its

@@ -22,9 +22,16 @@ class KissOdometry:
         kiss.registration.max_num_threads = config.threads
         self._kiss = KissICP(kiss)
 
-    def register(self, points_lidar: np.ndarray, times: np.ndarray | None = None) -> np.ndarray:
+    def register(self, points_lidar: np.ndarray, times: np.ndarray | None = None,
+                 guess: np.ndarray | None = None) -> np.ndarray:
         """Add a scan (N, 3, lidar frame) with optional per-point times (N,) in seconds; returns T_odom_lidar,
-        the lidar's pose in KISS-ICP's odometry frame."""
+        the lidar's pose in KISS-ICP's odometry frame. `guess` (4, 4), the motion from the last scan's lidar frame
+        to this one's, replaces KISS-ICP's own prediction (the last increment) for this scan."""
+        if guess is not None:
+            guess = np.array(guess, dtype=np.float64)
+            U, _, Vt = np.linalg.svd(guess[:3, :3])  # Sophus insists on a rotation orthogonal to ~1e-10
+            guess[:3, :3] = U @ Vt
+            self._kiss.last_delta = guess
         stamps = np.empty(0)
         if times is not None and len(times) and np.ptp(times) > 0:
             stamps = (times - times.min()) / np.ptp(times)  # KISS-ICP wants them normalised to [0, 1]

@@ -10,6 +10,8 @@ from fieldloc.matching.localizer import Localizer
 from fieldloc.matching.se3 import pose_error, pose_from_xyzrpy
 from fieldloc.service.dataset import dataset_map, open_dataset
 
+from conftest import KITTI
+
 
 @pytest.fixture(scope="module")
 def kitti_field(kitti12):
@@ -37,3 +39,26 @@ def test_search_recovers_a_prediction_far_off(kitti_field, yaw_deg, dx):
         est = localizer.step(ds.scan(i), f"scan{i}")
         assert pose_error(ds.poses[i], est.T_map_lidar)[0] < 0.2
     assert localizer.searches == 1
+
+
+@pytest.fixture(scope="module")
+def third_turn():
+    """The shared keyframes around the third turn: the map of the even scans 150..178 and the dataset."""
+    ds = open_dataset(KITTI)
+    config = Config()
+    points = dataset_map(ds, range(150, 180, 2), config.map.voxel, 1.5, 80.0, progress=False)
+    return ds, LikelihoodField.build(points, config.field)
+
+
+@pytest.mark.parametrize("dropped", [(165, 167), (165, 167, 169), (165, 167, 169, 171, 173)])
+def test_dropped_scans_in_a_turn(third_turn, dropped):
+    """Odd keyframes through the third turn with 2-5 in a row dropped (6.8-17 m and up to 70 deg between the scans
+    matched), as a latest-only service drops them when steps are slow: the track holds."""
+    ds, field = third_turn
+    localizer = Localizer(field, Config())
+    localizer.reset(ds.poses[153])
+    for i in range(153, 180, 2):
+        if i in dropped:
+            continue
+        est = localizer.step(ds.scan(i), f"scan{i}", stamp=ds.stamp(i))
+        assert pose_error(ds.poses[i], est.T_map_lidar)[0] < 0.3, i
