@@ -49,7 +49,13 @@ def _child(conn, config: dict) -> None:
     tracks = LocalTracks(field, Config.model_validate(config))
     conn.send(tracks.warm_up(T, scan) if scan is not None else 0.0)
     shm = None
-    while (message := conn.recv()) is not None:
+    while True:
+        try:
+            message = conn.recv()
+        except EOFError:  # the service is gone (killed): nothing left to answer
+            message = None
+        if message is None:
+            break
         robot, kind, name, size = message
         if shm is None or shm.name != name:  # the service made a larger block
             if shm is not None:
