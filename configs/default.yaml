@@ -35,6 +35,7 @@ odometry:
   min_range: 1.5          # m
   max_points_per_voxel: 5 # points a voxel of KISS-ICP's local map keeps (its default 20: P2 step 52 vs 42 ms; 3 breaks)
   threads: 0              # KISS-ICP registration threads, 0: all cores (fieldloc eval sets cores / workers)
+  stamp_scaled: true      # KISS-ICP's prediction (its last increment) scaled to the gap between stamps (drops)
 localizer:
   lost_inlier_fraction: 0.3   # state LOST when fewer query points than this fraction are inliers
   seed_disagreement_m: 1.0    # when KISS-ICP's prediction and the track's constant velocity differ by more than this

@@ -68,6 +68,7 @@ class OdometryConfig(_Section):
     min_range: float = 1.5
     max_points_per_voxel: int = Field(5, ge=1)  # KISS-ICP's local map (its default: 20)
     threads: int = Field(0, ge=0)  # KISS-ICP's registration threads; 0: all cores
+    stamp_scaled: bool = True  # KISS-ICP's prediction (its last increment) scaled to the gap between stamps
 
 
 class LocalizerConfig(_Section):

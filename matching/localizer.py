@@ -66,6 +66,20 @@ class Localizer:
         xi = se3_log(inverse(T_prev) @ self._T_map_lidar) * (stamp - self._stamp) / (self._stamp - t_prev)
         return self._T_map_lidar @ se3_exp(xi)
 
+    def _odometry_guess(self, T_cv: np.ndarray | None, stamp: float | None) -> np.ndarray | None:
+        """KISS-ICP's prediction for this scan, where its own (the last increment) is wrong: a restarted KISS-ICP
+        knows no velocity yet (it would predict standing still), so it gets the track's; and with
+        `odometry.stamp_scaled` its last increment is scaled to this gap between stamps (after a dropped scan
+        the gap is twice the last one)."""
+        if T_cv is None:
+            return None
+        if self._odometry_fresh:
+            return inverse(self._T_map_lidar) @ T_cv
+        if not self.config.odometry.stamp_scaled:
+            return None
+        _, t_prev = self._previous
+        return se3_exp(se3_log(self._odometry.last_increment) * (stamp - self._stamp) / (self._stamp - t_prev))
+
     def _search(self, query: np.ndarray, counts: np.ndarray, centres: list[np.ndarray]) -> MatchResult:
         """A wider search around the predictions when the match fits poorly (both predictions off, e.g. in a turn
         after a dropped scan): the yaw and x/y offsets of the config's grid around each centre, ranked together by
@@ -115,9 +129,7 @@ class Localizer:
                                                   f"{len(points_lidar)} points")
             times = times[cleaned.keep]
         T_cv = self._constant_velocity(stamp)
-        # a restarted KISS-ICP knows no velocity yet (it would predict standing still): give it the track's
-        guess = inverse(self._T_map_lidar) @ T_cv if T_cv is not None and self._odometry_fresh else None
-        T_odom_lidar = self._odometry.register(cleaned.points, times, guess)
+        T_odom_lidar = self._odometry.register(cleaned.points, times, self._odometry_guess(T_cv, stamp))
         self._odometry_fresh = False
         if self._T_odom_lidar is None:
             T_pred = self._T_map_lidar

@@ -38,6 +38,11 @@ class KissOdometry:
         self._kiss.register_frame(np.asarray(points_lidar, dtype=np.float64), stamps)
         return self._kiss.last_pose.copy()
 
+    @property
+    def last_increment(self) -> np.ndarray:
+        """KISS-ICP's motion between its last two scans (its prediction of the next one); identity after one."""
+        return self._kiss.last_delta.copy()
+
 
 def threads_per_worker(workers: int) -> int:
     """KISS-ICP threads for each of `workers` trackers sharing this machine's cores (0: all cores, for one)."""

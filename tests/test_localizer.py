@@ -62,3 +62,26 @@ def test_dropped_scans_in_a_turn(third_turn, dropped):
             continue
         est = localizer.step(ds.scan(i), f"scan{i}", stamp=ds.stamp(i))
         assert pose_error(ds.poses[i], est.T_map_lidar)[0] < 0.3, i
+
+
+def test_odometry_guess_follows_the_stamps(kitti_field):
+    """KISS-ICP's prediction: its last increment scaled to the gap between stamps (twice the gap, twice the
+    motion), left to KISS-ICP when off; a restarted KISS-ICP gets the track's constant velocity."""
+    ds, field = kitti_field
+    localizer = Localizer(field, Config())
+    localizer.reset(ds.poses[0])
+    for i in range(3):
+        localizer.step(ds.scan(i), f"scan{i}", stamp=0.1 * i)
+    increment = localizer._odometry.last_increment
+    T_cv = localizer._constant_velocity(0.4)  # scan 4 after a dropped scan 3
+    guess = localizer._odometry_guess(T_cv, 0.4)
+    assert np.linalg.norm(guess[:3, 3]) == pytest.approx(2 * np.linalg.norm(increment[:3, 3]), rel=0.02)
+    t_err, r_err = pose_error(guess, increment @ increment)  # exp(2 xi) = exp(xi)^2
+    assert t_err < 1e-6 and r_err < 1e-6
+    off = Localizer(field, Config.model_validate({"odometry": {"stamp_scaled": False}}))
+    off.reset(ds.poses[0])
+    for i in range(3):
+        off.step(ds.scan(i), f"scan{i}", stamp=0.1 * i)
+    assert off._odometry_guess(off._constant_velocity(0.4), 0.4) is None
+    localizer._odometry_fresh = True  # as after a restart: the track's motion to the scan's stamp
+    assert np.allclose(localizer._odometry_guess(T_cv, 0.4), np.linalg.inv(localizer._T_map_lidar) @ T_cv)
