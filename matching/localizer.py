@@ -58,27 +58,35 @@ class Localizer:
         self._stamp: float | None = None
         self.state = TRACKING
 
+    def _track_velocity(self) -> np.ndarray | None:
+        """The track's velocity over its last two stamped scans, an se3 tangent per second in the last scan's lidar
+        frame (None without two)."""
+        T_prev, t_prev = self._previous
+        if T_prev is None or t_prev is None or self._stamp is None or not self._stamp > t_prev:
+            return None
+        return se3_log(inverse(T_prev) @ self._T_map_lidar) / (self._stamp - t_prev)
+
     def _constant_velocity(self, stamp: float | None) -> np.ndarray | None:
         """The pose at `stamp` if the track kept the velocity of its last two scans (None without two stamped)."""
-        T_prev, t_prev = self._previous
-        if T_prev is None or stamp is None or t_prev is None or self._stamp is None or not self._stamp > t_prev:
+        velocity = self._track_velocity()
+        if velocity is None or stamp is None:
             return None
-        xi = se3_log(inverse(T_prev) @ self._T_map_lidar) * (stamp - self._stamp) / (self._stamp - t_prev)
-        return self._T_map_lidar @ se3_exp(xi)
+        return self._T_map_lidar @ se3_exp(velocity * (stamp - self._stamp))
 
-    def _odometry_guess(self, T_cv: np.ndarray | None, stamp: float | None) -> np.ndarray | None:
-        """KISS-ICP's prediction for this scan, where its own (the last increment) is wrong: a restarted KISS-ICP
-        knows no velocity yet (it would predict standing still), so it gets the track's; and with
-        `odometry.stamp_scaled` its last increment is scaled to this gap between stamps (after a dropped scan
-        the gap is twice the last one)."""
-        if T_cv is None:
+    def _odometry_velocity(self, stamp: float | None) -> np.ndarray | None:
+        """The velocity (se3 tangent per second) KISS-ICP is to predict and deskew this scan with, where its own
+        (the last increment, as if scans came at equal gaps) is wrong, or None: a restarted KISS-ICP knows no
+        velocity yet (it would predict standing still), so it gets the track's; else, with
+        `odometry.stamp_scaled`, its own last increment over that gap between stamps (after a dropped scan the
+        next gap is twice the last)."""
+        velocity = self._track_velocity()
+        if velocity is None or stamp is None:
             return None
         if self._odometry_fresh:
-            return inverse(self._T_map_lidar) @ T_cv
+            return velocity
         if not self.config.odometry.stamp_scaled:
             return None
-        _, t_prev = self._previous
-        return se3_exp(se3_log(self._odometry.last_increment) * (stamp - self._stamp) / (self._stamp - t_prev))
+        return se3_log(self._odometry.last_increment) / (self._stamp - self._previous[1])
 
     def _search(self, query: np.ndarray, counts: np.ndarray, centres: list[np.ndarray]) -> MatchResult:
         """A wider search around the predictions when the match fits poorly (both predictions off, e.g. in a turn
@@ -128,8 +136,9 @@ class Localizer:
                 raise FieldlocError("SCAN_TIMES", f"{name}: {times.shape[0] if times.ndim else 0} times for "
                                                   f"{len(points_lidar)} points")
             times = times[cleaned.keep]
-        T_cv = self._constant_velocity(stamp)
-        T_odom_lidar = self._odometry.register(cleaned.points, times, self._odometry_guess(T_cv, stamp))
+        velocity = self._odometry_velocity(stamp)
+        T_odom_lidar = self._odometry.register(cleaned.points, times, velocity,
+                                               None if velocity is None else stamp - self._stamp)
         self._odometry_fresh = False
         if self._T_odom_lidar is None:
             T_pred = self._T_map_lidar
@@ -138,6 +147,7 @@ class Localizer:
             T_pred = self._T_map_lidar @ inverse(self._T_odom_lidar) @ T_odom_lidar
         t2 = time.perf_counter()
         match = self.matcher.match(query, T_pred, counts)
+        T_cv = self._constant_velocity(stamp)
         centres = [T_pred]
         if T_cv is not None and _apart(T_pred, T_cv, self.config.localizer):
             centres.append(T_cv)

@@ -7,6 +7,7 @@ from kiss_icp.config import KISSConfig
 from kiss_icp.kiss_icp import KissICP
 
 from .config import OdometryConfig
+from .se3 import se3_exp
 
 
 class KissOdometry:
@@ -23,25 +24,42 @@ class KissOdometry:
         self._kiss = KissICP(kiss)
 
     def register(self, points_lidar: np.ndarray, times: np.ndarray | None = None,
-                 guess: np.ndarray | None = None) -> np.ndarray:
+                 velocity: np.ndarray | None = None, gap: float | None = None) -> np.ndarray:
         """Add a scan (N, 3, lidar frame) with optional per-point times (N,) in seconds; returns T_odom_lidar,
-        the lidar's pose in KISS-ICP's odometry frame. `guess` (4, 4), the motion from the last scan's lidar frame
-        to this one's, replaces KISS-ICP's own prediction (the last increment) for this scan."""
-        if guess is not None:
-            guess = np.array(guess, dtype=np.float64)
-            U, _, Vt = np.linalg.svd(guess[:3, :3])  # Sophus insists on a rotation orthogonal to ~1e-10
-            guess[:3, :3] = U @ Vt
-            self._kiss.last_delta = guess
+        the lidar's pose in KISS-ICP's odometry frame. `velocity` (6,) (an se3_log tangent per second, in the last
+        scan's lidar frame) with `gap` (s since the last scan) replaces KISS-ICP's own prediction, its last
+        increment: the scan is predicted at exp(velocity gap) and deskewed by exp(velocity sweep), the sweep the
+        span of the times (KISS-ICP deskews by its last increment: right only without drops)."""
+        points = np.asarray(points_lidar, dtype=np.float64)
         stamps = np.empty(0)
         if times is not None and len(times) and np.ptp(times) > 0:
             stamps = (times - times.min()) / np.ptp(times)  # KISS-ICP wants them normalised to [0, 1]
-        self._kiss.register_frame(np.asarray(points_lidar, dtype=np.float64), stamps)
+        if velocity is not None:
+            if len(stamps):  # deskewed here, by the motion over the sweep, and registered as deskewed
+                points, stamps = self.deskew(points, times, velocity), np.empty(0)
+            self._kiss.last_delta = _rotation_exact(se3_exp(velocity * gap))
+        self._kiss.register_frame(points, stamps)
         return self._kiss.last_pose.copy()
+
+    def deskew(self, points_lidar: np.ndarray, times: np.ndarray, velocity: np.ndarray) -> np.ndarray:
+        """The points (N, 3) taken at `times` (N,) s while moving at `velocity` (se3 tangent per second), moved
+        into the lidar frame at the end of the sweep by KISS-ICP's preprocessor (which also crops the range)."""
+        stamps = (times - times.min()) / np.ptp(times)
+        motion = _rotation_exact(se3_exp(velocity * np.ptp(times)))
+        return self._kiss.preprocessor.preprocess(np.asarray(points_lidar, dtype=np.float64), stamps, motion)
 
     @property
     def last_increment(self) -> np.ndarray:
         """KISS-ICP's motion between its last two scans (its prediction of the next one); identity after one."""
         return self._kiss.last_delta.copy()
+
+
+def _rotation_exact(T: np.ndarray) -> np.ndarray:
+    """T with its rotation made orthogonal to machine precision: Sophus, inside KISS-ICP, checks to ~1e-10."""
+    T = np.array(T, dtype=np.float64)
+    U, _, Vt = np.linalg.svd(T[:3, :3])
+    T[:3, :3] = U @ Vt
+    return T
 
 
 def threads_per_worker(workers: int) -> int:

@@ -7,7 +7,7 @@ import pytest
 from fieldloc.matching.config import Config
 from fieldloc.matching.field import LikelihoodField
 from fieldloc.matching.localizer import Localizer
-from fieldloc.matching.se3 import pose_error, pose_from_xyzrpy
+from fieldloc.matching.se3 import pose_error, pose_from_xyzrpy, se3_exp
 from fieldloc.service.dataset import dataset_map, open_dataset
 
 from conftest import KITTI
@@ -64,24 +64,46 @@ def test_dropped_scans_in_a_turn(third_turn, dropped):
         assert pose_error(ds.poses[i], est.T_map_lidar)[0] < 0.3, i
 
 
-def test_odometry_guess_follows_the_stamps(kitti_field):
-    """KISS-ICP's prediction: its last increment scaled to the gap between stamps (twice the gap, twice the
-    motion), left to KISS-ICP when off; a restarted KISS-ICP gets the track's constant velocity."""
+def test_odometry_velocity_follows_the_stamps(kitti_field):
+    """KISS-ICP's prediction: its last increment over the gap between stamps (twice the gap, twice the motion),
+    left to KISS-ICP when off; a restarted KISS-ICP gets the track's constant velocity."""
     ds, field = kitti_field
     localizer = Localizer(field, Config())
     localizer.reset(ds.poses[0])
     for i in range(3):
         localizer.step(ds.scan(i), f"scan{i}", stamp=0.1 * i)
     increment = localizer._odometry.last_increment
-    T_cv = localizer._constant_velocity(0.4)  # scan 4 after a dropped scan 3
-    guess = localizer._odometry_guess(T_cv, 0.4)
-    assert np.linalg.norm(guess[:3, 3]) == pytest.approx(2 * np.linalg.norm(increment[:3, 3]), rel=0.02)
+    guess = se3_exp(localizer._odometry_velocity(0.4) * 0.2)  # scan 4 after a dropped scan 3
+    assert np.linalg.norm(guess[:3, 3]) == pytest.approx(2 * np.linalg.norm(increment[:3, 3]), rel=1e-3)
     t_err, r_err = pose_error(guess, increment @ increment)  # exp(2 xi) = exp(xi)^2
     assert t_err < 1e-6 and r_err < 1e-6
     off = Localizer(field, Config.model_validate({"odometry": {"stamp_scaled": False}}))
     off.reset(ds.poses[0])
     for i in range(3):
         off.step(ds.scan(i), f"scan{i}", stamp=0.1 * i)
-    assert off._odometry_guess(off._constant_velocity(0.4), 0.4) is None
-    localizer._odometry_fresh = True  # as after a restart: the track's motion to the scan's stamp
-    assert np.allclose(localizer._odometry_guess(T_cv, 0.4), np.linalg.inv(localizer._T_map_lidar) @ T_cv)
+    assert off._odometry_velocity(0.4) is None
+    localizer._odometry_fresh = True  # as after a restart: the track's own motion to the scan's stamp
+    guess = se3_exp(localizer._odometry_velocity(0.4) * 0.2)
+    assert np.allclose(guess, np.linalg.inv(localizer._T_map_lidar) @ localizer._constant_velocity(0.4))
+
+
+def test_deskew_by_the_sweep_not_the_gap(kitti_field):
+    """A real scan distorted as if taken over a 0.1 s sweep at 10 m/s and 0.5 rad/s: deskewed with the true
+    velocity it is the scan seen from the end of the sweep, whatever the gap since the last scan."""
+    from scipy.spatial import cKDTree
+
+    from fieldloc.matching.odometry import KissOdometry
+    from fieldloc.matching.se3 import se3_log
+    ds, _ = kitti_field
+    world = ds.scan(0).astype(np.float64)
+    world = world[(np.linalg.norm(world, axis=1) > 3.0) & (np.linalg.norm(world, axis=1) < 70.0)]
+    times = 0.1 * (np.arctan2(world[:, 1], world[:, 0]) + np.pi) / (2 * np.pi)
+    velocity = se3_log(pose_from_xyzrpy(1.0, 0.0, 0.0, 0.0, 0.0, 0.05)) / 0.1
+    seen = np.array([np.linalg.inv(se3_exp(velocity * t)) @ np.r_[p, 1.0] for p, t in zip(world, times)])[:, :3]
+    end = np.linalg.inv(se3_exp(velocity * np.ptp(times)))  # KISS-ICP deskews to the sweep's last point
+    expected = world @ end[:3, :3].T + end[:3, 3]
+    deskewed = KissOdometry(Config().odometry).deskew(seen, times, velocity)
+    distance, _ = cKDTree(expected).query(deskewed)
+    assert len(deskewed) > 0.99 * len(world) and np.median(distance) < 1e-3
+    raw, _ = cKDTree(expected).query(seen)
+    assert np.median(raw) > 0.05  # the distortion was real (nearest neighbours of a dense scan: a low bound)
