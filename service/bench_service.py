@@ -1,6 +1,7 @@
 """`fieldloc bench-service`: `fieldloc serve` in its own process, robots as Zenoh clients in this one. `single`: the
 odd scans of kitti00-keyframes as one robot at 10 Hz against the map of the even ones; `multi`: 4 robots at 10 Hz,
-each replaying all scans in order. Latency is send to pose received, on this machine's monotonic clock."""
+each replaying all scans in order (SPEC.md; `seconds` longer drives them back again). Latency is send to pose received, on this machine's
+monotonic clock."""
 
 import os
 import signal
@@ -79,8 +80,16 @@ def _run_robots(client_factory: Callable[[str], Client], names: list[str], strea
             c.close()
 
 
+def back_and_forth(n: int, count: int) -> list[int]:
+    """`count` scan indices walking 0..n-1 and back again (0, 1, .., n-1, n-2, .., 0, 1, ..): a continuous path of
+    any length from one recording, driven in reverse on the way back."""
+    period = max(1, 2 * (n - 1))
+    return [k % period if k % period < n else period - k % period for k in range(count)]
+
+
 def run_bench_service(dataset: Path, config: Config, config_file: Path | None = None, robots: int = 4,
-                      rate: float = 10.0, progress: bool = True, echo: Callable = print) -> dict:
+                      rate: float = 10.0, seconds: float | None = None, progress: bool = True,
+                      echo: Callable = print) -> dict:
     """Both runs; returns the benchmark JSON (SPEC shape, plus a few extra keys)."""
     ds = open_dataset(dataset)
     if ds.poses is None:
@@ -100,15 +109,17 @@ def run_bench_service(dataset: Path, config: Config, config_file: Path | None = 
         single = {k: s.get(k) for k in SINGLE_KEYS}
 
         names = [f"multi{k}" for k in range(robots)]
-        echo(f"multi: {robots} robots at {rate:g} Hz, {len(ds)} scans each ({len(ds) / rate:g} s)")
-        streams = [[(i, points[i], 1000.0 * (k + 1) + i / rate, ds.poses[i]) for i in range(len(ds))]
+        order = back_and_forth(len(ds), len(ds) if seconds is None else int(round(seconds * rate)))
+        echo(f"multi: {robots} robots at {rate:g} Hz for {len(order) / rate:g} s, each {len(order)} scans "
+             f"(the {len(ds)} in order and back)")
+        streams = [[(i, points[i], 1000.0 * (k + 1) + j / rate, ds.poses[i]) for j, i in enumerate(order)]
                    for k in range(robots)]
         runs = _run_robots(factory, names, streams, rate, ds.poses[0], True)
         parts = [summarize(*runs[n]) for n in names]
         latency = [a.latency_ms for n in names for a in runs[n][0] if a.pose is not None]
         sent = sum(p["scans_sent"] for p in parts)
         dropped = sum(p["dropped"] for p in parts)
-        multi = {"robots": robots, "rate_hz": rate, "seconds": len(ds) / rate, "scans_sent": sent, "dropped": dropped,
+        multi = {"robots": robots, "rate_hz": rate, "seconds": len(order) / rate, "scans_sent": sent, "dropped": dropped,
                  "drop_rate": dropped / sent if sent else None, "unanswered": sum(p["unanswered"] for p in parts),
                  "latency_p50_ms": float(np.percentile(latency, 50)) if latency else None,
                  "latency_p99_ms": float(np.percentile(latency, 99)) if latency else None,

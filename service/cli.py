@@ -309,16 +309,19 @@ def replay(dataset: Path, connect: list[str] = typer.Option(["tcp/127.0.0.1:7447
 def bench_service(dataset: Optional[Path] = typer.Option(None, help="Default: $FIELDLOC_DATA/kitti00-keyframes."),
                   robots: int = typer.Option(4, min=1, help="Robots of the multi run."),
                   rate: float = typer.Option(10.0, min=0.1, help="Scans per second per robot."),
+                  seconds: Optional[float] = typer.Option(None, min=1.0, help="Length of the multi run (default: "
+                                                          "every scan once, 20 s for the keyframes; longer runs "
+                                                          "drive back)."),
                   json_out: Optional[Path] = typer.Option(None, "--json", help="Write the results as JSON."),
                   config: Optional[Path] = ConfigOption):
     """The service benchmark: `fieldloc serve` in its own process; one robot replaying the odd scans at 10 Hz
-    (answers, overhead, accuracy), then 4 robots at 10 Hz (drops, latency).
+    (answers, overhead, accuracy), then 4 robots at 10 Hz over all scans (drops, latency).
 
     Example: fieldloc bench-service --json bench-service.json
     """
     from .bench_service import default_dataset, format_table, run_bench_service
 
-    result = run_bench_service(dataset or default_dataset(), load_config(config), config, robots, rate,
+    result = run_bench_service(dataset or default_dataset(), load_config(config), config, robots, rate, seconds,
                                echo=typer.echo)
     typer.echo(format_table(result))
     if json_out:

@@ -322,3 +322,24 @@ def test_demo_two_robots_through_the_network():
     assert "12 sent" in summary and "0 unanswered" in summary
     assert float(summary.split("ATE RMSE ")[1].split()[0]) < 0.2
     assert sum(line.startswith("robot1 ") for line in r.stdout.splitlines()) >= 4
+
+
+def test_bench_service_smoke(kitti12, tmp_path):
+    """`fieldloc bench-service` end to end on 12 real scans: 2 robots for 3 s, every accepted scan answered."""
+    out = tmp_path / "bench-service.json"
+    r = subprocess.run(fieldloc("bench-service", "--dataset", kitti12, "--robots", 2, "--rate", 2, "--seconds", 3,
+                                "--json", out), capture_output=True, text=True, cwd=ROOT, timeout=300,
+                       env={**os.environ, "FIELDLOC_CACHE": str(tmp_path / "cache")})
+    assert r.returncode == 0, r.stderr
+    result = json.loads(out.read_text())
+    single, multi = result["single"], result["multi"]
+    assert single["scans_sent"] == 6 and single["unanswered"] == 0 and single["answered"] + single["dropped"] == 6
+    assert single["ate_rmse_m"] < 0.3
+    assert multi["scans_sent"] == 12 and multi["seconds"] == 3 and multi["unanswered"] == 0
+    assert result["service_exit_code"] == 0
+
+
+def test_back_and_forth():
+    from fieldloc.service.bench_service import back_and_forth
+    assert back_and_forth(4, 12) == [0, 1, 2, 3, 2, 1, 0, 1, 2, 3, 2, 1]
+    assert back_and_forth(1, 3) == [0, 0, 0]
