@@ -68,9 +68,9 @@ def _child(conn, config: dict) -> None:
 
 class TrackerProcess:
     """One child process, its pipe and a shared memory block that carries the payloads (a pipe and pickle cost
-    about 1.8 ms per 1.4 MB scan, a copy into shared memory a tenth of that). If the child dies, the input in hand
-    is answered TRACKER_DIED and a fresh child starts: its robots' tracks are gone, so they wait for an initial
-    pose again."""
+    about 1.8 ms per 1.4 MB scan in a one-off timing; the block is one copy each way). If the child dies, the
+    input in hand is answered TRACKER_DIED and a fresh child starts: its robots' tracks are gone, so they wait
+    for an initial pose again."""
 
     _context = multiprocessing.get_context("spawn")  # numba's, open3d's and zenoh's threads do not survive fork
 
@@ -89,13 +89,15 @@ class TrackerProcess:
         T, scan = self.warm if self.warm is not None else (None, None)
         self._conn.send((self.field, T, scan))
 
-    def ready(self) -> float:
+    def ready(self, timeout: float = 600.0) -> float:
         """Wait until the child has the field and has warmed up; returns its warm-up seconds."""
         try:
-            return self._conn.recv()
+            if self._conn.poll(timeout):
+                return self._conn.recv()
         except (EOFError, OSError):
-            raise FieldlocError("TRACKER_DIED", f"tracker process {self.index} exited with {self._proc.exitcode} "
-                                                "while starting") from None
+            pass
+        raise FieldlocError("TRACKER_DIED", f"tracker process {self.index} (pid {self._proc.pid}) did not start "
+                                            f"(exit code {self._proc.exitcode})")
 
     @property
     def pid(self) -> int:
