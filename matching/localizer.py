@@ -53,7 +53,6 @@ class Localizer:
         self._T_map_lidar = np.asarray(T_map_lidar, dtype=np.float64).copy()
         self._T_odom_lidar = None
         self._odometry = KissOdometry(self.config.odometry)
-        self._odometry_fresh = False  # no velocity to give it before the track has two poses
         self._previous: tuple[np.ndarray | None, float | None] = (None, None)
         self._stamp: float | None = None
         self.state = TRACKING
@@ -82,7 +81,7 @@ class Localizer:
         velocity = self._track_velocity()
         if velocity is None or stamp is None:
             return None
-        if self._odometry_fresh:
+        if self._odometry.scans < 2:  # restarted: no increment of its own yet
             return velocity
         if not self.config.odometry.stamp_scaled:
             return None
@@ -109,7 +108,6 @@ class Localizer:
     def _restart_odometry(self, points: np.ndarray, times: np.ndarray | None) -> np.ndarray:
         """A fresh KISS-ICP from this scan (its prediction was dropped for another); returns its T_odom_lidar."""
         self._odometry = KissOdometry(self.config.odometry)
-        self._odometry_fresh = True
         return self._odometry.register(points, times)
 
     def correct(self, T_map_lidar: np.ndarray) -> None:
@@ -139,7 +137,6 @@ class Localizer:
         velocity = self._odometry_velocity(stamp)
         T_odom_lidar = self._odometry.register(cleaned.points, times, velocity,
                                                None if velocity is None else stamp - self._stamp)
-        self._odometry_fresh = False
         if self._T_odom_lidar is None:
             T_pred = self._T_map_lidar
         else:

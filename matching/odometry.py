@@ -22,6 +22,7 @@ class KissOdometry:
         kiss.mapping.max_points_per_voxel = config.max_points_per_voxel
         kiss.registration.max_num_threads = config.threads
         self._kiss = KissICP(kiss)
+        self.scans = 0  # registered so far; from 2 on KISS-ICP has an increment (a velocity) of its own
 
     def register(self, points_lidar: np.ndarray, times: np.ndarray | None = None,
                  velocity: np.ndarray | None = None, gap: float | None = None) -> np.ndarray:
@@ -31,27 +32,31 @@ class KissOdometry:
         increment: the scan is predicted at exp(velocity gap) and deskewed by exp(velocity sweep), the sweep the
         span of the times (KISS-ICP deskews by its last increment: right only without drops)."""
         points = np.asarray(points_lidar, dtype=np.float64)
-        stamps = np.empty(0)
-        if times is not None and len(times) and np.ptp(times) > 0:
-            stamps = (times - times.min()) / np.ptp(times)  # KISS-ICP wants them normalised to [0, 1]
+        timed = times is not None and len(times) > 0 and np.ptp(times) > 0
         if velocity is not None:
-            if len(stamps):  # deskewed here, by the motion over the sweep, and registered as deskewed
-                points, stamps = self.deskew(points, times, velocity), np.empty(0)
+            if timed:  # deskewed here, by the motion over the sweep, and registered as deskewed
+                points, timed = self.deskew(points, times, velocity), False
             self._kiss.last_delta = _rotation_exact(se3_exp(velocity * gap))
-        self._kiss.register_frame(points, stamps)
+        self._kiss.register_frame(points, _normalised(times) if timed else np.empty(0))
+        self.scans += 1
         return self._kiss.last_pose.copy()
 
     def deskew(self, points_lidar: np.ndarray, times: np.ndarray, velocity: np.ndarray) -> np.ndarray:
         """The points (N, 3) taken at `times` (N,) s while moving at `velocity` (se3 tangent per second), moved
         into the lidar frame at the end of the sweep by KISS-ICP's preprocessor (which also crops the range)."""
-        stamps = (times - times.min()) / np.ptp(times)
         motion = _rotation_exact(se3_exp(velocity * np.ptp(times)))
-        return self._kiss.preprocessor.preprocess(np.asarray(points_lidar, dtype=np.float64), stamps, motion)
+        return self._kiss.preprocessor.preprocess(np.asarray(points_lidar, dtype=np.float64), _normalised(times),
+                                                  motion)
 
     @property
     def last_increment(self) -> np.ndarray:
         """KISS-ICP's motion between its last two scans (its prediction of the next one); identity after one."""
         return self._kiss.last_delta.copy()
+
+
+def _normalised(times: np.ndarray) -> np.ndarray:
+    """Point times as KISS-ICP wants them: scaled to [0, 1] over the sweep."""
+    return (times - times.min()) / np.ptp(times)
 
 
 def _rotation_exact(T: np.ndarray) -> np.ndarray:

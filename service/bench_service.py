@@ -1,7 +1,7 @@
 """`fieldloc bench-service`: `fieldloc serve` in its own process, robots as Zenoh clients in this one. `single`: the
 odd scans of kitti00-keyframes as one robot at 10 Hz against the map of the even ones; `multi`: 4 robots at 10 Hz,
-each replaying all scans in order (SPEC.md; `seconds` longer drives them back again). Latency is send to pose received, on this machine's
-monotonic clock."""
+each replaying all scans in order (SPEC.md; `seconds` longer drives them back again). Latency is send to pose
+received, on this machine's monotonic clock."""
 
 import os
 import signal

@@ -162,9 +162,9 @@ class Server:
         self.session, self.config, self.info = session, config, info
         self.prefix = config.service.prefix
         warm = warm_up_scan(warm_up_points, config) if warm_up_points is not None else None
-        t0 = time.perf_counter()
         n = config.service.processes
         if n:
+            t0 = time.perf_counter()
             self.lanes = [TrackerProcess(k, field, config, warm) for k in range(n)]
             for lane in self.lanes:
                 lane.ready()
@@ -173,11 +173,9 @@ class Server:
                      time.perf_counter() - t0)
         else:
             self.lanes = [LocalTracks(field, config)]
-            if warm is not None:
-                self.lanes[0].warm_up(*warm)
             workers = [0] * config.service.workers
             if warm is not None:
-                log.info("warmed up in %.1f s", time.perf_counter() - t0)
+                log.info("warmed up in %.1f s", self.lanes[0].warm_up(*warm))
         self.robots: dict[str, Robot] = {}
         self.invalid_ids: Counter = Counter()
         self.lock = threading.Lock()  # guards robots, their slots, inboxes and counters, and the ready queues

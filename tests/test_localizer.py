@@ -82,7 +82,7 @@ def test_odometry_velocity_follows_the_stamps(kitti_field):
     for i in range(3):
         off.step(ds.scan(i), f"scan{i}", stamp=0.1 * i)
     assert off._odometry_velocity(0.4) is None
-    localizer._odometry_fresh = True  # as after a restart: the track's own motion to the scan's stamp
+    localizer._restart_odometry(ds.scan(2), None)  # after a restart: the track's own motion to the scan's stamp
     guess = se3_exp(localizer._odometry_velocity(0.4) * 0.2)
     assert np.allclose(guess, np.linalg.inv(localizer._T_map_lidar) @ localizer._constant_velocity(0.4))
 
