@@ -75,6 +75,8 @@ landmarks:                # range-bearing landmark sightings
   common_state: true      # estimate the error part shared by every landmark seen at one time (Gauss-Markov) online
   common_sigma: [0.0, 0.005]   # its stationary sigma (range in the range's units, bearing rad); calibration fits it
   common_tau: [10.0, 10.0]     # s, its correlation time (range, bearing)
+  common_fast_sigma: [0.0, 0.0]   # sigma of the part shared by the landmarks of one instant only (white in time)
+  common_fast_fit: true   # bench-landmarks fits common_fast_sigma on the other robots
   latency: 0.0            # s, sightings are taken this long before their stamp (moved to the stamp by the odometry)
   latency_fit: true       # bench-landmarks fits the latency on the other robots (bearing error against turn rate)
   huber_k: 2.0            # Huber threshold (in sigmas) of the sighting factors

@@ -194,6 +194,27 @@ def fit_common_mode(times: np.ndarray, landmark: np.ndarray, error: np.ndarray, 
     return float(np.sqrt(best[1])), float(best[2])
 
 
+def fit_common_instant(times: np.ndarray, landmark: np.ndarray, error: np.ndarray, group: np.ndarray) -> float:
+    """Sigma of the error part shared by different landmarks seen at the same instant (the mean product of their
+    errors), centred and clipped as in fit_common_mode; 0 with fewer than 50 such pairs."""
+    times, landmark, error, group = (np.asarray(a) for a in (times, landmark, error, group))
+    products = []
+    for g in np.unique(group):
+        inside = group == g
+        order = np.lexsort((landmark[inside], times[inside]))
+        t, lm, e = times[inside][order], landmark[inside][order], error[inside][order]
+        e = e - np.median(e)
+        mad = 1.4826 * np.median(np.abs(e))
+        e = np.clip(e, -5 * mad, 5 * mad)
+        for lag in range(1, min(20, len(t))):
+            keep = (t[lag:] == t[:-lag]) & (lm[lag:] != lm[:-lag])
+            products.append((e[lag:] * e[:-lag])[keep])
+    product = np.concatenate(products) if products else np.zeros(0)
+    if len(product) < 50:
+        return 0.0
+    return float(np.sqrt(max(product.mean(), 0.0)))
+
+
 def fit_range_by_bearing(relative_error: np.ndarray, bearing: np.ndarray, group: np.ndarray | None = None,
                          max_error: float = 0.3) -> list[float]:
     """[c1, c2] of the relative range error c0 + c1 b + c2 b^2 as a function of the measured bearing b (a

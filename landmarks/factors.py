@@ -74,12 +74,14 @@ def sighting_error(T: np.ndarray, bias: np.ndarray, m: np.ndarray, z: np.ndarray
 
 def sighting_factor(noise: gtsam.noiseModel.Base, pose_key: int, bias_key: int | None, m: np.ndarray,
                     z: np.ndarray, relative: bool = False, offset_key: int | None = None,
-                    common_key: int | None = None, lever_key: int | None = None) -> gtsam.CustomFactor:
+                    common_key: int | None = None, lever_key: int | None = None,
+                    fast_key: int | None = None) -> gtsam.CustomFactor:
     """A sighting of the landmark at m; its error bias is the sum of the states bias_key (the landmark's),
     offset_key (the sensor's constant offset) and common_key (the error shared by every landmark seen at this
-    time), each left out when None (zero); lever_key (planar only) is the sensor's (x, y) in the base frame."""
+    time) and fast_key (that instant's own common error), each left out when None (zero); lever_key (planar only)
+    is the sensor's (x, y) in the base frame."""
     m, z = np.asarray(m, dtype=np.float64), np.asarray(z, dtype=np.float64)
-    biases = [k for k in (bias_key, offset_key, common_key) if k is not None]
+    biases = [k for k in (bias_key, offset_key, common_key, fast_key) if k is not None]
     keys = [pose_key] + biases + ([lever_key] if lever_key is not None else [])
     nb = len(biases)
 

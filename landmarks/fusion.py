@@ -4,10 +4,11 @@
 One pose key per update (a scan, or a landmark epoch). Sightings are gated against the predicted pose and its
 covariance before they enter the graph (a rejected one never touches the smoother's state); a labelled sighting
 failing its gate is tested against every landmark (identity-robust association). Accepted ones are added with a
-Huber-robust white noise plus three error states that model why real sighting errors are not white:
+Huber-robust white noise plus error states that model why real sighting errors are not white:
 - a Gauss-Markov bias per landmark (consecutive sightings of one landmark share most of their error);
 - a common Gauss-Markov error shared by every landmark seen at one time (bearings of different landmarks seen
   together are correlated: the camera's heading against the body's);
+- a common error of one instant only (white in time: the part of the shared error that the slow one leaves);
 - a constant sensor offset (a camera's own range scale and bearing offset), learned online;
 - the sensor's lever arm, its (x, y) in the base frame (landmarks.lever_sigma > 0), learned online.
 Gating and association predict each sighting with the error states' latest estimates, moved on to now.
@@ -37,6 +38,7 @@ B = gtsam.symbol_shorthand.B
 O = gtsam.symbol_shorthand.O
 C = gtsam.symbol_shorthand.C
 L = gtsam.symbol_shorthand.L
+F = gtsam.symbol_shorthand.F
 
 
 def planar(T: np.ndarray, covariance: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -64,6 +66,9 @@ class Fusion:
         self._common_tau = np.maximum(np.asarray(lm.common_tau, dtype=np.float64), 1e-6)
         if not (lm.common_state and np.any(self._common_sigma > 0)):
             self._common_sigma = None
+        self._fast_sigma = np.asarray(lm.common_fast_sigma, dtype=np.float64)
+        if not (lm.common_state and np.any(self._fast_sigma > 0)):
+            self._fast_sigma = None
         self.rejected: Counter = Counter()
         self.accepted = 0
         self.reassociated = 0
@@ -106,6 +111,7 @@ class Fusion:
         self.common_scale = np.ones(2)  # likewise for the common part, from the innovations' whiteness
         self._common = None  # (key, stamp) of the latest common-error state
         self._ncommon = 0
+        self._fast = None  # (key, stamp) of the latest instant's fast common error
         self._last_innovation = None
 
     @staticmethod
@@ -184,6 +190,8 @@ class Fusion:
         # the bearing parts of the shared states (offset, common error) are left at zero here: predicted with them,
         # a heading error they have absorbed would pass every gate; the range offset (a scale) is kept
         shared, common = np.array([self._offset_est[0], 0.0]), self._common_sigmas()
+        if self._fast_sigma is not None:  # the instant's own common part: never predicted
+            common = np.sqrt(common**2 + self._fast_sigma**2)
         spread = np.sqrt(sigma_c**2 + common**2)  # the error states' stationary sigmas
         gate = []
         for row in rows:
@@ -332,6 +340,20 @@ class Fusion:
         self._common = (key, self._stamp)
         return key
 
+    def _fast_key(self) -> int | None:
+        """The fast common error of this instant (shared by its landmarks, white in time), or None when off."""
+        if self._fast_sigma is None:
+            return None
+        if self._fast is not None and self._fast[1] == self._stamp:
+            return self._fast[0]
+        key = F(self._k)
+        self._graph.add(gtsam.PriorFactorVector(key, np.zeros(2), gtsam.noiseModel.Diagonal.Sigmas(
+            np.maximum(self._fast_sigma, 1e-6))))
+        self._values.insert(key, np.zeros(2))
+        self._times[key] = self._time(self._stamp)
+        self._fast = (key, self._stamp)
+        return key
+
     def _lever_key(self, planar: bool) -> int | None:
         """The sensor's lever-arm state (planar sightings only), or None when off."""
         sigma = self.config.landmarks.lever_sigma
@@ -362,7 +384,7 @@ class Fusion:
             noise = gtsam.noiseModel.Robust.Create(huber, gtsam.noiseModel.Diagonal.Sigmas(sigmas))
             self._graph.add(sighting_factor(noise, X(self._k), self._bias_key(row, sigma_c), self.map.positions[row],
                                             z, self._relative, self._offset_key(), self._common_key(),
-                                            self._lever_key(len(z) == 2)))
+                                            self._lever_key(len(z) == 2), self._fast_key()))
             self.accepted += 1
         self._adapt_common(seen)
 

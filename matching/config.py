@@ -130,6 +130,8 @@ class LandmarksConfig(_Section):
     common_state: bool = True
     common_sigma: list[float] = [0.0, 0.005]
     common_tau: list[float] = [10.0, 10.0]
+    common_fast_sigma: list[float] = [0.0, 0.0]
+    common_fast_fit: bool = True
     latency: float = 0.0
     latency_fit: bool = True
     huber_k: float = 2.0

@@ -13,8 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
-from fieldloc.landmarks.calibration import (fit_common_mode, fit_group_offsets, fit_latency, fit_odometry_alphas,
-                                            fit_range_by_bearing, fit_scale, fit_sighting_noise)
+from fieldloc.landmarks.calibration import (fit_common_instant, fit_common_mode, fit_group_offsets, fit_latency,
+                                            fit_odometry_alphas, fit_range_by_bearing, fit_scale, fit_sighting_noise)
 from fieldloc.landmarks.fusion import Fusion, planar
 from fieldloc.landmarks.landmark_map import LandmarkMap
 from fieldloc.landmarks.observations import Observation
@@ -80,6 +80,14 @@ def fit_leave_one_out(log: MrclamLog, robot: int, config: Config) -> Config:
             own = noise[name].sigma_correlated
             noise[name] = noise[name].model_copy(update={
                 "sigma_correlated": float(np.sqrt(max(own**2 - sigma**2, (0.3 * own) ** 2)))})
+        if config.landmarks.common_fast_fit:
+            # the part shared by the landmarks of one instant beyond the slow common error (white in time); the
+            # white sigma is left as fitted (taking this part out of it scored worse on MRCLAM robots 2-5)
+            fast = []
+            for name, (sigma, _) in zip(("range", "bearing"), common):
+                instant = fit_common_instant(times, ids, values[name], robots)
+                fast.append(float(np.sqrt(max(instant**2 - sigma**2, 0.0))))
+            noise["common_fast_sigma"] = fast
     if offset:
         noise["offset_sigma"] = [fit_group_offsets(values[name], robots, floor=1e-3) for name in ("range", "bearing")]
     motion = config.motion.model_copy(update={"velocity_scale": [k_v, k_w], "odometry_alpha": alpha.tolist(),
@@ -231,7 +239,8 @@ def run_bench_landmarks(root: Path, robot: int, config: Config, plot: Path | Non
          f"odometry alpha {np.round(fitted.motion.odometry_alpha, 4).tolist()}; "
          f"range {fitted.landmarks.range}; bearing {fitted.landmarks.bearing}; "
          f"latency {lm.latency:.3f} s; range by bearing {np.round(lm.range_by_bearing, 3).tolist()}; "
-         f"common sigma {np.round(lm.common_sigma, 4).tolist()} tau {np.round(lm.common_tau, 1).tolist()}; "
+         f"common sigma {np.round(lm.common_sigma, 4).tolist()} tau {np.round(lm.common_tau, 1).tolist()} "
+         f"instant {np.round(lm.common_fast_sigma, 4).tolist()}; "
          f"offset sigma {np.round(lm.offset_sigma, 4).tolist()}")
     runs = {"fused": run_fused(log, robot, fitted, log.landmarks),
             "fused_corrected": run_fused(log, robot, fitted, swapped_map(log.landmarks))}

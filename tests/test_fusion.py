@@ -7,7 +7,7 @@ import gtsam
 import numpy as np
 import pytest
 
-from fieldloc.landmarks.calibration import fit_scale, fit_sighting_noise
+from fieldloc.landmarks.calibration import fit_common_instant, fit_scale, fit_sighting_noise
 from fieldloc.landmarks.factors import bias_link_factor, sighting_error, sighting_factor
 from fieldloc.landmarks.fusion import Fusion, planar
 from fieldloc.landmarks.landmark_map import make_landmark_map
@@ -78,6 +78,40 @@ def test_command_scale_and_gauss_markov_noise_are_recovered():
     assert fit.bias == pytest.approx(0.02, abs=0.01)
     assert fit.sigma_correlated == pytest.approx(0.08, rel=0.25) and fit.sigma == pytest.approx(0.04, rel=0.35)
     assert fit.tau == pytest.approx(5.0, rel=0.5)
+
+
+def test_common_error_of_an_instant_is_recovered():
+    rng = np.random.default_rng(2)
+    times, ids, errors, groups = [], [], [], []
+    for group in range(3):  # per robot: 400 instants, 2-4 landmarks each, sharing N(0, 0.01) plus their own 0.02
+        for t in np.cumsum(rng.uniform(0.1, 1.0, 400)):
+            k = rng.integers(2, 5)
+            times.append(np.full(k, t))
+            ids.append(rng.choice(10, k, replace=False))
+            errors.append(0.005 * group + rng.normal(0, 0.01) + rng.normal(0, 0.02, k))
+            groups.append(np.full(k, group))
+    sigma = fit_common_instant(*(np.concatenate(a) for a in (times, ids, errors, groups)))
+    assert sigma == pytest.approx(0.01, rel=0.25)
+    assert fit_common_instant(np.arange(10.0), np.zeros(10), np.zeros(10), np.zeros(10)) == 0.0  # no pairs
+
+
+def test_common_error_of_an_instant_is_not_averaged_down_by_more_landmarks():
+    """A bearing error shared by the landmarks seen together turns the heading like a heading error does: with it
+    modelled, the heading stays as uncertain as that error however many landmarks are seen."""
+    marks = np.array([[4.0, 0.0], [0.0, 4.0], [-4.0, 0.0], [0.0, -4.0], [3.0, 3.0], [-3.0, 3.0]])
+    landmark_map = make_landmark_map([(str(k), m, 0.0) for k, m in enumerate(marks)], "six")
+    sightings = [Observation(str(k), float(np.hypot(*m)), float(np.arctan2(m[1], m[0]))) for k, m in enumerate(marks)]
+    sigmas = []
+    for fast in (0.0, 0.02):
+        lm = Config().landmarks.model_copy(update={"common_fast_sigma": [0.0, fast], "common_state": True,
+                                                   "offset_state": False, "adapt_count": 0.0})
+        fusion = Fusion(Config().model_copy(update={"landmarks": lm}), landmark_map)
+        fusion.reset(np.eye(4), np.diag([1e-2, 1e-2, 1.0, 1.0, 1.0, 1e-2]), 0.0)
+        fusion.predict(np.eye(4), np.eye(6) * 1e-8, 0.1)
+        fusion.observe(sightings)
+        _, cov = fusion.update()
+        sigmas.append(np.sqrt(planar(np.eye(4), cov)[1][2, 2]))
+    assert sigmas[0] < 0.015 and sigmas[1] > 0.02, sigmas
 
 
 def _circle_world(rng, steps=150):
