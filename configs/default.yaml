@@ -12,7 +12,7 @@ field:
     - {resolution: 2.0, sigma_hit: 2.0}   # m grid spacing, m sigma_hit of the endpoint model
     - {resolution: 1.0, sigma_hit: 1.0}
     - {resolution: 0.5, sigma_hit: 0.5}
-    - {resolution: 0.2, sigma_hit: 0.2}
+    - {resolution: 0.2, sigma_hit: 0.15}  # below the resolution: P2 0.062 m against 0.064 at 0.2 (nearest points)
   truncation_sigmas: 5.0  # distances saturate at this many sigma_hit (the model is flat there: z_rand dominates)
   block: 8                # grid nodes per block edge; only blocks within the truncation of a map point are stored
 model:
@@ -21,11 +21,12 @@ model:
   z_max: 80.0             # m, maximum range: readings at or beyond it are skipped; z_rand / z_max is its density
 matcher:
   query_voxel: 1.0        # m, the scan is voxel-downsampled to this before matching
+  query_point: nearest    # a voxel's point: the scan point nearest its centroid (on the surface), or centroid
   max_iterations: 30      # LM iterations per level at most
   lambda_init: 1.0        # initial LM damping (Marquardt, relative to diag H); 1e-3 overshot: bench P1 8.9 ms vs 5.0 ms, same success
   min_step: 0.0005        # converged when every tangent component of a step is below this (rad, m)
   inlier_sigmas: 3.0      # a point within this many sigma_hit of the map counts as an inlier
-  covariance_inflation: 6.5  # match covariance = inv(H) * this; measured: P2 NEES mean 39 at 1.0, 6 (= dof) at 6.5
+  covariance_inflation: 12.4 # match covariance = inv(H) * this; measured: P2 NEES mean 74 at 1.0, 6 (= dof) at 12.4
   count_weight_power: 0.5    # a query centroid weighs (raw points in its voxel) ** this; 0 = all equal, 1 = every beam
   coarse_spacing: 0.25       # m; a level of resolution r uses every (r / this)-th query point (all at the finest)
   threads: 1                 # >1: the normal equations summed in this many runs on numba's threads (bench: 2, as the peers)

@@ -1,6 +1,7 @@
 """The one typed configuration of fieldloc; defaults equal configs/default.yaml, a YAML file overrides them."""
 
 from pathlib import Path
+from typing import Literal
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
@@ -30,7 +31,8 @@ class FieldLevel(_Section):
 
 
 class FieldConfig(_Section):
-    levels: list[FieldLevel] = [FieldLevel(resolution=r, sigma_hit=r) for r in (2.0, 1.0, 0.5, 0.2)]
+    levels: list[FieldLevel] = [FieldLevel(resolution=r, sigma_hit=s) for r, s in
+                                ((2.0, 2.0), (1.0, 1.0), (0.5, 0.5), (0.2, 0.15))]
     truncation_sigmas: float = 5.0
     block: int = 8
 
@@ -52,11 +54,12 @@ class ModelConfig(_Section):
 
 class MatcherConfig(_Section):
     query_voxel: float = 1.0
+    query_point: Literal["nearest", "centroid"] = "nearest"  # a voxel's point: the scan point nearest its centroid
     max_iterations: int = 30
     lambda_init: float = 1.0
     min_step: float = 5e-4
     inlier_sigmas: float = 3.0
-    covariance_inflation: float = 6.5
+    covariance_inflation: float = 12.4
     count_weight_power: float = 0.5
     coarse_spacing: float = 0.25
     threads: int = Field(1, ge=1)  # >1: the normal equations summed on this many of numba's threads

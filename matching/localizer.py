@@ -10,7 +10,7 @@ from .errors import FieldlocError
 from .field import LikelihoodField
 from .matcher import MatchResult, ScanMatcher
 from .odometry import KissOdometry
-from .preprocess import clean_and_crop, voxel_centroids
+from .preprocess import clean_and_crop, voxel_points
 from .se3 import inverse, pose_error, pose_from_xyzrpy, se3_exp, se3_log
 from .sensor import endpoint_log_likelihoods
 
@@ -126,7 +126,8 @@ class Localizer:
         cleaned = clean_and_crop(points_lidar, pre.min_range, pre.max_range, name)
         if len(cleaned.points) > pre.max_points:
             raise FieldlocError("SCAN_TOO_LARGE", f"{name}: {len(cleaned.points)} points, limit {pre.max_points}")
-        query, counts = voxel_centroids(cleaned.points, self.config.matcher.query_voxel)
+        mc = self.config.matcher
+        query, counts = voxel_points(cleaned.points, mc.query_voxel, mc.query_point)
         t1 = time.perf_counter()
         if times is not None:
             times = np.asarray(times, dtype=np.float64)

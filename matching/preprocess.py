@@ -5,7 +5,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .errors import FieldlocError
-from .kernels import voxel_sums
+from .kernels import nearest_members, voxel_sums
 
 
 @dataclass(frozen=True)
@@ -40,6 +40,18 @@ def voxel_centroids(points: np.ndarray, voxel: float) -> tuple[np.ndarray, np.nd
     """Centroids (M, 3) of the occupied voxels of edge `voxel` m and how many points each holds (M,)."""
     if voxel <= 0 or len(points) == 0:
         return points, np.ones(len(points), dtype=np.int64)
-    unique, sums, counts = voxel_sums(points, float(voxel))  # a hash table: np.unique's sort took ~10 ms a scan
+    unique, sums, counts, _ = voxel_sums(points, float(voxel))  # a hash table: np.unique's sort took ~10 ms a scan
     order = np.argsort(unique)  # voxels in key order, as np.unique gave them
     return (sums[order] / counts[order, None]).astype(points.dtype), counts[order]
+
+
+def voxel_points(points: np.ndarray, voxel: float, representative: str = "nearest") -> tuple[np.ndarray, np.ndarray]:
+    """One point (M, 3) per occupied voxel of edge `voxel` m and how many points the voxel holds (M,): its centroid,
+    or (`nearest`) the scan point nearest that centroid, which lies on the surface where a centroid of a corner or a
+    curved patch does not."""
+    if representative == "centroid" or voxel <= 0 or len(points) == 0:
+        return voxel_centroids(points, voxel)
+    unique, sums, counts, member = voxel_sums(points, float(voxel))
+    index = nearest_members(points, member, sums / counts[:, None])
+    order = np.argsort(unique)
+    return points[index[order]], counts[order]

@@ -17,7 +17,7 @@ from fieldloc.matching.fieldcache import cache_path, generated_map_file
 from fieldloc.matching.localizer import Localizer
 from fieldloc.matching.matcher import ScanMatcher
 from fieldloc.matching.odometry import KissOdometry
-from fieldloc.matching.preprocess import clean_and_crop, voxel_centroids
+from fieldloc.matching.preprocess import clean_and_crop, voxel_points
 from fieldloc.matching.se3 import inverse, pose_error, pose_from_xyzrpy, se3_log
 
 from .dataset import Dataset, dataset_map, open_dataset
@@ -123,7 +123,8 @@ def run_bench(dataset: str | Path, config: Config, hard: bool = False, limit: in
     load_s = time.perf_counter() - t0
 
     matcher = ScanMatcher(field_, config.matcher, config.model)
-    methods = [_Method("fieldloc", lambda p: voxel_centroids(p, config.matcher.query_voxel),
+    mc = config.matcher
+    methods = [_Method("fieldloc", lambda p: voxel_points(p, mc.query_voxel, mc.query_point),
                        lambda q, T: matcher.match(q[0], T, q[1]).T_map_lidar)]
     peers, skipped = make_peers(peer_names, threads)
     for peer in peers:

@@ -10,7 +10,7 @@ import pytest
 from conftest import fieldloc, plane_points
 from fieldloc.matching.cloud import read_points, write_pcd
 from fieldloc.matching.errors import FieldlocError
-from fieldloc.matching.preprocess import clean_and_crop, voxel_downsample
+from fieldloc.matching.preprocess import clean_and_crop, voxel_downsample, voxel_points
 from fieldloc.matching.o3d import o3d
 from fieldloc.service.dataset import open_dataset, read_kitti_poses
 
@@ -54,6 +54,17 @@ def test_voxel_downsample_centroids():
     points = np.array([[0.1, 0.1, 0.1], [0.3, 0.3, 0.3], [1.5, 0.2, 0.2]], np.float32)
     out = voxel_downsample(points, 1.0)
     assert len(out) == 2 and np.allclose(sorted(out[:, 0]), [0.2, 1.5])
+
+
+def test_voxel_points_nearest_the_centroid():
+    # voxel (0, 0, 0): an L of three points, centroid (0.3, 0.3, 0.1) on neither leg; its nearest point is (0.1,
+    # 0.1, 0.1) at 0.283 m (the others 0.5 and 0.5); voxel (1, 0, 0): a single point
+    points = np.array([[0.1, 0.1, 0.1], [0.7, 0.1, 0.1], [1.5, 0.2, 0.2], [0.1, 0.7, 0.1]], np.float32)
+    out, counts = voxel_points(points, 1.0)
+    centroids, centroid_counts = voxel_points(points, 1.0, "centroid")
+    assert np.allclose(centroids, [[0.3, 0.3, 0.1], [1.5, 0.2, 0.2]]) and counts.tolist() == [3, 1]
+    assert np.array_equal(out, points[[0, 2]]) and np.array_equal(counts, centroid_counts)
+    assert out.dtype == points.dtype
 
 
 def test_poses_mismatch(kitti12, tmp_path):
