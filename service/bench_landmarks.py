@@ -188,19 +188,22 @@ def _on_grid(log: MrclamLog, robot: int, run: dict, grid: np.ndarray) -> np.ndar
 
 
 def score_fused(log: MrclamLog, robot: int, run: dict) -> dict:
-    """ATE at the scoring epochs and on a 10 Hz grid, mean |yaw error|, NEES of (x, y, yaw), update time."""
+    """ATE at the scoring epochs and on a 10 Hz grid, mean |yaw error|, NEES of (x, y, yaw) and of (x, y) alone
+    (ideal 2), update time."""
     r = log.robots[robot]
     truth, valid = groundtruth_at(r.groundtruth, run["stamps"])
     at = valid & run["landmark_epoch"]
     trans, yaw = _errors(run["estimates"][at], truth[at])
     e = np.column_stack([run["estimates"][at, :2] - truth[at, :2], yaw])
     nees = np.einsum("ni,nij,nj->n", e, np.linalg.inv(run["covariances"][at]), e)
+    nees_xy = np.einsum("ni,nij,nj->n", e[:, :2], np.linalg.inv(run["covariances"][at][:, :2, :2]), e[:, :2])
     grid = np.arange(r.odometry[0, 0], r.odometry[-1, 0], 0.1)
     truth_grid, valid_grid = groundtruth_at(r.groundtruth, grid)
     trans_grid, _ = _errors(_on_grid(log, robot, run, grid[valid_grid]), truth_grid[valid_grid])
     return {"ate_rmse_m": float(np.sqrt(np.mean(trans**2))), "ate_rmse_10hz_m": float(np.sqrt(np.mean(trans_grid**2))),
             "mean_yaw_err_deg": float(np.degrees(np.mean(np.abs(yaw)))), "nees_mean": float(np.mean(nees)),
-            "nees_median": float(np.median(nees)), "ms_per_update": float(np.median(run["ms"])),
+            "nees_median": float(np.median(nees)), "nees_xy_mean": float(np.mean(nees_xy)),
+            "ms_per_update": float(np.median(run["ms"])),
             "outliers_rejected": int(run["rejected"]["gate"] + run["rejected"]["ambiguous"]),
             "reassociated": int(run["reassociated"]), "epochs_scored": int(at.sum())}
 

@@ -251,7 +251,7 @@ def test_cli_bench_landmarks_and_calibrate(small_mrclam, tmp_path):
     assert result["robot"] == 2 and set(result["rejected"]) >= {"other_robot", "unknown_barcode", "gate"}
     for name in ("fused", "fused_corrected"):
         assert set(result[name]) >= {"ate_rmse_m", "ate_rmse_10hz_m", "mean_yaw_err_deg", "nees_mean", "nees_median",
-                                     "ms_per_update", "outliers_rejected"}
+                                     "nees_xy_mean", "ms_per_update", "outliers_rejected"}
         assert result[name]["ate_rmse_m"] < result["dead_reckoning"]["ate_rmse_m"]
     assert (tmp_path / "b.png").read_bytes()[:4] == b"\x89PNG" and "fused" in out.stdout
     out = fieldloc("calibrate", "motion", small_mrclam, "--exclude", 1, "-o", tmp_path / "fit.yaml")
