@@ -27,7 +27,7 @@ matcher:
   min_step: 0.0005        # converged when every tangent component of a step is below this (rad, m)
   inlier_sigmas: 3.0      # a point within this many sigma_hit of the map counts as an inlier
   covariance_inflation: 12.4 # match covariance = inv(H) * this; measured: P2 NEES mean 74 at 1.0, 6 (= dof) at 12.4
-  count_weight_power: 0.5    # a query centroid weighs (raw points in its voxel) ** this; 0 = all equal, 1 = every beam
+  count_weight_power: 0.5    # a query point weighs (raw points in its voxel) ** this; 0 = all equal, 1 = every beam
   coarse_spacing: 0.25       # m; a level of resolution r uses every (r / this)-th query point (all at the finest)
   threads: 1                 # >1: the normal equations summed in this many runs on numba's threads (bench: 2, as the peers)
 odometry:

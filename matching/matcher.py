@@ -48,9 +48,9 @@ class ScanMatcher:
 
     def match(self, points_lidar: np.ndarray, T_map_lidar_init: np.ndarray,
               counts: np.ndarray | None = None) -> MatchResult:
-        """Register query points (N, 3, lidar frame, voxel centroids) starting from T_map_lidar_init.
+        """Register query points (N, 3, lidar frame, one per voxel) starting from T_map_lidar_init.
 
-        `counts` (N,) are the raw points behind each centroid: a centroid weighs counts ** count_weight_power
+        `counts` (N,) are the raw points behind each query point: it weighs counts ** count_weight_power
         (normalised to mean 1), partway back to the textbook model where every beam counts.
         """
         points = np.ascontiguousarray(points_lidar, dtype=np.float64)
