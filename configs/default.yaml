@@ -71,6 +71,7 @@ landmarks:                # range-bearing landmark sightings
   offset_state: true      # estimate a sensor offset (range, bearing) shared by every landmark online
   offset_sigma: [0.01, 0.01]   # prior sigma of that offset (range in the range's units, bearing rad); calibration fits it
   lever_sigma: 0.0        # m, prior sigma of the sensor's (x, y) in the base frame, a state learned online; 0 off (bench-landmarks: 0.05)
+  range_slope_sigma: 0.0  # prior sigma of the sensor's range-error slope against the bearing (per rad), learned online; 0 off (bench-landmarks: 0.05)
   range_by_bearing: [0.0, 0.0]   # relative range error c1 b + c2 b^2 in the measured bearing b, taken out (range_relative only)
   range_by_bearing_fit: true     # bench-landmarks fits range_by_bearing on the other robots
   common_state: true      # estimate the error part shared by every landmark seen at one time (Gauss-Markov) online

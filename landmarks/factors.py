@@ -75,14 +75,16 @@ def sighting_error(T: np.ndarray, bias: np.ndarray, m: np.ndarray, z: np.ndarray
 def sighting_factor(noise: gtsam.noiseModel.Base, pose_key: int, bias_key: int | None, m: np.ndarray,
                     z: np.ndarray, relative: bool = False, offset_key: int | None = None,
                     common_key: int | None = None, lever_key: int | None = None,
-                    fast_key: int | None = None) -> gtsam.CustomFactor:
+                    fast_key: int | None = None, slope_key: int | None = None) -> gtsam.CustomFactor:
     """A sighting of the landmark at m; its error bias is the sum of the states bias_key (the landmark's),
     offset_key (the sensor's constant offset) and common_key (the error shared by every landmark seen at this
     time) and fast_key (that instant's own common error), each left out when None (zero); lever_key (planar only)
-    is the sensor's (x, y) in the base frame."""
+    is the sensor's (x, y) in the base frame; slope_key (a (1,) state s) adds s times the measured bearing to the
+    range bias (the sensor's own dependence of its range error on the bearing)."""
     m, z = np.asarray(m, dtype=np.float64), np.asarray(z, dtype=np.float64)
     biases = [k for k in (bias_key, offset_key, common_key, fast_key) if k is not None]
-    keys = [pose_key] + biases + ([lever_key] if lever_key is not None else [])
+    keys = [pose_key] + biases + ([lever_key] if lever_key is not None else []) + (
+        [slope_key] if slope_key is not None else [])
     nb = len(biases)
 
     def error(factor: gtsam.CustomFactor, values: gtsam.Values, jacobians) -> np.ndarray:
@@ -90,6 +92,8 @@ def sighting_factor(noise: gtsam.noiseModel.Base, pose_key: int, bias_key: int |
         bias = np.zeros(2)
         for k in biases:
             bias = bias + values.atVector(k)
+        if slope_key is not None:
+            bias[0] += values.atVector(slope_key)[0] * z[1]
         if lever_key is None:
             residual, J_pose, J_bias = sighting_error(T, bias, m, z, relative)
         else:
@@ -100,6 +104,8 @@ def sighting_factor(noise: gtsam.noiseModel.Base, pose_key: int, bias_key: int |
                 jacobians[i] = J_bias
             if lever_key is not None:
                 jacobians[nb + 1] = J_lever
+            if slope_key is not None:
+                jacobians[len(keys) - 1] = J_bias[:, :1] * z[1]
         return residual
 
     return gtsam.CustomFactor(noise, keys, error)

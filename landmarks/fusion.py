@@ -10,7 +10,10 @@ Huber-robust white noise plus error states that model why real sighting errors a
   together are correlated: the camera's heading against the body's);
 - a common error of one instant only (white in time: the part of the shared error that the slow one leaves);
 - a constant sensor offset (a camera's own range scale and bearing offset), learned online;
-- the sensor's lever arm, its (x, y) in the base frame (landmarks.lever_sigma > 0), learned online.
+- the sensor's lever arm, its (x, y) in the base frame (landmarks.lever_sigma > 0), learned online;
+- the sensor's own slope of its range error against the bearing (landmarks.range_slope_sigma > 0), learned online
+  (a camera whose ranges are off asymmetrically across its image: left to the lever arm, it shifts the pose
+  sideways).
 Gating and association predict each sighting with the error states' latest estimates, moved on to now.
 With landmarks.range_relative the range errors are fractions of the range (a scale error, as a range from apparent
 size has), with a known dependence on the bearing taken out first. The sighting noise scale (range, bearing) is
@@ -39,6 +42,7 @@ O = gtsam.symbol_shorthand.O
 C = gtsam.symbol_shorthand.C
 L = gtsam.symbol_shorthand.L
 F = gtsam.symbol_shorthand.F
+S = gtsam.symbol_shorthand.S
 
 
 def planar(T: np.ndarray, covariance: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -98,6 +102,8 @@ class Fusion:
         self._offset = None  # the sensor's offset state (range, bearing), made at the first sighting
         self._lever = None  # the sensor's (x, y) in the base frame, a state made at the first planar sighting
         self.lever = np.zeros(2)  # its latest estimate
+        self._slope = None  # the sensor's range-error slope against the bearing, a state made at the first sighting
+        self.slope = 0.0  # its latest estimate
         # latest estimates of the error states, for predicting sightings: landmark row -> (value, stamp), the
         # common one (value, stamp) and the offset
         self._bias_est: dict[int, tuple[np.ndarray, float]] = {}
@@ -189,7 +195,7 @@ class Fusion:
         lever = self.lever if len(z) == 2 else None
         # the bearing parts of the shared states (offset, common error) are left at zero here: predicted with them,
         # a heading error they have absorbed would pass every gate; the range offset (a scale) is kept
-        shared, common = np.array([self._offset_est[0], 0.0]), self._common_sigmas()
+        shared, common = np.array([self._offset_est[0] + self.slope * z[1], 0.0]), self._common_sigmas()
         if self._fast_sigma is not None:  # the instant's own common part: never predicted
             common = np.sqrt(common**2 + self._fast_sigma**2)
         spread = np.sqrt(sigma_c**2 + common**2)  # the error states' stationary sigmas
@@ -366,6 +372,18 @@ class Fusion:
             self._values.insert(self._lever, np.zeros(2))
         return self._lever
 
+    def _slope_key(self) -> int | None:
+        """The sensor's range-error slope state (a constant), or None when off."""
+        sigma = self.config.landmarks.range_slope_sigma
+        if not sigma > 0:
+            return None
+        if self._slope is None:
+            self._slope = S(0)
+            self._graph.add(gtsam.PriorFactorVector(self._slope, np.zeros(1),
+                                                    gtsam.noiseModel.Isotropic.Sigma(1, sigma)))
+            self._values.insert(self._slope, np.zeros(1))
+        return self._slope
+
     def observe(self, observations: list[Observation]) -> None:
         """Gate and associate sightings taken at the current key's pose; accepted ones become factors."""
         self._require()
@@ -384,7 +402,7 @@ class Fusion:
             noise = gtsam.noiseModel.Robust.Create(huber, gtsam.noiseModel.Diagonal.Sigmas(sigmas))
             self._graph.add(sighting_factor(noise, X(self._k), self._bias_key(row, sigma_c), self.map.positions[row],
                                             z, self._relative, self._offset_key(), self._common_key(),
-                                            self._lever_key(len(z) == 2), self._fast_key()))
+                                            self._lever_key(len(z) == 2), self._fast_key(), self._slope_key()))
             self.accepted += 1
         self._adapt_common(seen)
 
@@ -401,6 +419,8 @@ class Fusion:
                 self._times[self._common[0]] = now
             if self._lever is not None:
                 self._times[self._lever] = now
+            if self._slope is not None:
+                self._times[self._slope] = now
             stamps = gtsam.FixedLagSmootherKeyTimestampMap()
             for key, t in self._times.items():
                 stamps.insert((key, t))
@@ -411,6 +431,8 @@ class Fusion:
         self.T = self._isam.calculateEstimatePose3(X(self._k)).matrix()
         if self._lever is not None:
             self.lever = np.asarray(self._isam.calculateEstimateVector(self._lever))
+        if self._slope is not None:
+            self.slope = float(self._isam.calculateEstimateVector(self._slope)[0])
         for row in self._touched:
             key, stamp = self._bias[row]
             self._bias_est[row] = (np.asarray(self._isam.calculateEstimateVector(key)), stamp)

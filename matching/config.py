@@ -128,6 +128,7 @@ class LandmarksConfig(_Section):
     offset_state: bool = True
     offset_sigma: list[float] = [0.01, 0.01]
     lever_sigma: float = 0.0
+    range_slope_sigma: float = 0.0
     range_by_bearing: list[float] = [0.0, 0.0]
     range_by_bearing_fit: bool = True
     common_state: bool = True

@@ -27,6 +27,9 @@ from .mrclam import MrclamLog, groundtruth_at, motion_windows, open_mrclam, sigh
 
 SWAPPED = ("11", "17")  # the published files' mislabelled pair (data README)
 LEVER_PRIOR_M = 0.05  # generic prior sigma of the camera's lever arm (learned online) when the config leaves it off
+# generic prior sigma of the camera's own slope of its relative range error against the bearing (learned online;
+# on MRCLAM it is -0.035 to +0.014 per robot against the ground truth, which a pooled fit on the others cannot know)
+RANGE_SLOPE_PRIOR = 0.05
 
 
 def _pose(x: np.ndarray) -> np.ndarray:
@@ -101,6 +104,7 @@ def fit_leave_one_out(log: MrclamLog, robot: int, config: Config) -> Config:
         noise["latency"] = fit_latency(np.concatenate([e[3] for e in errors]), np.concatenate(rates))
     noise["range_relative"] = relative
     noise["lever_sigma"] = config.landmarks.lever_sigma or LEVER_PRIOR_M
+    noise["range_slope_sigma"] = config.landmarks.range_slope_sigma or RANGE_SLOPE_PRIOR
     landmarks = config.landmarks.model_copy(update=noise)
     return config.model_copy(update={"motion": motion, "landmarks": landmarks})
 

@@ -95,6 +95,35 @@ def test_common_error_of_an_instant_is_recovered():
     assert fit_common_instant(np.arange(10.0), np.zeros(10), np.zeros(10), np.zeros(10)) == 0.0  # no pairs
 
 
+def test_range_slope_state_linearises_and_is_learned():
+    """The sensor's range-error slope against the bearing: its Jacobian is the range-bias column times the measured
+    bearing, and on a synthetic circle whose ranges are 4% per radian of bearing off it is learned online."""
+    T, m, z = pose_from_xyzrpy(0.5, -1.0, 0.0, 0.0, 0.0, 0.4), np.array([3.0, 1.0, 0.0]), np.array([2.5, 0.3])
+    values = gtsam.Values()
+    values.insert(1, gtsam.Pose3(T))
+    values.insert(4, np.array([0.03]))
+    factor = sighting_factor(gtsam.noiseModel.Unit.Create(2), 1, None, m, z, True, slope_key=4)
+    residual, J_pose, J_bias = sighting_error(T, np.array([0.03 * z[1], 0.0]), m, z, True)
+    np.testing.assert_allclose(factor.unwhitenedError(values), residual, atol=1e-12)
+    np.testing.assert_allclose(factor.linearize(values).jacobian()[0], np.hstack([J_pose, J_bias[:, :1] * z[1]]),
+                               atol=1e-12)
+    rng = np.random.default_rng(5)
+    marks, truth, sightings = _circle_world(rng)
+    sightings = [[dataclasses.replace(o, range=o.range * (1.0 + 0.04 * o.bearing)) for o in step] for step in sightings]
+    lm = Config().landmarks.model_copy(update={
+        "range": Config().landmarks.range.model_copy(update={"sigma": 0.01}), "range_relative": True,
+        "range_slope_sigma": 0.05, "adapt_count": 0.0, "reassociate": False})
+    fusion = Fusion(Config().model_copy(update={"landmarks": lm}),
+                    make_landmark_map([(str(k), p, 0.0) for k, p in enumerate(marks)], "synthetic"))
+    poses = [pose_from_xyzrpy(x[0], x[1], 0.0, 0.0, 0.0, x[2]) for x in truth]
+    fusion.reset(poses[0], np.eye(6) * 1e-6, 0.0)
+    for k in range(1, len(truth)):
+        fusion.predict(inverse(poses[k - 1]) @ poses[k], np.eye(6) * 1e-4, float(k))
+        fusion.observe(sightings[k])
+        fusion.update()
+    assert abs(fusion.slope - 0.04) < 0.01, fusion.slope
+
+
 def test_common_error_of_an_instant_is_not_averaged_down_by_more_landmarks():
     """A bearing error shared by the landmarks seen together turns the heading like a heading error does: with it
     modelled, the heading stays as uncertain as that error however many landmarks are seen."""
