@@ -66,7 +66,7 @@ landmarks:                # range-bearing landmark sightings
     {bias: 0.0, sigma: 0.03, sigma_correlated: 0.0, tau: 10.0}
   range_sigma_per_m: 0.0  # white range sigma grows by this per metre of range
   range_relative: false   # range bias, sigma and sigma_correlated are fractions of the range (a scale error), not metres
-  adapt_count: 200.0      # online noise scale: each accepted sighting moves it by 1/adapt_count of its innovation's say; 0 off (200: the best NLL on MRCLAM robots 2-5)
+  adapt_count: 400.0      # online noise scale: each accepted sighting moves it by 1/adapt_count of its innovation's say; 0 off (400: the best NLL on MRCLAM robots 2-5)
   noise_spread: trimmed   # calibration of sighting sigmas: mad (robust MAD) or trimmed (variance within 5 MAD sigmas)
   offset_state: true      # estimate a sensor offset (range, bearing) shared by every landmark online
   offset_sigma: [0.01, 0.01]   # prior sigma of that offset (range in the range's units, bearing rad); calibration fits it

@@ -123,7 +123,7 @@ class LandmarksConfig(_Section):
     elevation: SightingNoise = SightingNoise(sigma=0.03)
     range_sigma_per_m: float = 0.0
     range_relative: bool = False
-    adapt_count: float = 200.0
+    adapt_count: float = 400.0
     noise_spread: str = "trimmed"
     offset_state: bool = True
     offset_sigma: list[float] = [0.01, 0.01]
