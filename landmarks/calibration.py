@@ -159,13 +159,12 @@ def fit_latency(bearing_error: np.ndarray, turn_rate: np.ndarray, max_error: flo
     return float(coef[1])
 
 
-def fit_common_mode(times: np.ndarray, landmark: np.ndarray, error: np.ndarray, group: np.ndarray,
-                    max_gap: float = 20.0, max_lag: int = 200) -> tuple[float, float]:
-    """(sigma, tau) of an error part shared by every landmark at one time (a Gauss-Markov process per group,
-    e.g. per robot): the covariance of the errors of different landmarks against their time gap, fitted by least
-    squares with sigma^2 exp(-gap / tau). Errors are centred per group (median) and clipped at 5 MAD sigmas."""
+def _pairs(times: np.ndarray, landmark: np.ndarray, error: np.ndarray, group: np.ndarray, max_gap: float,
+           max_lag: int) -> tuple[np.ndarray, np.ndarray]:
+    """Time gaps and error products of the pairs of sightings of different landmarks, per group, fewer than
+    max_lag apart in time order and under max_gap s; errors centred per group (median), clipped at 5 MAD sigmas."""
     times, landmark, error, group = (np.asarray(a) for a in (times, landmark, error, group))
-    gaps, products = [], []
+    gaps, products = [np.zeros(0)], [np.zeros(0)]
     for g in np.unique(group):
         inside = group == g
         order = np.argsort(times[inside])
@@ -178,7 +177,15 @@ def fit_common_mode(times: np.ndarray, landmark: np.ndarray, error: np.ndarray, 
             keep = (gap < max_gap) & (lm[lag:] != lm[:-lag])
             gaps.append(gap[keep])
             products.append((e[lag:] * e[:-lag])[keep])
-    gap, product = np.concatenate(gaps), np.concatenate(products)
+    return np.concatenate(gaps), np.concatenate(products)
+
+
+def fit_common_mode(times: np.ndarray, landmark: np.ndarray, error: np.ndarray, group: np.ndarray,
+                    max_gap: float = 20.0, max_lag: int = 200) -> tuple[float, float]:
+    """(sigma, tau) of an error part shared by every landmark at one time (a Gauss-Markov process per group,
+    e.g. per robot): the covariance of the errors of different landmarks against their time gap, fitted by least
+    squares with sigma^2 exp(-gap / tau). Errors are centred per group (median) and clipped at 5 MAD sigmas."""
+    gap, product = _pairs(times, landmark, error, group, max_gap, max_lag)
     if len(gap) < 50:
         return 0.0, 1.0
     edges = np.quantile(gap, np.linspace(0, 1, 16))
@@ -197,19 +204,8 @@ def fit_common_mode(times: np.ndarray, landmark: np.ndarray, error: np.ndarray, 
 def fit_common_instant(times: np.ndarray, landmark: np.ndarray, error: np.ndarray, group: np.ndarray) -> float:
     """Sigma of the error part shared by different landmarks seen at the same instant (the mean product of their
     errors), centred and clipped as in fit_common_mode; 0 with fewer than 50 such pairs."""
-    times, landmark, error, group = (np.asarray(a) for a in (times, landmark, error, group))
-    products = []
-    for g in np.unique(group):
-        inside = group == g
-        order = np.lexsort((landmark[inside], times[inside]))
-        t, lm, e = times[inside][order], landmark[inside][order], error[inside][order]
-        e = e - np.median(e)
-        mad = 1.4826 * np.median(np.abs(e))
-        e = np.clip(e, -5 * mad, 5 * mad)
-        for lag in range(1, min(20, len(t))):
-            keep = (t[lag:] == t[:-lag]) & (lm[lag:] != lm[:-lag])
-            products.append((e[lag:] * e[:-lag])[keep])
-    product = np.concatenate(products) if products else np.zeros(0)
+    gap, product = _pairs(times, landmark, error, group, max_gap=np.inf, max_lag=20)
+    product = product[gap == 0]
     if len(product) < 50:
         return 0.0
     return float(np.sqrt(max(product.mean(), 0.0)))

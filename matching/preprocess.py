@@ -33,25 +33,18 @@ def clean_and_crop(points: np.ndarray, min_range: float, max_range: float, name:
 
 def voxel_downsample(points: np.ndarray, voxel: float) -> np.ndarray:
     """One point per occupied voxel of edge `voxel` m: the centroid of the points in it."""
-    return voxel_centroids(points, voxel)[0]
-
-
-def voxel_centroids(points: np.ndarray, voxel: float) -> tuple[np.ndarray, np.ndarray]:
-    """Centroids (M, 3) of the occupied voxels of edge `voxel` m and how many points each holds (M,)."""
-    if voxel <= 0 or len(points) == 0:
-        return points, np.ones(len(points), dtype=np.int64)
-    unique, sums, counts, _ = voxel_sums(points, float(voxel))  # a hash table: np.unique's sort took ~10 ms a scan
-    order = np.argsort(unique)  # voxels in key order, as np.unique gave them
-    return (sums[order] / counts[order, None]).astype(points.dtype), counts[order]
+    return voxel_points(points, voxel, "centroid")[0]
 
 
 def voxel_points(points: np.ndarray, voxel: float, representative: str = "nearest") -> tuple[np.ndarray, np.ndarray]:
-    """One point (M, 3) per occupied voxel of edge `voxel` m and how many points the voxel holds (M,): its centroid,
-    or (`nearest`) the scan point nearest that centroid, which lies on the surface where a centroid of a corner or a
-    curved patch does not."""
-    if representative == "centroid" or voxel <= 0 or len(points) == 0:
-        return voxel_centroids(points, voxel)
-    unique, sums, counts, member = voxel_sums(points, float(voxel))
+    """One point (M, 3) per occupied voxel of edge `voxel` m, in voxel key order, and how many points the voxel
+    holds (M,): the scan point nearest the voxel's centroid (`nearest`), which lies on the surface where a centroid
+    of a corner or a curved patch does not, or the centroid itself (`centroid`)."""
+    if voxel <= 0 or len(points) == 0:
+        return points, np.ones(len(points), dtype=np.int64)
+    unique, sums, counts, member = voxel_sums(points, float(voxel))  # a hash table: np.unique's sort took ~10 ms
+    order = np.argsort(unique)  # voxels in key order, as np.unique gave them
+    if representative == "centroid":
+        return (sums[order] / counts[order, None]).astype(points.dtype), counts[order]
     index = nearest_members(points, member, sums / counts[:, None])
-    order = np.argsort(unique)
     return points[index[order]], counts[order]
