@@ -111,18 +111,14 @@ def sighting_factor(noise: gtsam.noiseModel.Base, pose_key: int, bias_key: int |
     return gtsam.CustomFactor(noise, keys, error)
 
 
-def bias_link_factor(previous_key: int, key: int, phi: np.ndarray, sigma_correlated: np.ndarray) -> gtsam.CustomFactor:
-    """b_k = phi * b_(k-1) + w, w ~ N(0, sigma_correlated^2 (1 - phi^2)) per component (Gauss-Markov)."""
+def bias_link_factor(previous_key: int, key: int, phi: np.ndarray, sigma_correlated: np.ndarray
+                     ) -> gtsam.LinearContainerFactor:
+    """b_k = phi * b_(k-1) + w, w ~ N(0, sigma_correlated^2 (1 - phi^2)) per component (Gauss-Markov). The link is
+    linear in the states, so it is a linear factor held as a nonlinear one (evaluated by GTSAM, no Python call)."""
     phi = np.asarray(phi, dtype=np.float64)
     noise = gtsam.noiseModel.Diagonal.Sigmas(np.maximum(sigma_correlated * np.sqrt(1.0 - phi**2), 1e-9))
-    J_previous, J_current = -np.diag(phi), np.eye(2)
-
-    def error(factor: gtsam.CustomFactor, values: gtsam.Values, jacobians) -> np.ndarray:
-        keys = factor.keys()
-        previous, current = values.atVector(keys[0]), values.atVector(keys[1])
-        if jacobians is not None:
-            jacobians[0] = J_previous
-            jacobians[1] = J_current
-        return current - phi * previous
-
-    return gtsam.CustomFactor(noise, [previous_key, key], error)
+    linear = gtsam.JacobianFactor(previous_key, -np.diag(phi), key, np.eye(2), np.zeros(2), noise)
+    zero = gtsam.Values()  # the linearisation point: both states at zero, where the linear factor is exact
+    zero.insert(previous_key, np.zeros(2))
+    zero.insert(key, np.zeros(2))
+    return gtsam.LinearContainerFactor(linear, zero)

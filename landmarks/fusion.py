@@ -31,7 +31,7 @@ from fieldloc.matching.config import Config
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.se3 import inverse
 
-from .detection import mahalanobis_associate, mahalanobis_distances
+from .detection import mahalanobis_associate
 from .factors import bias_link_factor, sighting_error, sighting_factor
 from .landmark_map import LandmarkMap
 from .observations import Observation
@@ -43,6 +43,7 @@ C = gtsam.symbol_shorthand.C
 L = gtsam.symbol_shorthand.L
 F = gtsam.symbol_shorthand.F
 S = gtsam.symbol_shorthand.S
+LINKED_PHI = 1e-3  # a bias state is linked to the landmark's last one while their correlation is above this
 
 
 def planar(T: np.ndarray, covariance: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -65,6 +66,7 @@ class Fusion:
         self._sigma_c = np.array([lm.range.sigma_correlated, lm.bearing.sigma_correlated])
         self._tau = np.array([lm.range.tau, lm.bearing.tau])
         self._mean_bias = np.array([lm.range.bias, lm.bearing.bias])
+        self._link_span = -math.log(LINKED_PHI) * float(np.max(self._tau))  # s, while a bias links to the last
         self._offset_sigma = np.asarray(lm.offset_sigma, dtype=np.float64) if lm.offset_state else None
         self._common_sigma = np.asarray(lm.common_sigma, dtype=np.float64)
         self._common_tau = np.maximum(np.asarray(lm.common_tau, dtype=np.float64), 1e-6)
@@ -252,15 +254,15 @@ class Fusion:
                 self.rejected["unknown_id"] += 1
                 return None
             predicted, S, P = self._innovations(z, sigmas, np.array([row]), sigma_c)
-            d2, _ = mahalanobis_distances(z[None], predicted, self._last_gate, angles)
             nu = self._nu(z, predicted[0])
-            if d2[0, 0] <= 4.0 * lm.gate_chi2:  # learn the noise scale beyond the gate too (no truncation bias)
+            d2 = float(nu @ np.linalg.solve(self._last_gate[0], nu))  # its squared Mahalanobis distance
+            if d2 <= 4.0 * lm.gate_chi2:  # learn the noise scale beyond the gate too (no truncation bias)
                 self._adapt(nu, S[0], P[0], self._last_G[0])
-            if d2[0, 0] <= lm.gate_chi2:
+            if d2 <= lm.gate_chi2:
                 return row, nu, S[0], P[0], self._last_J[0], self._last_G[0]
             # only a gross misfit is taken for a wrong label; a moderate one is more likely the pose's own error,
             # which a reassociation would turn into a wrong match
-            if not (lm.reassociate and d2[0, 0] > lm.reassociate_chi2):
+            if not (lm.reassociate and d2 > lm.reassociate_chi2):
                 self.rejected["gate"] += 1
                 return None
         predicted, S, P = self._innovations(z, sigmas, np.arange(len(self.map)), sigma_c)
@@ -292,8 +294,8 @@ class Fusion:
         key = B(self._nbias)
         self._nbias += 1
         sigma_c = np.maximum(sigma_c, 1e-6)
-        phi = np.exp(-(self._stamp - last[1]) / self._tau) if last is not None else np.zeros(2)
-        if last is not None and np.any(phi > 1e-3):
+        if last is not None and self._stamp - last[1] < self._link_span:
+            phi = np.exp(-(self._stamp - last[1]) / self._tau)
             self._graph.add(bias_link_factor(last[0], key, phi, sigma_c))
         else:
             self._graph.add(gtsam.PriorFactorVector(key, np.zeros(2), gtsam.noiseModel.Diagonal.Sigmas(sigma_c)))
@@ -411,7 +413,12 @@ class Fusion:
         self._require()
         if self._lagged:
             now = self._time(self._stamp)
-            for key, _ in self._bias.values():  # the latest bias state of each landmark stays in the window
+            for row, (key, stamp) in list(self._bias.items()):
+                # a landmark's latest bias state stays in the window while a new sighting would still link to it
+                if not self._stamp - stamp < self._link_span:
+                    del self._bias[row]
+                    self._bias_est.pop(row, None)
+            for key, _ in self._bias.values():
                 self._times[key] = now
             if self._offset is not None:
                 self._times[self._offset] = now

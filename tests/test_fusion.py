@@ -57,7 +57,12 @@ def test_custom_factors_linearise_to_their_jacobians():
     _, J_pose, J_bias = sighting_error(T, np.array([0.05, -0.01]), np.array([3.0, 1.0, 0.0]), np.array([2.5, 0.1]))
     np.testing.assert_allclose(A, np.hstack([J_pose, J_bias]), atol=1e-12)
     link = bias_link_factor(2, 3, np.array([0.5, 0.8]), np.array([0.1, 0.01]))
-    np.testing.assert_allclose(link.unwhitenedError(values), [0.02 - 0.5 * 0.05, 0.03 + 0.8 * 0.01])
+    residual = np.array([0.02 - 0.5 * 0.05, 0.03 + 0.8 * 0.01])
+    sigma = np.array([0.1, 0.01]) * np.sqrt(1.0 - np.array([0.5, 0.8]) ** 2)
+    assert link.error(values) == pytest.approx(0.5 * np.sum((residual / sigma) ** 2), rel=1e-12)
+    A, b = link.linearize(values).jacobian()  # whitened [d/d b_(k-1), d/d b_k] and minus the whitened residual
+    np.testing.assert_allclose(A, np.hstack([-np.diag([0.5, 0.8]), np.eye(2)]) / sigma[:, None], rtol=1e-12)
+    np.testing.assert_allclose(b, -residual / sigma, rtol=1e-12)
 
 
 def test_command_scale_and_gauss_markov_noise_are_recovered():
