@@ -219,6 +219,29 @@ def test_rejected_sightings_never_touch_the_smoother():
     assert fusion.accepted == 1 and np.all(np.linalg.eigvalsh(cov) > 0)
 
 
+def test_a_landmarks_bias_state_leaves_the_window_once_it_no_longer_links():
+    lm = Config().landmarks
+    lm = lm.model_copy(update={"range": lm.range.model_copy(update={"sigma_correlated": 0.05, "tau": 1.0}),
+                               "bearing": lm.bearing.model_copy(update={"sigma_correlated": 0.01, "tau": 0.5})})
+    fusion = Fusion(Config().model_copy(update={"landmarks": lm}),
+                    make_landmark_map([("a", [3.0, 0.0], 0.0), ("b", [0.0, 3.0], 0.0)], "two"))
+    fusion.reset(np.eye(4), np.eye(6) * 1e-4, 0.0)
+    still = np.eye(4)
+    span = -np.log(1e-3) * 1.0  # the longer time constant: a sighting after this is no longer linked
+    stamps = np.arange(0.5, span + 2.0, 0.5)
+    for stamp in stamps:
+        fusion.predict(still, np.eye(6) * 1e-6, float(stamp))
+        fusion.observe([Observation("a", 3.0, 0.0)] if stamp == 0.5 else [Observation("b", 3.0, np.pi / 2)])
+        fusion.update()
+    assert fusion.accepted == len(stamps)
+    first = gtsam.symbol_shorthand.B(0)  # a's only state, made at 0.5 s
+    assert fusion.map.index("a") not in fusion._bias and not fusion._isam.calculateEstimate().exists(first)
+    fusion.predict(still, np.eye(6) * 1e-6, float(stamps[-1] + 0.5))
+    fusion.observe([Observation("a", 3.0, 0.0)])  # a fresh state from the prior, not a link to a gone one
+    T, cov = fusion.update()
+    assert fusion.accepted == len(stamps) + 1 and np.all(np.linalg.eigvalsh(cov) > 0)
+
+
 def test_planar_covariance_of_a_rotated_pose():
     T = pose_from_xyzrpy(1.0, 2.0, 0.0, 0.0, 0.0, np.pi / 2)
     cov = np.diag([1e-6, 1e-6, 0.01, 0.04, 0.01, 1e-6])  # body x sigma 0.2, body y 0.1
