@@ -58,6 +58,7 @@ motion:                   # motion models: noise of odometry between-factors and
   spot_turn_below: 0.2    # m, a shorter increment is a turn on the spot (rot1 = 0) for the odometry model's noise
 landmarks:                # range-bearing landmark sightings
   map: null               # landmark map file (.yaml or .csv); null: no landmarks
+  map_sigma_min: 0.001    # m, a landmark whose map sigma is at least this has its position as a state (prior: that sigma); below, exact
   range:                  # range error: constant bias, white sigma, and a correlated part (Gauss-Markov per landmark)
     {bias: 0.0, sigma: 0.1, sigma_correlated: 0.0, tau: 10.0}   # fractions of the range (range_relative) or m; s
   bearing:                # bearing error likewise (rad, rad, rad, s)

@@ -75,37 +75,45 @@ def sighting_error(T: np.ndarray, bias: np.ndarray, m: np.ndarray, z: np.ndarray
 def sighting_factor(noise: gtsam.noiseModel.Base, pose_key: int, bias_key: int | None, m: np.ndarray,
                     z: np.ndarray, relative: bool = False, offset_key: int | None = None,
                     common_key: int | None = None, lever_key: int | None = None,
-                    fast_key: int | None = None, slope_key: int | None = None) -> gtsam.CustomFactor:
+                    fast_key: int | None = None, slope_key: int | None = None,
+                    landmark_key: int | None = None) -> gtsam.CustomFactor:
     """A sighting of the landmark at m; its error bias is the sum of the states bias_key (the landmark's),
     offset_key (the sensor's constant offset) and common_key (the error shared by every landmark seen at this
     time) and fast_key (that instant's own common error), each left out when None (zero); lever_key (planar only)
     is the sensor's (x, y) in the base frame; slope_key (a (1,) state s) adds s times the measured bearing to the
-    range bias (the sensor's own dependence of its range error on the bearing)."""
+    range bias (the sensor's own dependence of its range error on the bearing); landmark_key, when given, is the
+    landmark's position as a state (a Point3; m is then unused)."""
     m, z = np.asarray(m, dtype=np.float64), np.asarray(z, dtype=np.float64)
     biases = [k for k in (bias_key, offset_key, common_key, fast_key) if k is not None]
-    keys = [pose_key] + biases + ([lever_key] if lever_key is not None else []) + (
-        [slope_key] if slope_key is not None else [])
+    keys = [pose_key] + biases + [k for k in (lever_key, slope_key, landmark_key) if k is not None]
     nb = len(biases)
 
     def error(factor: gtsam.CustomFactor, values: gtsam.Values, jacobians) -> np.ndarray:
         T = values.atPose3(pose_key).matrix()
+        position = m if landmark_key is None else values.atPoint3(landmark_key)
         bias = np.zeros(2)
         for k in biases:
             bias = bias + values.atVector(k)
         if slope_key is not None:
             bias[0] += values.atVector(slope_key)[0] * z[1]
         if lever_key is None:
-            residual, J_pose, J_bias = sighting_error(T, bias, m, z, relative)
+            residual, J_pose, J_bias = sighting_error(T, bias, position, z, relative)
         else:
-            residual, J_pose, J_bias, J_lever = sighting_error(T, bias, m, z, relative, values.atVector(lever_key))
+            residual, J_pose, J_bias, J_lever = sighting_error(T, bias, position, z, relative,
+                                                               values.atVector(lever_key))
         if jacobians is not None:
             jacobians[0] = J_pose
             for i in range(1, nb + 1):
                 jacobians[i] = J_bias
+            i = nb + 1
             if lever_key is not None:
-                jacobians[nb + 1] = J_lever
+                jacobians[i] = J_lever
+                i += 1
             if slope_key is not None:
-                jacobians[len(keys) - 1] = J_bias[:, :1] * z[1]
+                jacobians[i] = J_bias[:, :1] * z[1]
+                i += 1
+            if landmark_key is not None:  # q = R^T (m - t): d/dm is R^T where d/d(body translation) is -I
+                jacobians[i] = -J_pose[:, 3:] @ T[:3, :3].T
         return residual
 
     return gtsam.CustomFactor(noise, keys, error)

@@ -13,7 +13,9 @@ Huber-robust white noise plus error states that model why real sighting errors a
 - the sensor's lever arm, its (x, y) in the base frame (landmarks.lever_sigma > 0), learned online;
 - the sensor's own slope of its range error against the bearing (landmarks.range_slope_sigma > 0), learned online
   (a camera whose ranges are off asymmetrically across its image: left to the lever arm, it shifts the pose
-  sideways).
+  sideways);
+- a landmark's position, where the map gives it a sigma of at least landmarks.map_sigma_min (a Point3 state with
+  that prior: the map's error is shared by every sighting of that landmark, so sightings do not average it away).
 Gating and association predict each sighting with the error states' latest estimates, moved on to now.
 With landmarks.range_relative the range errors are fractions of the range (a scale error, as a range from apparent
 size has), with a known dependence on the bearing taken out first. The sighting noise scale (range, bearing) is
@@ -43,6 +45,7 @@ C = gtsam.symbol_shorthand.C
 L = gtsam.symbol_shorthand.L
 F = gtsam.symbol_shorthand.F
 S = gtsam.symbol_shorthand.S
+M = gtsam.symbol_shorthand.M
 LINKED_PHI = 1e-3  # a bias state is linked to the landmark's last one while their correlation is above this
 
 
@@ -75,6 +78,9 @@ class Fusion:
         self._fast_sigma = np.asarray(lm.common_fast_sigma, dtype=np.float64)
         if not (lm.common_state and np.any(self._fast_sigma > 0)):
             self._fast_sigma = None
+        # the landmarks' position sigmas where they are states (at least landmarks.map_sigma_min), else 0 (exact)
+        sigmas = landmark_map.sigmas if landmark_map is not None else np.zeros(0)
+        self._map_sigma = np.where(sigmas >= lm.map_sigma_min, sigmas, 0.0)
         self.rejected: Counter = Counter()
         self.accepted = 0
         self.reassociated = 0
@@ -106,6 +112,10 @@ class Fusion:
         self.lever = np.zeros(2)  # its latest estimate
         self._slope = None  # the sensor's range-error slope against the bearing, a state made at the first sighting
         self.slope = 0.0  # its latest estimate
+        # landmark row -> its position state (maps with a position sigma) and that state's latest estimate
+        self._landmark: dict[int, int] = {}
+        self._landmark_est: dict[int, np.ndarray] = {}
+        self._landmarks_seen: set[int] = set()  # rows whose position state a sighting used since the last update
         # latest estimates of the error states, for predicting sightings: landmark row -> (value, stamp), the
         # common one (value, stamp) and the offset
         self._bias_est: dict[int, tuple[np.ndarray, float]] = {}
@@ -208,16 +218,21 @@ class Fusion:
             if last is not None:
                 phi = np.exp(-(self._stamp - last[1]) / self._tau)
                 bias, own = shared + phi * last[0], sigma_c * np.sqrt(1.0 - phi**2)
-            residual, J, J_bias = sighting_error(self.T, bias, self.map.positions[row], z, self._relative, lever)[:3]
+            position = self._landmark_est.get(int(row), self.map.positions[row])
+            residual, J, J_bias = sighting_error(self.T, bias, position, z, self._relative, lever)[:3]
             predicted.append(residual + z)
             JP = J @ self.covariance @ J.T
+            if self._map_sigma[row] > 0:  # the map's own uncertainty (its prior: isotropic, as the map gives it)
+                R_row = R + self._map_sigma[row] ** 2 * J[:, 3:] @ J[:, 3:].T
+            else:
+                R_row = R
             Jc, Jg = J_bias * own, J_bias * common
             P.append(JP)
             Js.append(J)
             G.append(Jg @ Jg.T)
-            S.append(JP + R + Jc @ Jc.T + G[-1])
+            S.append(JP + R_row + Jc @ Jc.T + G[-1])
             Js_ = J_bias * spread
-            gate.append(JP + R + Js_ @ Js_.T)
+            gate.append(JP + R_row + Js_ @ Js_.T)
         self._last_J, self._last_G = Js, G
         # the gate takes the error states' stationary spread: a state gone wrong must not lock out the sightings
         # that would correct it
@@ -386,6 +401,21 @@ class Fusion:
             self._values.insert(self._slope, np.zeros(1))
         return self._slope
 
+    def _landmark_key(self, row: int) -> int | None:
+        """The position state of landmark `row` (a Point3 with the map's sigma as its prior), or None when the map's
+        sigma is under landmarks.map_sigma_min (its position is then exact)."""
+        sigma = float(self._map_sigma[row])
+        if not sigma > 0:
+            return None
+        self._landmarks_seen.add(row)
+        key = self._landmark.get(row)
+        if key is None:
+            key = self._landmark[row] = M(row)
+            m = gtsam.Point3(*self.map.positions[row])
+            self._graph.add(gtsam.PriorFactorPoint3(key, m, gtsam.noiseModel.Isotropic.Sigma(3, sigma)))
+            self._values.insert(key, m)
+        return key
+
     def observe(self, observations: list[Observation]) -> None:
         """Gate and associate sightings taken at the current key's pose; accepted ones become factors."""
         self._require()
@@ -404,7 +434,8 @@ class Fusion:
             noise = gtsam.noiseModel.Robust.Create(huber, gtsam.noiseModel.Diagonal.Sigmas(sigmas))
             self._graph.add(sighting_factor(noise, X(self._k), self._bias_key(row, sigma_c), self.map.positions[row],
                                             z, self._relative, self._offset_key(), self._common_key(),
-                                            self._lever_key(len(z) == 2), self._fast_key(), self._slope_key()))
+                                            self._lever_key(len(z) == 2), self._fast_key(), self._slope_key(),
+                                            self._landmark_key(row)))
             self.accepted += 1
         self._adapt_common(seen)
 
@@ -428,6 +459,8 @@ class Fusion:
                 self._times[self._lever] = now
             if self._slope is not None:
                 self._times[self._slope] = now
+            for key in self._landmark.values():
+                self._times[key] = now
             stamps = gtsam.FixedLagSmootherKeyTimestampMap()
             for key, t in self._times.items():
                 stamps.insert((key, t))
@@ -440,6 +473,9 @@ class Fusion:
             self.lever = np.asarray(self._isam.calculateEstimateVector(self._lever))
         if self._slope is not None:
             self.slope = float(self._isam.calculateEstimateVector(self._slope)[0])
+        for row in self._landmarks_seen:
+            self._landmark_est[row] = np.asarray(self._isam.calculateEstimatePoint3(self._landmark[row]))
+        self._landmarks_seen = set()
         for row in self._touched:
             key, stamp = self._bias[row]
             self._bias_est[row] = (np.asarray(self._isam.calculateEstimateVector(key)), stamp)

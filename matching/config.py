@@ -118,6 +118,7 @@ class SightingNoise(_Section):
 
 class LandmarksConfig(_Section):
     map: str | None = None
+    map_sigma_min: float = 0.001
     range: SightingNoise = SightingNoise(sigma=0.1)
     bearing: SightingNoise = SightingNoise(sigma=0.03)
     elevation: SightingNoise = SightingNoise(sigma=0.03)

@@ -129,6 +129,41 @@ def test_range_slope_state_linearises_and_is_learned():
     assert abs(fusion.slope - 0.04) < 0.01, fusion.slope
 
 
+@pytest.mark.parametrize("z", [np.array([3.0, 0.2]), np.array([3.0, 0.2, 0.1])])
+def test_landmark_position_state_linearises_to_its_numerical_jacobian(z):
+    T, m = pose_from_xyzrpy(1.0, 2.0, 0.3, 0.1, -0.2, 0.7), np.array([4.0, -1.0, 1.0])
+    values = gtsam.Values()
+    values.insert(1, gtsam.Pose3(T))
+    values.insert(2, gtsam.Point3(*m))
+    factor = sighting_factor(gtsam.noiseModel.Unit.Create(len(z)), 1, None, np.zeros(3), z, landmark_key=2)
+    np.testing.assert_allclose(factor.unwhitenedError(values), sighting_error(T, np.zeros(2), m, z)[0], atol=1e-12)
+    A = factor.linearize(values).jacobian()[0]
+    numeric = np.stack([(sighting_error(T, np.zeros(2), m + d, z)[0] - sighting_error(T, np.zeros(2), m - d, z)[0])
+                        / 2e-6 for d in np.eye(3) * 1e-6], axis=1)
+    np.testing.assert_allclose(A[:, 6:], numeric, atol=1e-7)
+
+
+def test_an_uncertain_map_bounds_how_well_the_pose_is_known():
+    """Seen again and again, a landmark known to 0.3 m cannot place the robot better than 0.3 m (its position is a
+    state, so repeated sightings do not average its error down); an exact one places it to the sightings' noise.
+    A map sigma under landmarks.map_sigma_min is taken as exact."""
+    def final_sigma(map_sigma: float, minimum: float = 0.001) -> float:
+        lm = Config().landmarks.model_copy(update={"range": Config().landmarks.range.model_copy(update={"sigma": 0.02}),
+                                                   "bearing": Config().landmarks.bearing.model_copy(update={"sigma": 0.01}),
+                                                   "map_sigma_min": minimum, "adapt_count": 0.0})
+        fusion = Fusion(Config().model_copy(update={"landmarks": lm}),
+                        make_landmark_map([("a", [3.0, 0.0], map_sigma)], "one"))
+        fusion.reset(np.eye(4), np.diag([1e-6, 1e-6, 1e-6, 1.0, 1.0, 1e-6]), 0.0)
+        for k in range(1, 60):
+            fusion.predict(np.eye(4), np.eye(6) * 1e-8, 0.5 * k)
+            fusion.observe([Observation("a", 3.0, 0.0)])
+            _, cov = fusion.update()
+        return float(np.sqrt(cov[3, 3]))  # along the line of sight (body x = map x)
+    assert 0.28 < final_sigma(0.3) < 0.31
+    assert final_sigma(0.0) < 0.03
+    assert final_sigma(0.3, minimum=0.5) < 0.03
+
+
 def test_common_error_of_an_instant_is_not_averaged_down_by_more_landmarks():
     """A bearing error shared by the landmarks seen together turns the heading like a heading error does: with it
     modelled, the heading stays as uncertain as that error however many landmarks are seen."""
