@@ -113,7 +113,8 @@ class Fusion:
         self._slope = None  # the sensor's range-error slope against the bearing, a state made at the first sighting
         self.slope = 0.0  # its latest estimate
         # landmark row -> its position state (maps with a position sigma) and that state's latest estimate
-        self._landmark: dict[int, int] = {}
+        self._landmark: dict[int, tuple[int, float]] = {}  # (key, stamp of its last sighting), like self._bias
+        self._nlandmark = 0
         self._landmark_est: dict[int, np.ndarray] = {}
         self._landmarks_seen: set[int] = set()  # rows whose position state a sighting used since the last update
         # latest estimates of the error states, for predicting sightings: landmark row -> (value, stamp), the
@@ -408,12 +409,14 @@ class Fusion:
         if not sigma > 0:
             return None
         self._landmarks_seen.add(row)
-        key = self._landmark.get(row)
+        key = self._landmark[row][0] if row in self._landmark else None
         if key is None:
-            key = self._landmark[row] = M(row)
+            key = M(self._nlandmark)
+            self._nlandmark += 1
             m = gtsam.Point3(*self.map.positions[row])
             self._graph.add(gtsam.PriorFactorPoint3(key, m, gtsam.noiseModel.Isotropic.Sigma(3, sigma)))
             self._values.insert(key, m)
+        self._landmark[row] = (key, self._stamp)
         return key
 
     def observe(self, observations: list[Observation]) -> None:
@@ -444,13 +447,15 @@ class Fusion:
         self._require()
         if self._lagged:
             now = self._time(self._stamp)
-            for row, (key, stamp) in list(self._bias.items()):
-                # a landmark's latest bias state stays in the window while a new sighting would still link to it
-                if not self._stamp - stamp < self._link_span:
-                    del self._bias[row]
-                    self._bias_est.pop(row, None)
-            for key, _ in self._bias.values():
-                self._times[key] = now
+            # a landmark's latest bias state stays in the window while a new sighting would still link to it, and its
+            # position state as long (it bounds the window's states: a landmark seen again later starts afresh)
+            for states, estimates in ((self._bias, self._bias_est), (self._landmark, self._landmark_est)):
+                for row, (key, stamp) in list(states.items()):
+                    if self._stamp - stamp < self._link_span:
+                        self._times[key] = now
+                    else:
+                        del states[row]
+                        estimates.pop(row, None)
             if self._offset is not None:
                 self._times[self._offset] = now
             if self._common is not None:
@@ -459,8 +464,6 @@ class Fusion:
                 self._times[self._lever] = now
             if self._slope is not None:
                 self._times[self._slope] = now
-            for key in self._landmark.values():
-                self._times[key] = now
             stamps = gtsam.FixedLagSmootherKeyTimestampMap()
             for key, t in self._times.items():
                 stamps.insert((key, t))
@@ -474,7 +477,7 @@ class Fusion:
         if self._slope is not None:
             self.slope = float(self._isam.calculateEstimateVector(self._slope)[0])
         for row in self._landmarks_seen:
-            self._landmark_est[row] = np.asarray(self._isam.calculateEstimatePoint3(self._landmark[row]))
+            self._landmark_est[row] = np.asarray(self._isam.calculateEstimatePoint3(self._landmark[row][0]))
         self._landmarks_seen = set()
         for row in self._touched:
             key, stamp = self._bias[row]

@@ -254,12 +254,12 @@ def test_rejected_sightings_never_touch_the_smoother():
     assert fusion.accepted == 1 and np.all(np.linalg.eigvalsh(cov) > 0)
 
 
-def test_a_landmarks_bias_state_leaves_the_window_once_it_no_longer_links():
+def test_a_landmarks_states_leave_the_window_once_its_bias_no_longer_links():
     lm = Config().landmarks
     lm = lm.model_copy(update={"range": lm.range.model_copy(update={"sigma_correlated": 0.05, "tau": 1.0}),
                                "bearing": lm.bearing.model_copy(update={"sigma_correlated": 0.01, "tau": 0.5})})
     fusion = Fusion(Config().model_copy(update={"landmarks": lm}),
-                    make_landmark_map([("a", [3.0, 0.0], 0.0), ("b", [0.0, 3.0], 0.0)], "two"))
+                    make_landmark_map([("a", [3.0, 0.0], 0.01), ("b", [0.0, 3.0], 0.0)], "two"))
     fusion.reset(np.eye(4), np.eye(6) * 1e-4, 0.0)
     still = np.eye(4)
     span = -np.log(1e-3) * 1.0  # the longer time constant: a sighting after this is no longer linked
@@ -269,12 +269,15 @@ def test_a_landmarks_bias_state_leaves_the_window_once_it_no_longer_links():
         fusion.observe([Observation("a", 3.0, 0.0)] if stamp == 0.5 else [Observation("b", 3.0, np.pi / 2)])
         fusion.update()
     assert fusion.accepted == len(stamps)
-    first = gtsam.symbol_shorthand.B(0)  # a's only state, made at 0.5 s
-    assert fusion.map.index("a") not in fusion._bias and not fusion._isam.calculateEstimate().exists(first)
+    # a's only bias state and its position state (its map sigma 0.01 m), both made at 0.5 s, are marginalised out
+    estimate = fusion._isam.calculateEstimate()
+    assert not estimate.exists(gtsam.symbol_shorthand.B(0)) and not estimate.exists(gtsam.symbol_shorthand.M(0))
+    assert fusion.map.index("a") not in fusion._bias and fusion.map.index("a") not in fusion._landmark
     fusion.predict(still, np.eye(6) * 1e-6, float(stamps[-1] + 0.5))
-    fusion.observe([Observation("a", 3.0, 0.0)])  # a fresh state from the prior, not a link to a gone one
+    fusion.observe([Observation("a", 3.0, 0.0)])  # fresh states from the priors, not links to gone ones
     T, cov = fusion.update()
     assert fusion.accepted == len(stamps) + 1 and np.all(np.linalg.eigvalsh(cov) > 0)
+    assert fusion._isam.calculateEstimate().exists(gtsam.symbol_shorthand.M(1))
 
 
 def test_planar_covariance_of_a_rotated_pose():
