@@ -116,13 +116,11 @@ class Fusion:
         self._landmark: dict[int, tuple[int, float]] = {}  # (key, stamp of its last sighting), like self._bias
         self._nlandmark = 0
         self._landmark_est: dict[int, np.ndarray] = {}
-        self._landmarks_seen: set[int] = set()  # rows whose position state a sighting used since the last update
         # latest estimates of the error states, for predicting sightings: landmark row -> (value, stamp), the
         # common one (value, stamp) and the offset
         self._bias_est: dict[int, tuple[np.ndarray, float]] = {}
         self._common_est = None
         self._offset_est = np.zeros(2)
-        self._touched: list[int] = []
         # online noise scale (range, bearing): a variance factor on the configured sighting noise, learned from
         # the innovations of the sightings within 4 gates (weight 1 / adapt_count each, starting at 1)
         self.noise_scale = np.ones(2)
@@ -311,13 +309,26 @@ class Fusion:
         self._nbias += 1
         sigma_c = np.maximum(sigma_c, 1e-6)
         if last is not None and self._stamp - last[1] < self._link_span:
-            phi = np.exp(-(self._stamp - last[1]) / self._tau)
-            self._graph.add(bias_link_factor(last[0], key, phi, sigma_c))
+            self._gauss_markov_state(key, sigma_c, last[0], np.exp(-(self._stamp - last[1]) / self._tau))
         else:
-            self._graph.add(gtsam.PriorFactorVector(key, np.zeros(2), gtsam.noiseModel.Diagonal.Sigmas(sigma_c)))
-        self._values.insert(key, np.zeros(2))
+            self._gauss_markov_state(key, sigma_c)
         self._bias[row] = (key, self._stamp)
-        self._touched.append(row)
+        return key
+
+    def _zero_mean_state(self, key: int, sigmas: np.ndarray) -> int:
+        """A new vector state `key` with a zero-mean prior of these sigmas, starting at zero."""
+        self._graph.add(gtsam.PriorFactorVector(key, np.zeros(len(sigmas)), gtsam.noiseModel.Diagonal.Sigmas(sigmas)))
+        self._values.insert(key, np.zeros(len(sigmas)))
+        return key
+
+    def _gauss_markov_state(self, key: int, sigmas: np.ndarray, previous: int | None = None,
+                            phi: np.ndarray | None = None) -> int:
+        """A new Gauss-Markov state `key` of stationary sigmas: linked by phi to the state `previous`, or from its
+        stationary prior when there is none."""
+        if previous is None:
+            return self._zero_mean_state(key, sigmas)
+        self._graph.add(bias_link_factor(previous, key, phi, sigmas))
+        self._values.insert(key, np.zeros(len(sigmas)))
         return key
 
     def _offset_key(self) -> int | None:
@@ -325,10 +336,7 @@ class Fusion:
         if self._offset_sigma is None:
             return None
         if self._offset is None:
-            self._offset = O(0)
-            self._graph.add(gtsam.PriorFactorVector(self._offset, np.zeros(2), gtsam.noiseModel.Diagonal.Sigmas(
-                np.maximum(self._offset_sigma, 1e-6))))
-            self._values.insert(self._offset, np.zeros(2))
+            self._offset = self._zero_mean_state(O(0), np.maximum(self._offset_sigma, 1e-6))
         return self._offset
 
     def _adapt_common(self, seen: list) -> None:
@@ -356,11 +364,10 @@ class Fusion:
         self._ncommon += 1
         sigma = np.maximum(self._common_sigmas(), 1e-6)
         if self._common is not None:
-            phi = np.exp(-(self._stamp - self._common[1]) / self._common_tau)
-            self._graph.add(bias_link_factor(self._common[0], key, phi, sigma))
+            self._gauss_markov_state(key, sigma, self._common[0],
+                                     np.exp(-(self._stamp - self._common[1]) / self._common_tau))
         else:
-            self._graph.add(gtsam.PriorFactorVector(key, np.zeros(2), gtsam.noiseModel.Diagonal.Sigmas(sigma)))
-        self._values.insert(key, np.zeros(2))
+            self._gauss_markov_state(key, sigma)
         self._common = (key, self._stamp)
         return key
 
@@ -370,10 +377,7 @@ class Fusion:
             return None
         if self._fast is not None and self._fast[1] == self._stamp:
             return self._fast[0]
-        key = F(self._k)
-        self._graph.add(gtsam.PriorFactorVector(key, np.zeros(2), gtsam.noiseModel.Diagonal.Sigmas(
-            np.maximum(self._fast_sigma, 1e-6))))
-        self._values.insert(key, np.zeros(2))
+        key = self._zero_mean_state(F(self._k), np.maximum(self._fast_sigma, 1e-6))
         self._times[key] = self._time(self._stamp)
         self._fast = (key, self._stamp)
         return key
@@ -384,10 +388,7 @@ class Fusion:
         if not (planar and sigma > 0):
             return None
         if self._lever is None:
-            self._lever = L(0)
-            self._graph.add(gtsam.PriorFactorVector(self._lever, np.zeros(2),
-                                                    gtsam.noiseModel.Isotropic.Sigma(2, sigma)))
-            self._values.insert(self._lever, np.zeros(2))
+            self._lever = self._zero_mean_state(L(0), np.full(2, sigma))
         return self._lever
 
     def _slope_key(self) -> int | None:
@@ -396,10 +397,7 @@ class Fusion:
         if not sigma > 0:
             return None
         if self._slope is None:
-            self._slope = S(0)
-            self._graph.add(gtsam.PriorFactorVector(self._slope, np.zeros(1),
-                                                    gtsam.noiseModel.Isotropic.Sigma(1, sigma)))
-            self._values.insert(self._slope, np.zeros(1))
+            self._slope = self._zero_mean_state(S(0), np.full(1, sigma))
         return self._slope
 
     def _landmark_key(self, row: int) -> int | None:
@@ -408,14 +406,15 @@ class Fusion:
         sigma = float(self._map_sigma[row])
         if not sigma > 0:
             return None
-        self._landmarks_seen.add(row)
-        key = self._landmark[row][0] if row in self._landmark else None
-        if key is None:
+        last = self._landmark.get(row)
+        if last is None:
             key = M(self._nlandmark)
             self._nlandmark += 1
             m = gtsam.Point3(*self.map.positions[row])
             self._graph.add(gtsam.PriorFactorPoint3(key, m, gtsam.noiseModel.Isotropic.Sigma(3, sigma)))
             self._values.insert(key, m)
+        else:
+            key = last[0]
         self._landmark[row] = (key, self._stamp)
         return key
 
@@ -476,13 +475,13 @@ class Fusion:
             self.lever = np.asarray(self._isam.calculateEstimateVector(self._lever))
         if self._slope is not None:
             self.slope = float(self._isam.calculateEstimateVector(self._slope)[0])
-        for row in self._landmarks_seen:
-            self._landmark_est[row] = np.asarray(self._isam.calculateEstimatePoint3(self._landmark[row][0]))
-        self._landmarks_seen = set()
-        for row in self._touched:
-            key, stamp = self._bias[row]
-            self._bias_est[row] = (np.asarray(self._isam.calculateEstimateVector(key)), stamp)
-        self._touched = []
+        # the states sighted at this update (their latest sighting carries its stamp) give their new estimates
+        for row, (key, stamp) in self._landmark.items():
+            if stamp == self._stamp:
+                self._landmark_est[row] = np.asarray(self._isam.calculateEstimatePoint3(key))
+        for row, (key, stamp) in self._bias.items():
+            if stamp == self._stamp:
+                self._bias_est[row] = (np.asarray(self._isam.calculateEstimateVector(key)), stamp)
         if self._common is not None:
             self._common_est = (np.asarray(self._isam.calculateEstimateVector(self._common[0])), self._common[1])
         if self._offset is not None:
