@@ -1,5 +1,6 @@
-"""Dataset folders: KITTI-like (scans/ one cloud a file, optional poses.txt, times.txt, unscored.txt) and the
-KITTI odometry layout (sequences/NN/velodyne/*.bin, times.txt, calib.txt, and poses/NN.txt beside sequences/).
+"""Dataset folders: KITTI-like (scans/ one cloud a file, optional poses.txt, times.txt, unscored.txt,
+groundtruth.yaml) and the KITTI odometry layout (sequences/NN/velodyne/*.bin, times.txt, calib.txt, and poses/NN.txt
+beside sequences/; a groundtruth.yaml in the sequence folder).
 ROS 1/2 bags and MCAP files open through the same `open_dataset`; bags.py reads them."""
 
 from dataclasses import dataclass, field
@@ -7,7 +8,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
-
+import yaml
 from tqdm import tqdm
 
 from fieldloc.matching.cloud import SUFFIXES, read_points
@@ -27,6 +28,8 @@ class Dataset:
     poses: list[np.ndarray] | None
     times: np.ndarray | None
     unscored: set[int] = field(default_factory=set)
+    # (sigma_trans_m, sigma_rot_deg) per axis of the ground truth's noise (groundtruth.yaml); None: exact poses
+    gt_sigma: tuple[float, float] | None = None
 
     def __len__(self) -> int:
         return len(self.scan_files)
@@ -69,6 +72,43 @@ def read_kitti_poses(path: Path) -> list[np.ndarray]:
         T[:3, :] = np.reshape(values, (3, 4))
         poses.append(T)
     return poses
+
+
+GROUNDTRUTH_FILE = "groundtruth.yaml"
+GROUNDTRUTH_KEYS = ("sigma_trans_m", "sigma_rot_deg")
+
+
+def read_groundtruth_noise(path: Path) -> tuple[float, float]:
+    """(sigma_trans_m, sigma_rot_deg) of a groundtruth.yaml `{sigma_trans_m: float, sigma_rot_deg: float}`: the
+    per-axis standard deviations of the ground-truth poses' noise. Both keys, no others, finite numbers >= 0;
+    anything else (unreadable, not YAML, not a mapping) is a FieldlocError GROUNDTRUTH_INVALID naming the file."""
+    def bad(why: str) -> FieldlocError:
+        return FieldlocError("GROUNDTRUTH_INVALID", f"{path}: {why}")
+
+    try:
+        data = yaml.safe_load(path.read_text())
+    except (OSError, UnicodeDecodeError) as e:
+        raise bad(f"unreadable ({type(e).__name__}: {e})") from None
+    except yaml.YAMLError as e:
+        mark = getattr(e, "problem_mark", None)
+        where = f" at line {mark.line + 1}" if mark is not None else ""
+        raise bad(f"not valid YAML{where}") from None
+    if not isinstance(data, dict):
+        raise bad("expected a mapping {sigma_trans_m: float, sigma_rot_deg: float}")
+    unknown = sorted(str(k) for k in data if k not in GROUNDTRUTH_KEYS)
+    if unknown:
+        raise bad(f"unknown key {unknown[0]!r} (expected {', '.join(GROUNDTRUTH_KEYS)})")
+    values = []
+    for key in GROUNDTRUTH_KEYS:
+        if key not in data:
+            raise bad(f"missing key {key!r}")
+        v = data[key]
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            raise bad(f"{key}: expected a number, got {v!r}")
+        if not np.isfinite(v) or v < 0:
+            raise bad(f"{key}: expected a finite number >= 0, got {v!r}")
+        values.append(float(v))
+    return values[0], values[1]
 
 
 def write_kitti_poses(path: Path, poses: list[np.ndarray]) -> None:
@@ -153,7 +193,9 @@ def open_dataset(root: str | Path, topic: str | None = None,
     unscored = set()
     if (root / "unscored.txt").is_file():
         unscored = {int(v) for v in (root / "unscored.txt").read_text().split()}
-    return Dataset(root, files, poses, times, unscored)
+    gt_file = root / GROUNDTRUTH_FILE
+    gt_sigma = read_groundtruth_noise(gt_file) if gt_file.exists() else None
+    return Dataset(root, files, poses, times, unscored, gt_sigma)
 
 
 def dataset_map(ds: "Dataset | BagDataset", indices: range, voxel: float, min_range: float, max_range: float,
