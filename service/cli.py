@@ -1,4 +1,4 @@
-"""The `fieldloc` command line: map, field, localize, bench, demo, serve, replay, bench-service."""
+"""The `fieldloc` command line: map, field, localize, bench, demo, simulate, serve, replay, bench-service."""
 
 import json
 import logging
@@ -216,6 +216,29 @@ def demo(dataset: Optional[Path] = typer.Option(None, help="A KITTI-like folder 
     from .demo import run_demo
 
     run_demo(load_config(config), dataset, scans, typer.echo, robots, rate)
+
+
+@app.command()
+def simulate(directory: Path = typer.Argument(..., metavar="DIR", help="Folder to create (new, or empty)."),
+             scans: int = typer.Option(100, "--scans", help="Scans to simulate (at least 2)."),
+             spacing: float = typer.Option(2.0, "--spacing", help="Metres of street between scans."),
+             speed: float = typer.Option(10.0, "--speed", help="Driving speed in m/s (times.txt = i * spacing / speed)."),
+             noise: float = typer.Option(0.02, "--noise", help="Gaussian range noise sigma in m (0: exact ranges)."),
+             seed: int = typer.Option(0, "--seed", help="Seed of the street layout, the world and the noise."),
+             yaw: float = typer.Option(0.0, "--yaw", help="Rotate the world and the path about z by DEG degrees.")):
+    """Drive a simulated 64-beam lidar through a synthetic street (bends, a slope, kerbs, facades at angles,
+    poles, parked cars, trees) and write a KITTI-like folder: scans/*.laz, exact poses.txt (T_world_lidar) and
+    times.txt; every dataset command reads it.
+
+    Example: fieldloc simulate sim100 --scans 100 --spacing 2 --yaw 30 && fieldloc bench sim100
+    """
+    from .simulate import simulate as run_simulate
+
+    result = run_simulate(directory, scans, spacing, speed, noise, seed, yaw,
+                          progress=lambda it: tqdm(it, desc="simulating", unit="scan"))
+    typer.echo(f"{result['dir']}: {result['scans']} scans ({result['points_min']}-{result['points_max']} points, "
+               f"mean {result['points_mean']:.0f}) along {result['path_m']:.1f} m of street "
+               f"({result['climb_m']:.2f} m of climb), {result['duration_s']:g} s at {speed:g} m/s")
 
 
 ListenOption = typer.Option([], "--listen", help="Zenoh endpoint to listen on (repeatable), e.g. tcp/0.0.0.0:7447.")
