@@ -15,6 +15,10 @@ field:
     - {resolution: 0.2, sigma_hit: 0.15}  # below the resolution: P2 0.062 m against 0.064 at 0.2 (nearest points)
   truncation_sigmas: 5.0  # distances saturate at this many sigma_hit (the model is flat there: z_rand dominates)
   block: 8                # grid nodes per block edge; only blocks within the truncation of a map point are stored
+  surface_search: 0.6     # m, a map point's local shape (plane, line or point) from its neighbours within this
+  surface_neighbours: 20  # ... at most this many
+  surface_flatness: 0.3   # a plane is thinner (a line narrower) than this ratio of sigmas across / along it
+  surface_radius: 0.4     # m, a map point stands for a disc (a segment) of this radius of its plane (line)
 model:
   z_hit: 0.9              # weight of the hit (Gaussian) term of the endpoint model
   z_rand: 0.1             # weight of the uniform random-measurement term
@@ -26,7 +30,8 @@ matcher:
   lambda_init: 1.0        # initial LM damping (Marquardt, relative to diag H); 1e-3 overshot: bench P1 8.9 ms vs 5.0 ms, same success
   min_step: 0.0005        # converged when every tangent component of a step is below this (rad, m)
   inlier_sigmas: 3.0      # a point within this many sigma_hit of the map counts as an inlier
-  covariance_inflation: 12.4 # match covariance = inv(H) * this; measured: P2 NEES mean 74 at 1.0, 6 (= dof) at 12.4
+  residual_correlation_m: 5.0 # m, residuals of query points closer than this count as correlated (match covariance)
+  correlation_anchors: 300  # ... summed around this many query points, scaled to all (a few % of the scale)
   count_weight_power: 0.5    # a query point weighs (raw points in its voxel) ** this; 0 = all equal, 1 = every beam
   coarse_spacing: 0.25       # m; a level of resolution r uses every (r / this)-th query point (all at the finest)
   threads: 1                 # >1: the normal equations summed in this many runs on numba's threads (bench: 2, as the peers)

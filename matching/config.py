@@ -35,6 +35,10 @@ class FieldConfig(_Section):
                                 ((2.0, 2.0), (1.0, 1.0), (0.5, 0.5), (0.2, 0.15))]
     truncation_sigmas: float = 5.0
     block: int = 8
+    surface_search: float = Field(0.6, gt=0.0)  # m, neighbours of a map point that give its local shape
+    surface_neighbours: int = Field(20, ge=3)
+    surface_flatness: float = Field(0.3, gt=0.0, lt=1.0)  # thin (plane) / narrow (line) below this sigma ratio
+    surface_radius: float = Field(0.4, ge=0.0)  # m, a map point stands for this much of its plane or line
 
     @field_validator("levels")
     @classmethod
@@ -59,7 +63,8 @@ class MatcherConfig(_Section):
     lambda_init: float = 1.0
     min_step: float = 5e-4
     inlier_sigmas: float = 3.0
-    covariance_inflation: float = 12.4
+    residual_correlation_m: float = Field(5.0, gt=0.0)
+    correlation_anchors: int = Field(300, ge=1)
     count_weight_power: float = 0.5
     coarse_spacing: float = 0.25
     threads: int = Field(1, ge=1)  # >1: the normal equations summed on this many of numba's threads

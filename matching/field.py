@@ -1,7 +1,9 @@
-"""The likelihood field: distance to the nearest map point on sparse voxel grids, coarse to fine.
+"""The likelihood field: distance to the map's surface on sparse voxel grids, coarse to fine.
 
-Each level stores grid nodes in B^3 blocks, only blocks within the truncation distance of a map point, behind a
-dense block index over the map's bounding box; distances are uint16 fractions of the truncation distance.
+Each node stores the vector to it from the surface its nearest map point stands for (that point's plane, line or
+the point itself, `surface.py`), packed in a uint32 (`kernels.pack`); the lookup interpolates the vectors, so the
+distance is exact on planes whatever the grid's alignment. Each level stores its nodes in B^3 blocks, only blocks
+within the truncation distance of a map point, behind a dense block index over the map's bounding box.
 """
 
 import io
@@ -16,12 +18,13 @@ import numba as nb
 import numpy as np
 
 from . import kernels
+from .kernels import FAR, pack
 from .atomic import atomic_write
 from .config import FieldConfig
 from .errors import FieldlocError
+from .surface import LINE, PLANE, surface_shapes
 
-_FORMAT = 1
-_QMAX = 65535
+_FORMAT = 2
 _THREADS = os.cpu_count() or 1
 
 
@@ -34,11 +37,7 @@ class FieldGrid:
     truncation: float
     origin: np.ndarray  # (3,) float64
     block_index: np.ndarray  # (nbx, nby, nbz) int32, -1 where no block is stored
-    blocks: np.ndarray  # (nblocks, B, B, B) uint16
-
-    @property
-    def scale(self) -> float:
-        return self.truncation / _QMAX
+    blocks: np.ndarray  # (nblocks, B, B, B) uint32, packed surface-to-node vectors (kernels.pack)
 
     @property
     def nbytes(self) -> int:
@@ -46,7 +45,15 @@ class FieldGrid:
 
     def args(self) -> tuple:
         """The plain-array arguments the kernels take after the points."""
-        return (self.origin, 1.0 / self.resolution, self.block_index, self.blocks, self.truncation, self.scale)
+        return (self.origin, 1.0 / self.resolution, self.block_index, self.blocks, self.truncation)
+
+    def node_vectors(self) -> np.ndarray:
+        """The stored nodes' surface-to-node vectors (nblocks, B, B, B, 3), m; NaN where no surface is within the
+        truncation."""
+        w = self.blocks.astype(np.int64)[..., None] >> np.array([20, 10, 0])
+        v = ((w & 1023) - kernels.Q).astype(np.float64) * (self.truncation / kernels.Q)
+        v[self.blocks == FAR] = np.nan
+        return v
 
     def distance(self, points_map: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Distances (N,) in m and their gradients (N, 3) at map-frame points (N, 3)."""
@@ -54,13 +61,14 @@ class FieldGrid:
 
 
 @nb.njit(cache=True, nogil=True)
-def _splat(points, origin, resolution, truncation, block_index, out, first, bx0, bx1):
-    """Fill out[b - first], the stored blocks b whose x block index is in [bx0, bx1), with the quantised distance
-    from each node to the nearest of `points`: every point lowers the squared distance of the nodes in its
-    truncation cube (exact, to the real point positions); a node no point reaches keeps the truncation."""
+def _splat(points, kinds, axes, radius, origin, resolution, truncation, block_index, out, first, bx0, bx1):
+    """Fill out[b - first], the stored blocks b whose x block index is in [bx0, bx1), with the packed vector from
+    each node's surface to the node: every point lowers the squared distance of the nodes in its truncation cube,
+    the nearest point's local shape then gives the vector (`surface_vector`); a node no point reaches is FAR."""
     B = out.shape[1]
     t2 = truncation * truncation
     d2 = np.full(out.shape, t2)
+    nearest = np.full(out.shape, -1, dtype=np.int32)
     inv = 1.0 / resolution
     ox, oy, oz = origin[0], origin[1], origin[2]
     dz2 = np.empty(int(2 * truncation * inv) + 3)
@@ -78,7 +86,7 @@ def _splat(points, origin, resolution, truncation, block_index, out, first, bx0,
                     b = block_index[bx, by, bz]
                     if b < 0:  # only if rounding put a node just outside the cube
                         continue
-                    blk = d2[b - first]
+                    blk, near = d2[b - first], nearest[b - first]
                     za, zb = max(z0, bz * B), min(z1, bz * B + B - 1) + 1
                     for ix in range(max(x0, bx * B), min(x1, bx * B + B - 1) + 1):
                         dx2 = (ix * resolution + ox - px) ** 2
@@ -86,19 +94,57 @@ def _splat(points, origin, resolution, truncation, block_index, out, first, bx0,
                             dxy = dx2 + (iy * resolution + oy - py) ** 2
                             if dxy >= t2:
                                 continue
-                            row = blk[ix - bx * B, iy - by * B]
+                            row, nrow = blk[ix - bx * B, iy - by * B], near[ix - bx * B, iy - by * B]
                             for iz in range(za, zb):
-                                row[iz - bz * B] = min(row[iz - bz * B], dxy + dz2[iz - z0])
-    q = _QMAX / truncation
-    flat, flat_out = d2.ravel(), out.ravel()
-    for i in range(flat.size):
-        flat_out[i] = np.uint16(np.rint(math.sqrt(flat[i]) * q))
+                                e = dxy + dz2[iz - z0]
+                                if e < row[iz - bz * B]:
+                                    row[iz - bz * B] = e
+                                    nrow[iz - bz * B] = k
+    # each node's vector from its nearest point's surface, packed
+    for bx in range(bx0, bx1):
+        for by in range(block_index.shape[1]):
+            for bz in range(block_index.shape[2]):
+                b = block_index[bx, by, bz]
+                if b < 0:
+                    continue
+                for i in range(B):
+                    for j in range(B):
+                        for l in range(B):
+                            k = nearest[b - first, i, j, l]
+                            if k < 0:
+                                out[b - first, i, j, l] = FAR
+                                continue
+                            vx, vy, vz = surface_vector((bx * B + i) * resolution + ox - points[k, 0],
+                                                        (by * B + j) * resolution + oy - points[k, 1],
+                                                        (bz * B + l) * resolution + oz - points[k, 2],
+                                                        kinds[k], axes[k, 0], axes[k, 1], axes[k, 2], radius)
+                            out[b - first, i, j, l] = pack(vx, vy, vz, truncation)
 
 
-def build_grid(map_points: np.ndarray, resolution: float, sigma_hit: float, truncation: float,
-               block: int) -> FieldGrid:
-    """One level of the field from the map: nodes of every block within `truncation` of a point, filled by
-    `_splat` on threads over slabs of blocks."""
+@nb.njit(cache=True, inline="always")
+def surface_vector(wx, wy, wz, kind, ax, ay, az, radius):
+    """The vector to a node from the surface a map point stands for, given w = node - point (m): from its plane
+    (normal a) or line (direction a) within `radius` of the point along it, else from the point itself.
+
+    On a plane every node's vector is its offset along the normal, linear in the node's position, so the field's
+    trilinear interpolation of the vectors is exact there, wherever the nodes lie."""
+    if kind == PLANE:
+        s = wx * ax + wy * ay + wz * az  # across: kept; along the plane: only what lies beyond the radius
+        tx, ty, tz = wx - s * ax, wy - s * ay, wz - s * az
+        t = math.sqrt(tx * tx + ty * ty + tz * tz)
+        f = max(0.0, 1.0 - radius / t) if t > 0.0 else 0.0
+        return s * ax + f * tx, s * ay + f * ty, s * az + f * tz
+    if kind == LINE:
+        s = wx * ax + wy * ay + wz * az  # along the line: only what lies beyond the radius
+        f = max(0.0, 1.0 - radius / abs(s)) if s != 0.0 else 0.0
+        return wx - (1.0 - f) * s * ax, wy - (1.0 - f) * s * ay, wz - (1.0 - f) * s * az
+    return wx, wy, wz
+
+
+def build_grid(map_points: np.ndarray, kinds: np.ndarray, axes: np.ndarray, radius: float, resolution: float,
+               sigma_hit: float, truncation: float, block: int) -> FieldGrid:
+    """One level of the field from the map points (M, 3) and their shapes (`surface_shapes`): nodes of every block
+    within `truncation` of a point, filled by `_splat` on threads over slabs of blocks."""
     size = resolution * block
     origin = map_points.min(axis=0) - truncation - size
     # every block that a point's truncation cube overlaps: the cube's first block and its extent (< reach blocks
@@ -117,18 +163,19 @@ def build_grid(map_points: np.ndarray, resolution: float, sigma_hit: float, trun
         stored[k[:, 0], k[:, 1], k[:, 2]] = True
     block_index = np.full(dims, -1, dtype=np.int32)
     block_index[stored] = np.arange(np.count_nonzero(stored), dtype=np.int32)
-    blocks = np.empty((np.count_nonzero(stored), block, block, block), dtype=np.uint16)
+    blocks = np.empty((np.count_nonzero(stored), block, block, block), dtype=np.uint32)
     # block ids run x-major: slabs of x block indices are runs of blocks, filled independently from the points
     # within `truncation` of the slab; about equal block counts per slab
-    points = map_points[np.argsort(map_points[:, 0])]
+    order = np.argsort(map_points[:, 0])
+    points, kinds, axes = map_points[order], kinds[order], axes[order]
     first = np.concatenate([[0], np.cumsum(np.count_nonzero(stored, axis=(1, 2)))])
     cuts = np.unique(np.searchsorted(first, np.linspace(0, len(blocks), 8 * _THREADS + 1)))
     cuts[0], cuts[-1] = 0, dims[0]
 
     def fill(bx0: int, bx1: int) -> None:
         a, b = np.searchsorted(points[:, 0], origin[0] + np.array([bx0 * size - truncation, bx1 * size + truncation]))
-        _splat(points[a:b], origin, resolution, truncation, block_index, blocks[first[bx0]:first[bx1]], first[bx0],
-               bx0, bx1)
+        _splat(points[a:b], kinds[a:b], axes[a:b], radius, origin, resolution, truncation, block_index,
+               blocks[first[bx0]:first[bx1]], first[bx0], bx0, bx1)
 
     with ThreadPoolExecutor(_THREADS) as pool:
         list(pool.map(fill, cuts[:-1], cuts[1:]))
@@ -138,9 +185,10 @@ def build_grid(map_points: np.ndarray, resolution: float, sigma_hit: float, trun
 class LikelihoodField:
     """The levels of the field, coarse to fine, with their build and cache."""
 
-    def __init__(self, levels: list[FieldGrid], key: str = ""):
+    def __init__(self, levels: list[FieldGrid], key: str = "", shapes: dict | None = None):
         self.levels = levels
         self.key = key
+        self.shapes = shapes or {}  # map points by local shape: plane, line, point (no plane or line fits)
 
     @property
     def nbytes(self) -> int:
@@ -153,19 +201,23 @@ class LikelihoodField:
         if len(map_points) == 0:
             raise FieldlocError("MAP_EMPTY", "cannot build a likelihood field from an empty map")
         map_points = np.asarray(map_points, dtype=np.float64)
-        levels = []
-        # every level measures distance to the full map: exact, and the splat costs the same per point at any
-        # resolution (truncation = 5 sigma = 5 nodes). Thinning a coarse level's map at resolution/4 was measured
-        # at up to 0.18 sigma_hit off the exact distance (tolerance 0.05), to save about 1.7 s on the two levels
-        for lv in config.levels:
-            levels.append(build_grid(map_points, lv.resolution, lv.sigma_hit,
-                                     config.truncation_sigmas * lv.sigma_hit, config.block))
-        return cls(levels, key)
+        bad = ~np.isfinite(map_points).all(axis=1)
+        if bad.any():
+            raise FieldlocError("MAP_INVALID", f"map has {int(bad.sum())} non-finite points (first: index "
+                                               f"{int(np.argmax(bad))})")
+        kinds, axes = surface_shapes(map_points, config)
+        shapes = {"plane": int((kinds == PLANE).sum()), "line": int((kinds == LINE).sum())}
+        shapes["point"] = len(kinds) - shapes["plane"] - shapes["line"]
+        # every level measures distance to the full map: the splat costs the same per point at any resolution
+        # (truncation = 5 sigma = 5 nodes)
+        levels = [build_grid(map_points, kinds, axes, config.surface_radius, lv.resolution, lv.sigma_hit,
+                             config.truncation_sigmas * lv.sigma_hit, config.block) for lv in config.levels]
+        return cls(levels, key, shapes)
 
     def save(self, path: str | Path) -> None:
         """Write the field to `path` (npz, uncompressed so that loading is a copy), atomically."""
         arrays = {"meta": np.frombuffer(json.dumps({
-            "format": _FORMAT, "key": self.key,
+            "format": _FORMAT, "key": self.key, "shapes": self.shapes,
             "levels": [[lv.resolution, lv.sigma_hit, lv.truncation] for lv in self.levels]}).encode(), np.uint8)}
         for i, lv in enumerate(self.levels):
             arrays[f"origin{i}"] = lv.origin
@@ -187,9 +239,9 @@ class LikelihoodField:
                 levels = []
                 for i, (res, sigma, trunc) in enumerate(meta["levels"]):
                     grid = FieldGrid(res, sigma, trunc, z[f"origin{i}"], z[f"index{i}"], z[f"blocks{i}"])
-                    if grid.block_index.max(initial=-1) >= len(grid.blocks) or grid.blocks.dtype != np.uint16:
+                    if grid.block_index.max(initial=-1) >= len(grid.blocks) or grid.blocks.dtype != np.uint32:
                         raise ValueError(f"level {i} is inconsistent")
                     levels.append(grid)
         except Exception as e:  # zip, pickle-free npz, JSON and key errors all mean a bad cache
             raise FieldlocError("FIELD_CACHE_INVALID", f"{path}: {e}") from None
-        return cls(levels, meta["key"])
+        return cls(levels, meta["key"], meta.get("shapes"))

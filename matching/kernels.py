@@ -1,4 +1,4 @@
-"""Compiled inner loops (numba): sparse-field trilinear lookup and the endpoint model's normal equations.
+"""Compiled inner loops (numba): the sparse field's packed vectors and their trilinear lookup and the endpoint model's normal equations.
 
 Plain array arguments only, so tests can call them directly. numba because one LM iteration is a loop of
 eight scattered lookups per point; numpy's gather-and-combine over temporaries measured several times slower.
@@ -14,23 +14,80 @@ from .se3 import se3_exp
 _LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
 
 
+FAR = np.uint32(0xFFFFFFFF)  # a node with no surface within the truncation
+Q = 511  # a vector component is a 10-bit step of truncation / Q, offset by Q
+_CONSISTENT_J2 = 4.0  # squared Frobenius norm of dv/dp above which a cell holds no single surface (see trilinear)
+
+
 @nb.njit(cache=True, inline="always")
-def _node(block_index, blocks, ix, iy, iz, trunc, scale):
-    """Distance stored at grid node (ix, iy, iz), or `trunc` outside every stored block."""
+def pack(vx, vy, vz, trunc):
+    """A vector (m) with components within +-trunc as one uint32: three 10-bit fields, x high."""
+    q = Q / trunc
+    a = min(max(int(round(vx * q)), -Q), Q) + Q
+    b = min(max(int(round(vy * q)), -Q), Q) + Q
+    c = min(max(int(round(vz * q)), -Q), Q) + Q
+    return np.uint32((a << 20) | (b << 10) | c)
+
+
+@nb.njit(cache=True, inline="always")
+def _word(block_index, blocks, ix, iy, iz):
+    """The packed vector at grid node (ix, iy, iz), or FAR outside every stored block."""
     B = blocks.shape[1]
     bx, by, bz = ix // B, iy // B, iz // B
     nbx, nby, nbz = block_index.shape
     if ix < 0 or iy < 0 or iz < 0 or bx >= nbx or by >= nby or bz >= nbz:
-        return trunc
+        return np.int64(FAR)
     b = block_index[bx, by, bz]
     if b < 0:
-        return trunc
-    return blocks[b, ix - bx * B, iy - by * B, iz - bz * B] * scale
+        return np.int64(FAR)
+    return np.int64(blocks[b, ix - bx * B, iy - by * B, iz - bz * B])
 
 
 @nb.njit(cache=True, inline="always", fastmath=True)
-def trilinear(px, py, pz, origin, inv_res, block_index, blocks, trunc, scale):
-    """Distance at a map-frame point and its gradient (m, m/m), trilinear between grid nodes."""
+def _lerp(c000, c001, c010, c011, c100, c101, c110, c111, fx, fy, fz, inv_res):
+    """Trilinear value of eight corner values at fractions (fx, fy, fz) of a cell, and its gradient (per m)."""
+    c00 = c000 + fx * (c100 - c000)
+    c10 = c010 + fx * (c110 - c010)
+    c01 = c001 + fx * (c101 - c001)
+    c11 = c011 + fx * (c111 - c011)
+    c0 = c00 + fy * (c10 - c00)
+    c1 = c01 + fy * (c11 - c01)
+    dx0 = (1 - fy) * (c100 - c000) + fy * (c110 - c010)
+    dx1 = (1 - fy) * (c101 - c001) + fy * (c111 - c011)
+    return (c0 + fz * (c1 - c0), ((1 - fz) * dx0 + fz * dx1) * inv_res,
+            ((1 - fz) * (c10 - c00) + fz * (c11 - c01)) * inv_res, (c1 - c0) * inv_res)
+
+
+@nb.njit(cache=True, inline="always", fastmath=True)
+def _unpack(w, shift, step):
+    return (((w >> shift) & 1023) - Q) * step
+
+
+@nb.njit(cache=True, inline="always", fastmath=True)
+def _component(w000, w001, w010, w011, w100, w101, w110, w111, shift, step, fx, fy, fz, inv_res):
+    """One component of the corners' vectors, interpolated: the 10-bit fields are interpolated as they are,
+    then offset and scaled (the same, once)."""
+    v, gx, gy, gz = _lerp(float((w000 >> shift) & 1023), float((w001 >> shift) & 1023),
+                          float((w010 >> shift) & 1023), float((w011 >> shift) & 1023),
+                          float((w100 >> shift) & 1023), float((w101 >> shift) & 1023),
+                          float((w110 >> shift) & 1023), float((w111 >> shift) & 1023), fx, fy, fz, inv_res)
+    return (v - Q) * step, gx * step, gy * step, gz * step
+
+
+@nb.njit(cache=True, inline="always", fastmath=True)
+def _norm(w, step):
+    x, y, z = _unpack(w, 20, step), _unpack(w, 10, step), _unpack(w, 0, step)
+    return math.sqrt(x * x + y * y + z * z)
+
+
+@nb.njit(cache=True, inline="always", fastmath=True)
+def trilinear(px, py, pz, origin, inv_res, block_index, blocks, trunc):
+    """Distance to the surface at a map-frame point and its gradient (m, m/m).
+
+    The corners' surface-to-node vectors v are interpolated and the distance is |v| (exact on a plane). Where
+    the interpolated v changes faster than the point moves (|dv/dp| > 2: two surfaces facing each other meet in
+    the cell, whose vectors would cancel), the corners' distances |v| are interpolated instead. With a corner
+    FAR, the point is about the truncation away: trunc, no gradient."""
     ux = (px - origin[0]) * inv_res
     uy = (py - origin[1]) * inv_res
     uz = (pz - origin[2]) * inv_res
@@ -45,53 +102,55 @@ def trilinear(px, py, pz, origin, inv_res, block_index, blocks, trunc, scale):
     if inner and bx < nbx and by < nby and bz < nbz and block_index[bx, by, bz] >= 0:
         # all eight corners in one block (the common case): one index lookup
         blk = blocks[block_index[bx, by, bz]]
-        c000 = blk[lx, ly, lz] * scale
-        c001 = blk[lx, ly, lz + 1] * scale
-        c010 = blk[lx, ly + 1, lz] * scale
-        c011 = blk[lx, ly + 1, lz + 1] * scale
-        c100 = blk[lx + 1, ly, lz] * scale
-        c101 = blk[lx + 1, ly, lz + 1] * scale
-        c110 = blk[lx + 1, ly + 1, lz] * scale
-        c111 = blk[lx + 1, ly + 1, lz + 1] * scale
+        w000 = np.int64(blk[lx, ly, lz])
+        w001 = np.int64(blk[lx, ly, lz + 1])
+        w010 = np.int64(blk[lx, ly + 1, lz])
+        w011 = np.int64(blk[lx, ly + 1, lz + 1])
+        w100 = np.int64(blk[lx + 1, ly, lz])
+        w101 = np.int64(blk[lx + 1, ly, lz + 1])
+        w110 = np.int64(blk[lx + 1, ly + 1, lz])
+        w111 = np.int64(blk[lx + 1, ly + 1, lz + 1])
     else:
-        c000 = _node(block_index, blocks, ix, iy, iz, trunc, scale)
-        c100 = _node(block_index, blocks, ix + 1, iy, iz, trunc, scale)
-        c010 = _node(block_index, blocks, ix, iy + 1, iz, trunc, scale)
-        c110 = _node(block_index, blocks, ix + 1, iy + 1, iz, trunc, scale)
-        c001 = _node(block_index, blocks, ix, iy, iz + 1, trunc, scale)
-        c101 = _node(block_index, blocks, ix + 1, iy, iz + 1, trunc, scale)
-        c011 = _node(block_index, blocks, ix, iy + 1, iz + 1, trunc, scale)
-        c111 = _node(block_index, blocks, ix + 1, iy + 1, iz + 1, trunc, scale)
-    # interpolate along x, then y, then z; keep the partial derivatives
-    c00 = c000 + fx * (c100 - c000)
-    c10 = c010 + fx * (c110 - c010)
-    c01 = c001 + fx * (c101 - c001)
-    c11 = c011 + fx * (c111 - c011)
-    c0 = c00 + fy * (c10 - c00)
-    c1 = c01 + fy * (c11 - c01)
-    d = c0 + fz * (c1 - c0)
-    dx0 = (1 - fy) * (c100 - c000) + fy * (c110 - c010)
-    dx1 = (1 - fy) * (c101 - c001) + fy * (c111 - c011)
-    gx = ((1 - fz) * dx0 + fz * dx1) * inv_res
-    gy = ((1 - fz) * (c10 - c00) + fz * (c11 - c01)) * inv_res
-    gz = (c1 - c0) * inv_res
-    return d, gx, gy, gz
+        w000 = _word(block_index, blocks, ix, iy, iz)
+        w001 = _word(block_index, blocks, ix, iy, iz + 1)
+        w010 = _word(block_index, blocks, ix, iy + 1, iz)
+        w011 = _word(block_index, blocks, ix, iy + 1, iz + 1)
+        w100 = _word(block_index, blocks, ix + 1, iy, iz)
+        w101 = _word(block_index, blocks, ix + 1, iy, iz + 1)
+        w110 = _word(block_index, blocks, ix + 1, iy + 1, iz)
+        w111 = _word(block_index, blocks, ix + 1, iy + 1, iz + 1)
+    if (w000 | w001 | w010 | w011 | w100 | w101 | w110 | w111) >= (1 << 30):
+        return trunc, 0.0, 0.0, 0.0
+    step = trunc / Q
+    vx, xx, xy, xz = _component(w000, w001, w010, w011, w100, w101, w110, w111, 20, step, fx, fy, fz, inv_res)
+    vy, yx, yy, yz = _component(w000, w001, w010, w011, w100, w101, w110, w111, 10, step, fx, fy, fz, inv_res)
+    vz, zx, zy, zz = _component(w000, w001, w010, w011, w100, w101, w110, w111, 0, step, fx, fy, fz, inv_res)
+    j2 = xx * xx + xy * xy + xz * xz + yx * yx + yy * yy + yz * yz + zx * zx + zy * zy + zz * zz
+    if j2 > _CONSISTENT_J2:
+        return _lerp(_norm(w000, step), _norm(w001, step), _norm(w010, step), _norm(w011, step),
+                     _norm(w100, step), _norm(w101, step), _norm(w110, step), _norm(w111, step), fx, fy, fz, inv_res)
+    d = math.sqrt(vx * vx + vy * vy + vz * vz)
+    if d == 0.0:
+        return 0.0, 0.0, 0.0, 0.0
+    inv_d = 1.0 / d  # grad |v| = (dv/dp)^T v / |v|
+    return (d, (xx * vx + yx * vy + zx * vz) * inv_d, (xy * vx + yy * vy + zy * vz) * inv_d,
+            (xz * vx + yz * vy + zz * vz) * inv_d)
 
 
 @nb.njit(cache=True)
-def distances(points, origin, inv_res, block_index, blocks, trunc, scale):
+def distances(points, origin, inv_res, block_index, blocks, trunc):
     """Distances (N,) and gradients (N, 3) at map-frame points (N, 3)."""
     n = points.shape[0]
     d = np.empty(n)
     g = np.empty((n, 3))
     for k in range(n):
         d[k], g[k, 0], g[k, 1], g[k, 2] = trilinear(points[k, 0], points[k, 1], points[k, 2], origin, inv_res,
-                                                     block_index, blocks, trunc, scale)
+                                                     block_index, blocks, trunc)
     return d, g
 
 
 @nb.njit(cache=True, fastmath=True, inline="always")
-def _endpoint_sums(points_lidar, weights, R, t, origin, inv_res, block_index, blocks, trunc, scale, sigma, z_hit,
+def _endpoint_sums(points_lidar, weights, R, t, origin, inv_res, block_index, blocks, trunc, sigma, z_hit,
                    c_rand, inlier_d, lo, hi, a):
     """Adds points lo..hi-1 to a (29,): H's upper triangle (21), b (6), cost, inliers (see normal_equations)."""
     norm = z_hit / (sigma * math.sqrt(2.0 * math.pi))
@@ -102,7 +161,7 @@ def _endpoint_sums(points_lidar, weights, R, t, origin, inv_res, block_index, bl
         px = R[0, 0] * lx + R[0, 1] * ly + R[0, 2] * lz + t[0]
         py = R[1, 0] * lx + R[1, 1] * ly + R[1, 2] * lz + t[1]
         pz = R[2, 0] * lx + R[2, 1] * ly + R[2, 2] * lz + t[2]
-        d, gx, gy, gz = trilinear(px, py, pz, origin, inv_res, block_index, blocks, trunc, scale)
+        d, gx, gy, gz = trilinear(px, py, pz, origin, inv_res, block_index, blocks, trunc)
         r = d * inv_sigma
         hit = norm * math.exp(-0.5 * r * r)
         a[27] -= weights[k] * math.log(hit + c_rand)
@@ -131,19 +190,19 @@ def _endpoint_sums(points_lidar, weights, R, t, origin, inv_res, block_index, bl
 
 
 @nb.njit(cache=True, fastmath=True, parallel=True)
-def _threaded_sums(points_lidar, weights, R, t, origin, inv_res, block_index, blocks, trunc, scale, sigma, z_hit,
+def _threaded_sums(points_lidar, weights, R, t, origin, inv_res, block_index, blocks, trunc, sigma, z_hit,
                    c_rand, inlier_d, chunks):
     """The sums of `chunks` contiguous runs of the points (chunks, 29), the runs on numba's threads."""
     n = points_lidar.shape[0]
     acc = np.zeros((chunks, 29))
     for c in nb.prange(chunks):
-        _endpoint_sums(points_lidar, weights, R, t, origin, inv_res, block_index, blocks, trunc, scale, sigma,
+        _endpoint_sums(points_lidar, weights, R, t, origin, inv_res, block_index, blocks, trunc, sigma,
                        z_hit, c_rand, inlier_d, c * n // chunks, (c + 1) * n // chunks, acc[c])
     return acc
 
 
 @nb.njit(cache=True, fastmath=True)
-def normal_equations(points_lidar, weights, R, t, origin, inv_res, block_index, blocks, trunc, scale,
+def normal_equations(points_lidar, weights, R, t, origin, inv_res, block_index, blocks, trunc,
                      sigma, z_hit, c_rand, inlier_d, H, b, chunks):
     """Endpoint-model cost -sum v_k log(z_hit N(d_k; sigma) + c_rand) at T = [R | t], with the IRLS normal equations.
 
@@ -155,14 +214,14 @@ def normal_equations(points_lidar, weights, R, t, origin, inv_res, block_index, 
     inlier_d).
     """
     if chunks > 1:
-        acc = _threaded_sums(points_lidar, weights, R, t, origin, inv_res, block_index, blocks, trunc, scale, sigma,
+        acc = _threaded_sums(points_lidar, weights, R, t, origin, inv_res, block_index, blocks, trunc, sigma,
                              z_hit, c_rand, inlier_d, chunks)
         total = np.zeros(29)
         for c in range(chunks):
             total += acc[c]
     else:
         total = np.zeros(29)
-        _endpoint_sums(points_lidar, weights, R, t, origin, inv_res, block_index, blocks, trunc, scale, sigma, z_hit,
+        _endpoint_sums(points_lidar, weights, R, t, origin, inv_res, block_index, blocks, trunc, sigma, z_hit,
                        c_rand, inlier_d, 0, points_lidar.shape[0], total)
     u = 0
     for i in range(6):
@@ -175,7 +234,7 @@ def normal_equations(points_lidar, weights, R, t, origin, inv_res, block_index, 
 
 
 @nb.njit(cache=True, fastmath=True, parallel=False)
-def scores(points_lidar, Rs, ts, origin, inv_res, block_index, blocks, trunc, scale, sigma, z_hit, c_rand):
+def scores(points_lidar, Rs, ts, origin, inv_res, block_index, blocks, trunc, sigma, z_hit, c_rand):
     """Log-likelihood sum_k log(z_hit N(d_k; sigma) + c_rand) of one scan at each of K poses (Rs (K,3,3), ts (K,3))."""
     K = Rs.shape[0]
     out = np.empty(K)
@@ -189,14 +248,14 @@ def scores(points_lidar, Rs, ts, origin, inv_res, block_index, blocks, trunc, sc
             px = R[0, 0] * lx + R[0, 1] * ly + R[0, 2] * lz + t[0]
             py = R[1, 0] * lx + R[1, 1] * ly + R[1, 2] * lz + t[1]
             pz = R[2, 0] * lx + R[2, 1] * ly + R[2, 2] * lz + t[2]
-            d = trilinear(px, py, pz, origin, inv_res, block_index, blocks, trunc, scale)[0]
+            d = trilinear(px, py, pz, origin, inv_res, block_index, blocks, trunc)[0]
             s += math.log(norm * math.exp(-0.5 * (d / sigma) ** 2) + c_rand)
         out[q] = s
     return out
 
 
 @nb.njit(cache=True)
-def levenberg_marquardt(points_lidar, weights, T, origin, inv_res, block_index, blocks, trunc, scale, sigma, z_hit,
+def levenberg_marquardt(points_lidar, weights, T, origin, inv_res, block_index, blocks, trunc, sigma, z_hit,
                         c_rand, inlier_d, max_iterations, lambda_init, min_step, chunks):
     """LM on SE(3) at one level from T (4, 4): steps T <- T Exp(delta), (H + lambda diag H) delta = -b.
 
@@ -206,7 +265,7 @@ def levenberg_marquardt(points_lidar, weights, T, origin, inv_res, block_index, 
     H, b = np.empty((6, 6)), np.empty(6)
     H_new, b_new = np.empty((6, 6)), np.empty(6)
     cost, inliers = normal_equations(points_lidar, weights, T[:3, :3].copy(), T[:3, 3].copy(), origin, inv_res,
-                                     block_index, blocks, trunc, scale, sigma, z_hit, c_rand, inlier_d, H, b, chunks)
+                                     block_index, blocks, trunc, sigma, z_hit, c_rand, inlier_d, H, b, chunks)
     lam = lambda_init
     converged = False
     it = 0
@@ -219,7 +278,7 @@ def levenberg_marquardt(points_lidar, weights, T, origin, inv_res, block_index, 
         delta = -np.linalg.solve(A, b)
         T_new = T @ se3_exp(delta)
         cost_new, inliers_new = normal_equations(points_lidar, weights, T_new[:3, :3].copy(), T_new[:3, 3].copy(),
-                                                 origin, inv_res, block_index, blocks, trunc, scale, sigma, z_hit,
+                                                 origin, inv_res, block_index, blocks, trunc, sigma, z_hit,
                                                  c_rand, inlier_d, H_new, b_new, chunks)
         if cost_new < cost:
             T, cost, inliers = T_new, cost_new, inliers_new
@@ -300,3 +359,52 @@ def nearest_members(points, member, centres):
             best[j] = d
             index[j] = i
     return index
+
+
+@nb.njit(cache=True)
+def correlated_scale(points, residuals, weights, sigma, reach, anchors):
+    """The covariance scale of a match whose residual vectors (N, 3) at points (N, 3), map frame, m, are
+    correlated in space: sum_jk K(|p_j - p_k|) w_j w_k (r_j . r_k) / (sigma^2 sum_j w_j), K Wendland's
+    (1 - s/c)^4 (1 + 4 s/c) of support c = `reach` (positive definite in 3D; 0.5 at 0.35 c).
+
+    H^-1 assumes independent residuals of variance sigma^2; this factor carries the residuals' own size (the
+    j = k terms) and their correlation within `reach` (the rest). The sum over j runs for about `anchors` evenly
+    spread points j and is scaled up to all N (an unbiased estimate, a few % off)."""
+    n = points.shape[0]
+    keys = np.empty(n, dtype=np.int64)
+    cx = np.empty((n, 3), dtype=np.int64)
+    for i in range(n):
+        for c in range(3):
+            cx[i, c] = np.int64(math.floor(points[i, c] / reach)) + (1 << 20)
+        keys[i] = (cx[i, 0] << 42) | (cx[i, 1] << 21) | cx[i, 2]
+    order = np.argsort(keys)
+    sorted_keys = keys[order]
+    inv_c = 1.0 / reach
+    cut2 = reach * reach
+    stride = max(1, n // max(anchors, 1))
+    total = 0.0
+    wsum = 0.0
+    used = 0
+    for i in range(n):
+        wsum += weights[i]
+    for i in range(0, n, stride):
+        used += 1
+        wi = weights[i]
+        if wi == 0.0:
+            continue
+        for ox in range(-1, 2):
+            for oy in range(-1, 2):
+                for oz in range(-1, 2):
+                    key = ((cx[i, 0] + ox) << 42) | ((cx[i, 1] + oy) << 21) | (cx[i, 2] + oz)
+                    a = np.searchsorted(sorted_keys, key)
+                    while a < n and sorted_keys[a] == key:
+                        j = order[a]
+                        a += 1
+                        s2 = (points[i, 0] - points[j, 0]) ** 2 + (points[i, 1] - points[j, 1]) ** 2 \
+                            + (points[i, 2] - points[j, 2]) ** 2
+                        if s2 < cut2:
+                            u = 1.0 - math.sqrt(s2) * inv_c
+                            total += u * u * u * u * (5.0 - 4.0 * u) * wi * weights[j] * (
+                                residuals[i, 0] * residuals[j, 0] + residuals[i, 1] * residuals[j, 1]
+                                + residuals[i, 2] * residuals[j, 2])
+    return total * (n / max(used, 1)) / (sigma * sigma * max(wsum, 1e-300))

@@ -20,7 +20,8 @@ class MatchResult:
     inlier_fraction: float  # query points within inlier_sigmas * sigma_hit of the map, finest level
     num_points: int
     H: np.ndarray  # (6, 6) information of the finest level (Gauss-Newton, IRLS weights)
-    covariance: np.ndarray  # (6, 6) inverse of H times the configured inflation
+    covariance: np.ndarray  # (6, 6) inverse of H times covariance_scale
+    covariance_scale: float  # the residuals' size and spatial correlation against H's independent sigma_hit
     min_eigenvalue: float  # smallest eigenvalue of H: small means a degenerate direction
     degenerate_direction: np.ndarray  # (6,) its eigenvector
 
@@ -64,7 +65,21 @@ class ScanMatcher:
             T, cost, inliers, H, converged, its = self._refine(grid, np.ascontiguousarray(points[::k]),
                                                               np.ascontiguousarray(weights[::k]), T)
             iterations += its
-        covariance = np.linalg.pinv(H) * self.config.covariance_inflation
+        scale = self.covariance_scale(self.field.levels[-1], points, weights, T)
         eigenvalues, eigenvectors = np.linalg.eigh(H)
         return MatchResult(T, converged, iterations, -cost / max(len(points), 1), inliers / max(len(points), 1),
-                           len(points), H, covariance, float(eigenvalues[0]), eigenvectors[:, 0])
+                           len(points), H, np.linalg.pinv(H) * scale, scale, float(eigenvalues[0]),
+                           eigenvectors[:, 0])
+
+    def covariance_scale(self, grid: FieldGrid, points_lidar: np.ndarray, weights: np.ndarray,
+                         T_map_lidar: np.ndarray) -> float:
+        """The factor on H^-1 that the residuals at T_map_lidar call for (`kernels.correlated_scale`): each
+        point's residual vector (distance times the field's gradient, map frame) weighed by its IRLS weight, and
+        the residuals of points within about matcher.residual_correlation_m counted as correlated."""
+        points_map = points_lidar @ T_map_lidar[:3, :3].T + T_map_lidar[:3, 3]
+        d, g = grid.distance(points_map)
+        sigma, model = grid.sigma_hit, self.model
+        hit = model.z_hit * np.exp(-0.5 * (d / sigma) ** 2) / (sigma * np.sqrt(2 * np.pi))
+        w = weights * hit / (hit + model.z_rand / model.z_max)
+        return float(kernels.correlated_scale(points_map, d[:, None] * g, w, sigma,
+                                              self.config.residual_correlation_m, self.config.correlation_anchors))

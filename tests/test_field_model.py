@@ -57,14 +57,17 @@ def test_endpoint_model_hand_value_and_box():
     field = LikelihoodField.build(np.array([[0.0, 0.0, 0.0]]), ONE_LEVEL)
     grid = field.levels[0]
     model = ModelConfig(z_hit=0.8, z_rand=0.2, z_max=10.0)
-    # endpoints at 0.3 m and 0.0 m from the single map point (grid nodes: exact), one at max range: skipped
+    # endpoints at 0.3 m and 0.0 m from the single map point (the distance to an isolated point is exact up to
+    # the field's quantisation, truncation / 1022 a component), one at max range: skipped
     z = np.array([[0.3, 0.0, 0.0], [0.0, 0.0, 0.0], [10.0, 0.0, 0.0]])
     s = 0.2
     by_hand = sum(math.log(0.8 * math.exp(-d * d / (2 * s * s)) / math.sqrt(2 * math.pi * s * s) + 0.2 / 10.0)
                   for d in (0.3, 0.0))
     T = np.eye(4)
-    assert likelihood_field_range_finder_model(z, T, grid, 0.8, 0.2, 10.0) == pytest.approx(by_hand, rel=1e-3)
-    assert endpoint_log_likelihood(z, T, grid, model) == pytest.approx(by_hand, rel=1e-3)
+    # d log p / d dist = -dist / s^2: 7.5 per m at 0.3 m, times at most a step (1 mm) of the distance
+    tol = 7.5 * grid.truncation / 1022 * 1.8
+    assert likelihood_field_range_finder_model(z, T, grid, 0.8, 0.2, 10.0) == pytest.approx(by_hand, abs=tol)
+    assert endpoint_log_likelihood(z, T, grid, model) == pytest.approx(by_hand, abs=tol)
 
 
 def test_vectorised_model_equals_box():
@@ -107,12 +110,12 @@ def test_normal_equations_gradient_is_the_cost_derivative():
     assert np.allclose(H, H.T) and np.linalg.eigvalsh(H).min() > 0
 
 
-@pytest.mark.parametrize("finest_sigma, bound", [(0.2, 0.01), (0.15, 0.06)])
-def test_matcher_recovers_a_known_offset(finest_sigma, bound):
+@pytest.mark.parametrize("finest_sigma", [0.2, 0.15])
+def test_matcher_recovers_a_known_offset(finest_sigma):
     """Three axis-aligned planes. The grid's origin is the map's minimum less the truncation (5 sigma) and a block:
-    with sigma 0.2 the planes lie on grid nodes and the offset is recovered exactly; with 0.15 (the default) they
-    lie 0.05 m off the nodes, and the unsigned distance, interpolated, is smallest at the nearer node: each plane
-    is then found up to that offset (0.05 m per axis, below half the 0.2 m spacing)."""
+    with sigma 0.2 the planes lie on grid nodes, with 0.15 (the default) 0.05 m off them; the field's distance is
+    exact on planes wherever the nodes lie, so both recover the offset to a millimetre."""
+    bound = 0.002
     map_points = plane_points(20000, 1)
     levels = [FieldLevel(resolution=r, sigma_hit=r) for r in (2.0, 1.0, 0.5)] + [FieldLevel(resolution=0.2,
                                                                                   sigma_hit=finest_sigma)]
@@ -126,7 +129,7 @@ def test_matcher_recovers_a_known_offset(finest_sigma, bound):
     _, r = pose_error(T_true, result.T_map_lidar)
     assert np.abs(result.T_map_lidar[:3, 3] - T_true[:3, 3]).max() < bound and r < 0.1
     assert result.converged and result.inlier_fraction > 0.99
-    assert np.allclose(result.covariance, np.linalg.inv(result.H) * cfg.matcher.covariance_inflation)
+    assert np.allclose(result.covariance, np.linalg.inv(result.H) * result.covariance_scale)
 
 
 def test_cache_roundtrip_and_corrupt_cache(tmp_path, caplog):

@@ -1,0 +1,117 @@
+"""The field's distance against the exact geometric distance: near planes, edges and corners of a map at random
+grid offsets and angles; lines and isolated points; the gradient against finite differences; bad maps."""
+
+import numpy as np
+import pytest
+
+from fieldloc.matching.config import FieldConfig
+from fieldloc.matching.errors import FieldlocError
+from fieldloc.matching.field import LikelihoodField
+from fieldloc.matching.se3 import pose_from_xyzrpy
+from fieldloc.matching.surface import LINE, POINT, surface_shapes
+
+CONFIG = FieldConfig()  # the default levels; the tests read the finest (0.2 m, sigma 0.15)
+SIDE = 6.0  # m, the corner's faces are SIDE x SIDE
+
+
+def _corner(seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Points on three perpendicular square faces meeting at a corner (a floor and two walls, 0.1 m jittered
+    spacing, 2 mm noise), turned and moved at random so that no face lies along the grid; and T_map_corner."""
+    rng = np.random.default_rng(seed)
+    g = np.arange(0.05, SIDE, 0.1)
+    u, v = (a.ravel() + rng.uniform(-0.03, 0.03, a.size) for a in np.meshgrid(g, g))
+    zero = np.zeros_like(u)
+    faces = np.concatenate([np.c_[u, v, zero], np.c_[zero, u, v], np.c_[u, zero, v]])
+    faces += rng.normal(0.0, 0.002, faces.shape)
+    T = pose_from_xyzrpy(*rng.uniform(-50, 50, 3), *rng.uniform(-np.pi, np.pi, 3))
+    return faces @ T[:3, :3].T + T[:3, 3], T
+
+
+def _exact(q: np.ndarray) -> np.ndarray:
+    """Distance from corner-frame points (N, 3) to the union of the three faces [0, SIDE]^2."""
+    c = np.clip(q, 0.0, SIDE)
+    out = np.full(len(q), np.inf)
+    for axis in range(3):
+        foot = c.copy()
+        foot[:, axis] = 0.0
+        out = np.minimum(out, np.linalg.norm(q - foot, axis=1))
+    return out
+
+
+@pytest.fixture(scope="module", params=[0, 1, 2])
+def corner(request):
+    points, T = _corner(request.param)
+    return LikelihoodField.build(points, CONFIG).levels[-1], T, np.random.default_rng(request.param + 10)
+
+
+def _to_map(T, q):
+    return q @ T[:3, :3].T + T[:3, 3]
+
+
+def test_distance_is_exact_near_planes(corner):
+    grid, T, rng = corner
+    # points within 0.35 m of a face (either side; every corner of their cells within the truncation), 1 m or
+    # more from its edges (and so from the other faces)
+    q = np.c_[rng.uniform(1.0, SIDE - 1.0, (3000, 2)), rng.uniform(-0.35, 0.35, 3000)]
+    d, _ = grid.distance(_to_map(T, q))
+    err = d - _exact(q)
+    # the map points carry 2 mm of noise: the distance follows them to a few mm, without bias
+    assert np.abs(err).max() < 0.006 and abs(err.mean()) < 0.0005 and np.median(np.abs(err)) < 0.0015
+
+
+def test_distance_is_bounded_near_edges_and_corners(corner):
+    grid, T, rng = corner
+    # points within 0.5 m of the corner's edges (outside and inside the corner), up to 0.35 m from a face
+    q = rng.uniform(-0.35, 0.5, (3000, 3))
+    q[:, 0] = rng.uniform(-0.35, SIDE, 3000)
+    d, _ = grid.distance(_to_map(T, q))
+    exact = _exact(q)
+    near = exact < 0.35
+    err = (d - exact)[near]
+    assert near.sum() > 1000
+    assert np.abs(err).max() < 0.2 and np.median(np.abs(err)) < 0.01
+
+
+def test_gradient_matches_finite_differences_near_a_corner(corner):
+    grid, T, rng = corner
+    q = rng.uniform(-0.3, 1.5, (300, 3))
+    q[np.arange(300), rng.integers(0, 3, 300)] = rng.uniform(-0.3, 0.3, 300)  # within 0.3 m of a face
+    p = _to_map(T, q)
+    d, g = grid.distance(p)
+    h = 1e-6
+    numeric = np.stack([(grid.distance(p + h * e)[0] - grid.distance(p - h * e)[0]) / (2 * h) for e in np.eye(3)], 1)
+    # the field is continuous, its gradient jumps across cell faces: a few of 300 central differences straddle one
+    ok = np.all(np.abs(g - numeric) < 1e-4, axis=1)
+    assert ok.mean() > 0.97 and np.all(d < grid.truncation)
+
+
+def test_a_scan_line_is_a_line_and_isolated_points_are_points():
+    t = np.arange(0.0, 20.0, 0.1)
+    line = np.c_[t, 0.5 * t, np.full_like(t, 2.0)] + (3.3, -7.1, 0.0)
+    isolated = np.array([[40.0, 40.0, 5.0], [47.0, 40.0, 5.0], [40.0, 47.0, 9.0]])
+    points = np.concatenate([line, isolated])
+    kinds, _ = surface_shapes(points, CONFIG)
+    assert np.all(kinds[10:-13] == LINE) and np.all(kinds[-3:] == POINT)
+    grid = LikelihoodField.build(points, CONFIG).levels[-1]
+    rng = np.random.default_rng(7)
+    # around the line's middle: the distance to the line itself, not to its samples 0.1 m apart
+    s = rng.uniform(5.0, 15.0, 500)
+    direction = np.array([1.0, 0.5, 0.0]) / np.sqrt(1.25)
+    off = rng.normal(size=(500, 3))
+    off -= (off @ direction)[:, None] * direction
+    off *= (rng.uniform(0.0, 0.35, 500) / np.linalg.norm(off, axis=1))[:, None]
+    p = np.c_[s, 0.5 * s, np.full_like(s, 2.0)] + (3.3, -7.1, 0.0) + off
+    d, _ = grid.distance(p)
+    assert np.abs(d - np.linalg.norm(off, axis=1)).max() < 0.003
+    # around an isolated point: the Euclidean distance to it
+    q = isolated[0] + rng.uniform(-0.2, 0.2, (500, 3))
+    d, _ = grid.distance(q)
+    assert np.abs(d - np.linalg.norm(q - isolated[0], axis=1)).max() < 0.003
+
+
+def test_non_finite_map_points_are_an_error():
+    points = np.random.default_rng(0).uniform(0, 5, (100, 3))
+    points[17, 1] = np.nan
+    with pytest.raises(FieldlocError) as e:
+        LikelihoodField.build(points, CONFIG)
+    assert e.value.code == "MAP_INVALID" and "index 17" in str(e.value)
