@@ -15,8 +15,7 @@ field:
     - {resolution: 0.2, sigma_hit: 0.15}  # below the resolution: P2 0.062 m against 0.064 at 0.2 (nearest points)
   truncation_sigmas: 5.0  # distances saturate at this many sigma_hit (the model is flat there: z_rand dominates)
   block: 8                # grid nodes per block edge; only blocks within the truncation of a map point are stored
-  surface_search: 0.6     # m, a map point's local shape (plane, line or point) from its neighbours within this
-  surface_neighbours: 20  # ... at most this many
+  surface_cell: 0.3       # m, a map point's local shape (plane, line or point) from the points in the 3x3x3 cells of this edge around it
   surface_flatness: 0.3   # a plane is thinner (a line narrower) than this ratio of sigmas across / along it
   surface_radius: 0.4     # m, a map point stands for a disc (a segment) of this radius of its plane (line)
 model:
@@ -30,7 +29,7 @@ matcher:
   lambda_init: 1.0        # initial LM damping (Marquardt, relative to diag H); 1e-3 overshot: bench P1 8.9 ms vs 5.0 ms, same success
   min_step: 0.0005        # converged when every tangent component of a step is below this (rad, m)
   inlier_sigmas: 3.0      # a point within this many sigma_hit of the map counts as an inlier
-  residual_correlation_m: 5.0 # m, residuals of query points closer than this count as correlated (match covariance)
+  residual_correlation_m: 10.0 # m, residuals of query points closer than this count as correlated (the match covariance; the scale saturates by 10: sim 12.4 at 10, 12.3 at 20)
   correlation_anchors: 300  # ... summed around this many query points, scaled to all (a few % of the scale)
   count_weight_power: 0.5    # a query point weighs (raw points in its voxel) ** this; 0 = all equal, 1 = every beam
   coarse_spacing: 0.25       # m; a level of resolution r uses every (r / this)-th query point (all at the finest)

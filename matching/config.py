@@ -35,8 +35,7 @@ class FieldConfig(_Section):
                                 ((2.0, 2.0), (1.0, 1.0), (0.5, 0.5), (0.2, 0.15))]
     truncation_sigmas: float = 5.0
     block: int = 8
-    surface_search: float = Field(0.6, gt=0.0)  # m, neighbours of a map point that give its local shape
-    surface_neighbours: int = Field(20, ge=3)
+    surface_cell: float = Field(0.3, gt=0.0)  # m, a map point's neighbours: the 3 x 3 x 3 cells around its own
     surface_flatness: float = Field(0.3, gt=0.0, lt=1.0)  # thin (plane) / narrow (line) below this sigma ratio
     surface_radius: float = Field(0.4, ge=0.0)  # m, a map point stands for this much of its plane or line
 
@@ -63,7 +62,7 @@ class MatcherConfig(_Section):
     lambda_init: float = 1.0
     min_step: float = 5e-4
     inlier_sigmas: float = 3.0
-    residual_correlation_m: float = Field(5.0, gt=0.0)
+    residual_correlation_m: float = Field(10.0, gt=0.0)
     correlation_anchors: int = Field(300, ge=1)
     count_weight_power: float = 0.5
     coarse_spacing: float = 0.25

@@ -205,12 +205,12 @@ class LikelihoodField:
         if bad.any():
             raise FieldlocError("MAP_INVALID", f"map has {int(bad.sum())} non-finite points (first: index "
                                                f"{int(np.argmax(bad))})")
-        kinds, axes = surface_shapes(map_points, config)
+        kinds, axes, anchors = surface_shapes(map_points, config)
         shapes = {"plane": int((kinds == PLANE).sum()), "line": int((kinds == LINE).sum())}
         shapes["point"] = len(kinds) - shapes["plane"] - shapes["line"]
-        # every level measures distance to the full map: the splat costs the same per point at any resolution
+        # every level measures distance to the full map (each point moved onto its plane or line): the splat costs the same per point at any resolution
         # (truncation = 5 sigma = 5 nodes)
-        levels = [build_grid(map_points, kinds, axes, config.surface_radius, lv.resolution, lv.sigma_hit,
+        levels = [build_grid(anchors, kinds, axes, config.surface_radius, lv.resolution, lv.sigma_hit,
                              config.truncation_sigmas * lv.sigma_hit, config.block) for lv in config.levels]
         return cls(levels, key, shapes)
 

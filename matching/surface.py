@@ -1,34 +1,65 @@
-"""The local shape of the map around each map point, from the covariance of its neighbours: a plane (its normal),
-a line (its direction) or a point (scattered, too few neighbours), so the field can measure distance to the
-surface the points sample, not to the samples."""
+"""The local shape of the map around each map point, from the mean and covariance of its neighbours: a plane (its
+normal), a line (its direction) or a point (scattered, or too few neighbours), and a plane's point moved onto
+the plane, so the field measures distance to the surface the points sample, not to the noisy samples."""
 
 import numpy as np
 
 from .config import FieldConfig
-from .o3d import o3d
 
 POINT, LINE, PLANE = 0, 1, 2
+_MIN_NEIGHBOURS = 5
 
 
-def surface_shapes(map_points: np.ndarray, config: FieldConfig) -> tuple[np.ndarray, np.ndarray]:
-    """Shape kind (M,) int8 (POINT, LINE, PLANE) and unit axis (M, 3) float64 of map points (M, 3): the normal of a
-    plane, the direction of a line, zero for a point. Neighbours: up to surface_neighbours within surface_search m.
+def surface_shapes(map_points: np.ndarray, config: FieldConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Shape kind (M,) int8 (POINT, LINE, PLANE), unit axis (M, 3) (a plane's normal, a line's direction, zero for
+    a point) and anchor (M, 3) (a plane's point projected onto the plane, else the point) of map points (M, 3), map frame.
 
-    With sorted eigenvalues l0 <= l1 <= l2 of the neighbours' covariance, a plane is thin (sqrt(l0 / l1) below
-    surface_flatness) and a line narrow (sqrt(l1 / l2) below it); a point with fewer than 3 neighbours has an
-    isotropic covariance (open3d's), so it is a point."""
-    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(map_points, dtype=np.float64)))
-    search = o3d.geometry.KDTreeSearchParamHybrid(radius=config.surface_search, max_nn=config.surface_neighbours)
-    cloud.estimate_covariances(search)
-    cov = np.asarray(cloud.covariances)
+    A point's neighbours are the map points in the 3 x 3 x 3 cells of edge surface_cell around its own. With
+    sorted eigenvalues l0 <= l1 <= l2 of their covariance, a plane is thin (sqrt(l0 / l1) below
+    surface_flatness) and a line narrow (sqrt(l1 / l2) below it); fewer than 5 neighbours make a point."""
+    points = np.asarray(map_points, dtype=np.float64)
+    centre = points.mean(axis=0)
+    p = points - centre
+    cells = np.floor(p / config.surface_cell).astype(np.int64)
+    low = cells.min(axis=0) - 1
+    span = cells.max(axis=0) - low + 2
+    key = lambda c: ((c[:, 0] - low[0]) * span[1] + c[:, 1] - low[1]) * span[2] + c[:, 2] - low[2]  # noqa: E731
+    keys, member = np.unique(key(cells), return_inverse=True)
+    # per cell: count, sum of p, sum of p p^T (upper triangle); then summed over each cell's 27 neighbours
+    outer = np.stack([p[:, 0] * p[:, 0], p[:, 0] * p[:, 1], p[:, 0] * p[:, 2], p[:, 1] * p[:, 1], p[:, 1] * p[:, 2],
+                      p[:, 2] * p[:, 2]], axis=1)
+    values = np.concatenate([np.ones((len(p), 1)), p, outer], axis=1)
+    own = np.stack([np.bincount(member, values[:, f], len(keys)) for f in range(values.shape[1])], axis=1)
+    first = np.zeros(len(keys), dtype=np.int64)
+    first[member] = np.arange(len(p))
+    cell_of = cells[first]
+    total = np.zeros_like(own)
+    for offset in np.ndindex(3, 3, 3):
+        k = key(cell_of + np.array(offset) - 1)
+        at = np.minimum(np.searchsorted(keys, k), len(keys) - 1)
+        found = keys[at] == k
+        total[found] += own[at[found]]
+    n = total[:, 0]
+    mean = total[:, 1:4] / n[:, None]
+    m2 = total[:, 4:] / n[:, None]
+    cov = np.empty((len(keys), 3, 3))
+    for u, (i, j) in enumerate(((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))):
+        cov[:, i, j] = cov[:, j, i] = m2[:, u] - mean[:, i] * mean[:, j]
     lam, vec = np.linalg.eigh(cov)
     lam = np.maximum(lam, 0.0)
     flat = config.surface_flatness**2
-    line = lam[:, 1] < flat * lam[:, 2]
-    plane = ~line & (lam[:, 0] < flat * lam[:, 1])
-    kind = np.full(len(cov), POINT, dtype=np.int8)
-    kind[plane], kind[line] = PLANE, LINE
-    axis = np.zeros((len(cov), 3))
-    axis[plane] = vec[plane, :, 0]
-    axis[line] = vec[line, :, 2]
-    return kind, axis
+    enough = n >= _MIN_NEIGHBOURS
+    line = enough & (lam[:, 1] < flat * lam[:, 2])
+    plane = enough & ~line & (lam[:, 0] < flat * lam[:, 1])
+    cell_kind = np.full(len(keys), POINT, dtype=np.int8)
+    cell_kind[plane], cell_kind[line] = PLANE, LINE
+    cell_axis = np.zeros((len(keys), 3))
+    cell_axis[plane] = vec[plane, :, 0]
+    cell_axis[line] = vec[line, :, 2]
+    kind, axis, m = cell_kind[member], cell_axis[member], mean[member]
+    along = np.einsum("ij,ij->i", p - m, axis)  # zero for a point (no axis)
+    # a plane's points move onto the plane (their scatter across it is noise); a line's stay (across a pole or a
+    # kerb edge the points lie on its surface, not on its axis)
+    anchor = p.copy()
+    anchor[kind == PLANE] -= along[kind == PLANE, None] * axis[kind == PLANE]
+    return kind, axis, anchor + centre

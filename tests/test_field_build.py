@@ -62,14 +62,14 @@ def test_stored_nodes_equal_brute_force(built, level):
     local = np.argwhere(np.ones((B, B, B), dtype=bool))
     nodes = (bxyz[:, None, :] * B + local[None]).reshape(-1, 3) * grid.resolution + grid.origin
     stored = grid.node_vectors().reshape(-1, 3)
-    dist, nearest = _nearest(nodes, points)
+    kinds, axes, anchors = surface_shapes(points, CONFIG)
+    dist, nearest = _nearest(nodes, anchors)  # the field is built from the points moved onto their surfaces
     within = dist < grid.truncation
     # a node holds a vector exactly where a map point is within the truncation (to rounding at the boundary)
     edge = np.abs(dist - grid.truncation) < 1e-6
     assert np.array_equal(np.isfinite(stored[:, 0])[~edge], within[~edge])
     # and that vector is the nearest point's surface vector, to the 10-bit quantisation (half a step)
-    kinds, axes = surface_shapes(points, CONFIG)
-    expected = np.array([surface_vector(*(nodes[i] - points[k]), kinds[k], *axes[k], CONFIG.surface_radius)
+    expected = np.array([surface_vector(*(nodes[i] - anchors[k]), kinds[k], *axes[k], CONFIG.surface_radius)
                          for i, k in zip(np.flatnonzero(within & ~edge), nearest[within & ~edge])])
     step = grid.truncation / 511
     assert np.abs(stored[within & ~edge] - expected).max() <= step / 2 + 1e-9
@@ -79,6 +79,7 @@ def test_stored_nodes_equal_brute_force(built, level):
 @pytest.mark.parametrize("level", [0, 1])
 def test_unstored_nodes_are_beyond_truncation(built, level):
     points, field, _ = built
+    points = surface_shapes(points, CONFIG)[2]  # the field is built from the points moved onto their surfaces
     grid = field.levels[level]
     B = grid.blocks.shape[1]
     # every node of the index's box outside the stored blocks (nodes outside the box are farther still)

@@ -90,7 +90,7 @@ def test_a_scan_line_is_a_line_and_isolated_points_are_points():
     line = np.c_[t, 0.5 * t, np.full_like(t, 2.0)] + (3.3, -7.1, 0.0)
     isolated = np.array([[40.0, 40.0, 5.0], [47.0, 40.0, 5.0], [40.0, 47.0, 9.0]])
     points = np.concatenate([line, isolated])
-    kinds, _ = surface_shapes(points, CONFIG)
+    kinds, _, _ = surface_shapes(points, CONFIG)
     assert np.all(kinds[10:-13] == LINE) and np.all(kinds[-3:] == POINT)
     grid = LikelihoodField.build(points, CONFIG).levels[-1]
     rng = np.random.default_rng(7)
@@ -115,3 +115,32 @@ def test_non_finite_map_points_are_an_error():
     with pytest.raises(FieldlocError) as e:
         LikelihoodField.build(points, CONFIG)
     assert e.value.code == "MAP_INVALID" and "index 17" in str(e.value)
+
+
+@pytest.mark.parametrize("yaw", [0.0, 17.0])
+def test_matcher_recovers_simulated_poses(yaw):
+    """Noise-free scans of the simulated street (facades off the grid by `yaw`, kerbs, poles, trees, a slope),
+    2 m apart over 118 m, the map of the even scans: each odd scan of the middle (40 m or more of map on either
+    side), matched from a start 0.4 m and 3 deg off, lands on its exact pose to 5 mm (median), none beyond 15 mm."""
+    from fieldloc.matching.config import Config
+    from fieldloc.matching.maps import merge_scans
+    from fieldloc.matching.matcher import ScanMatcher
+    from fieldloc.matching.preprocess import voxel_points
+    from fieldloc.matching.se3 import pose_error
+    from fieldloc.service.synthetic import simulate_dataset
+
+    scans, poses = simulate_dataset(60, spacing=2.0, noise_sigma=0.0, yaw=np.radians(yaw))
+    cfg = Config()
+    map_points = merge_scans(zip(scans[0::2], poses[0::2]), cfg.map.voxel, cfg.preprocess.min_range,
+                             cfg.preprocess.max_range)
+    matcher = ScanMatcher(LikelihoodField.build(map_points, cfg.field), cfg.matcher, cfg.model)
+    errors = []
+    for i in range(21, 40, 2):
+        points = scans[i][np.linalg.norm(scans[i], axis=1) > cfg.preprocess.min_range]
+        query, counts = voxel_points(points, cfg.matcher.query_voxel, cfg.matcher.query_point)
+        start = poses[i] @ pose_from_xyzrpy(0.3, -0.25, 0.05, 0.005, -0.005, np.radians(3.0))
+        result = matcher.match(query, start, counts)
+        assert result.converged
+        errors.append(pose_error(poses[i], result.T_map_lidar))
+    trans, rot = np.array(errors).T
+    assert np.median(trans) < 0.005 and trans.max() < 0.015 and np.median(rot) < 0.05
