@@ -9,10 +9,10 @@ map:
   offset: 0               # ... starting at this scan
 field:
   levels:                 # coarse to fine; the matcher runs LM at each in turn
-    - {resolution: 2.0, sigma_hit: 2.0}   # m grid spacing, m sigma_hit of the endpoint model
+    - {resolution: 2.0, sigma_hit: 2.0}   # m grid spacing, m sigma_hit of the endpoint model; distance to the nearest map point (smooth: the basin)
     - {resolution: 1.0, sigma_hit: 1.0}
     - {resolution: 0.5, sigma_hit: 0.5}
-    - {resolution: 0.2, sigma_hit: 0.15}  # below the resolution: P2 0.062 m against 0.064 at 0.2 (nearest points)
+    - {resolution: 0.2, sigma_hit: 0.15, surface: true}  # surface: distance to the map's surface, exact on planes (the match's accuracy)
   truncation_sigmas: 5.0  # distances saturate at this many sigma_hit (the model is flat there: z_rand dominates)
   block: 8                # grid nodes per block edge; only blocks within the truncation of a map point are stored
   surface_cell: 0.3       # m, a map point's local shape (plane, line or point) from the points in the 3x3x3 cells of this edge around it

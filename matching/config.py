@@ -28,11 +28,12 @@ class MapConfig(_Section):
 class FieldLevel(_Section):
     resolution: float
     sigma_hit: float
+    surface: bool = False  # distance to the map's surface (exact on planes), not to its nearest point (smooth)
 
 
 class FieldConfig(_Section):
-    levels: list[FieldLevel] = [FieldLevel(resolution=r, sigma_hit=s) for r, s in
-                                ((2.0, 2.0), (1.0, 1.0), (0.5, 0.5), (0.2, 0.15))]
+    levels: list[FieldLevel] = [FieldLevel(resolution=r, sigma_hit=s, surface=f) for r, s, f in
+                                ((2.0, 2.0, False), (1.0, 1.0, False), (0.5, 0.5, False), (0.2, 0.15, True))]
     truncation_sigmas: float = 5.0
     block: int = 8
     surface_cell: float = Field(0.3, gt=0.0)  # m, a map point's neighbours: the 3 x 3 x 3 cells around its own

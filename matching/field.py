@@ -1,9 +1,11 @@
-"""The likelihood field: distance to the map's surface on sparse voxel grids, coarse to fine.
+"""The likelihood field: distance to the map on sparse voxel grids, coarse to fine.
 
-Each node stores the vector to it from the surface its nearest map point stands for (that point's plane, line or
-the point itself, `surface.py`), packed in a uint32 (`kernels.pack`); the lookup interpolates the vectors, so the
-distance is exact on planes whatever the grid's alignment. Each level stores its nodes in B^3 blocks, only blocks
-within the truncation distance of a map point, behind a dense block index over the map's bounding box.
+A surface level (the finest, by default) stores at each node the vector to it from the surface its nearest map
+point stands for (that point's plane, line or the point itself, `surface.py`), packed in a uint32
+(`kernels.pack`); the lookup interpolates the vectors, so the distance is exact on planes whatever the grid's
+alignment. A distance level (the coarse ones) stores the distance to the nearest map point as a uint16 fraction of
+the truncation: smooth, for the basin, and biased towards nodes. Each level stores its nodes in B^3 blocks, only
+blocks within the truncation distance of a map point, behind a dense block index over the map's bounding box.
 """
 
 import io
@@ -37,7 +39,12 @@ class FieldGrid:
     truncation: float
     origin: np.ndarray  # (3,) float64
     block_index: np.ndarray  # (nbx, nby, nbz) int32, -1 where no block is stored
-    blocks: np.ndarray  # (nblocks, B, B, B) uint32, packed surface-to-node vectors (kernels.pack)
+    blocks: np.ndarray  # (nblocks, B, B, B): uint32 packed surface-to-node vectors, or uint16 distances
+
+    @property
+    def surface(self) -> bool:
+        """True for a level of surface vectors, False for one of nearest-point distances."""
+        return self.blocks.dtype == np.uint32
 
     @property
     def nbytes(self) -> int:
@@ -48,8 +55,8 @@ class FieldGrid:
         return (self.origin, 1.0 / self.resolution, self.block_index, self.blocks, self.truncation)
 
     def node_vectors(self) -> np.ndarray:
-        """The stored nodes' surface-to-node vectors (nblocks, B, B, B, 3), m; NaN where no surface is within the
-        truncation."""
+        """The stored nodes' surface-to-node vectors (nblocks, B, B, B, 3), m, of a surface level; NaN where no
+        surface is within the truncation."""
         w = self.blocks.astype(np.int64)[..., None] >> np.array([20, 10, 0])
         v = ((w & 1023) - kernels.Q).astype(np.float64) * (self.truncation / kernels.Q)
         v[self.blocks == FAR] = np.nan
@@ -62,9 +69,10 @@ class FieldGrid:
 
 @nb.njit(cache=True, nogil=True)
 def _splat(points, kinds, axes, radius, origin, resolution, truncation, block_index, out, first, bx0, bx1):
-    """Fill out[b - first], the stored blocks b whose x block index is in [bx0, bx1), with the packed vector from
-    each node's surface to the node: every point lowers the squared distance of the nodes in its truncation cube,
-    the nearest point's local shape then gives the vector (`surface_vector`); a node no point reaches is FAR."""
+    """Fill out[b - first], the stored blocks b whose x block index is in [bx0, bx1): every point lowers the
+    squared distance of the nodes in its truncation cube. uint32 `out`: the packed vector to each node from its
+    nearest point's surface (`surface_vector`), FAR where no point reaches; uint16: the distance to the nearest
+    point as a fraction of the truncation (saturated there)."""
     B = out.shape[1]
     t2 = truncation * truncation
     d2 = np.full(out.shape, t2)
@@ -100,6 +108,12 @@ def _splat(points, kinds, axes, radius, origin, resolution, truncation, block_in
                                 if e < row[iz - bz * B]:
                                     row[iz - bz * B] = e
                                     nrow[iz - bz * B] = k
+    if out.itemsize == 2:
+        q = 65535.0 / truncation
+        flat, flat_out = d2.ravel(), out.ravel()
+        for i in range(flat.size):
+            flat_out[i] = np.uint16(np.rint(math.sqrt(flat[i]) * q))
+        return
     # each node's vector from its nearest point's surface, packed
     for bx in range(bx0, bx1):
         for by in range(block_index.shape[1]):
@@ -142,9 +156,10 @@ def surface_vector(wx, wy, wz, kind, ax, ay, az, radius):
 
 
 def build_grid(map_points: np.ndarray, kinds: np.ndarray, axes: np.ndarray, radius: float, resolution: float,
-               sigma_hit: float, truncation: float, block: int) -> FieldGrid:
+               sigma_hit: float, truncation: float, block: int, surface: bool = True) -> FieldGrid:
     """One level of the field from the map points (M, 3) and their shapes (`surface_shapes`): nodes of every block
-    within `truncation` of a point, filled by `_splat` on threads over slabs of blocks."""
+    within `truncation` of a point, filled by `_splat` on threads over slabs of blocks; surface vectors or, with
+    `surface` False, nearest-point distances."""
     size = resolution * block
     origin = map_points.min(axis=0) - truncation - size
     # every block that a point's truncation cube overlaps: the cube's first block and its extent (< reach blocks
@@ -163,7 +178,7 @@ def build_grid(map_points: np.ndarray, kinds: np.ndarray, axes: np.ndarray, radi
         stored[k[:, 0], k[:, 1], k[:, 2]] = True
     block_index = np.full(dims, -1, dtype=np.int32)
     block_index[stored] = np.arange(np.count_nonzero(stored), dtype=np.int32)
-    blocks = np.empty((np.count_nonzero(stored), block, block, block), dtype=np.uint32)
+    blocks = np.empty((np.count_nonzero(stored), block, block, block), dtype=np.uint32 if surface else np.uint16)
     # block ids run x-major: slabs of x block indices are runs of blocks, filled independently from the points
     # within `truncation` of the slab; about equal block counts per slab
     order = np.argsort(map_points[:, 0])
@@ -211,7 +226,7 @@ class LikelihoodField:
         # every level measures distance to the full map (each point moved onto its plane or line): the splat costs the same per point at any resolution
         # (truncation = 5 sigma = 5 nodes)
         levels = [build_grid(anchors, kinds, axes, config.surface_radius, lv.resolution, lv.sigma_hit,
-                             config.truncation_sigmas * lv.sigma_hit, config.block) for lv in config.levels]
+                             config.truncation_sigmas * lv.sigma_hit, config.block, lv.surface) for lv in config.levels]
         return cls(levels, key, shapes)
 
     def save(self, path: str | Path) -> None:
@@ -239,7 +254,7 @@ class LikelihoodField:
                 levels = []
                 for i, (res, sigma, trunc) in enumerate(meta["levels"]):
                     grid = FieldGrid(res, sigma, trunc, z[f"origin{i}"], z[f"index{i}"], z[f"blocks{i}"])
-                    if grid.block_index.max(initial=-1) >= len(grid.blocks) or grid.blocks.dtype != np.uint32:
+                    if grid.block_index.max(initial=-1) >= len(grid.blocks) or grid.blocks.dtype not in (np.uint16, np.uint32):
                         raise ValueError(f"level {i} is inconsistent")
                     levels.append(grid)
         except Exception as e:  # zip, pickle-free npz, JSON and key errors all mean a bad cache

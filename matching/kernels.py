@@ -30,6 +30,14 @@ def pack(vx, vy, vz, trunc):
 
 
 @nb.njit(cache=True, inline="always")
+def _node(block_index, blocks, ix, iy, iz, trunc):
+    """The uint16 distance (m) stored at grid node (ix, iy, iz) of a distance level, or `trunc` outside every
+    stored block."""
+    w = _word(block_index, blocks, ix, iy, iz)
+    return trunc if w == np.int64(FAR) else w * (trunc / 65535.0)
+
+
+@nb.njit(cache=True, inline="always")
 def _word(block_index, blocks, ix, iy, iz):
     """The packed vector at grid node (ix, iy, iz), or FAR outside every stored block."""
     B = blocks.shape[1]
@@ -81,10 +89,28 @@ def _norm(w, step):
 
 
 @nb.njit(cache=True, inline="always", fastmath=True)
-def trilinear(px, py, pz, origin, inv_res, block_index, blocks, trunc):
-    """Distance to the surface at a map-frame point and its gradient (m, m/m).
+def _distance_level(block_index, blocks, ix, iy, iz, lx, ly, lz, bx, by, bz, inner, fx, fy, fz, inv_res, trunc):
+    """trilinear's lookup on a distance level: the eight corners' uint16 distances, interpolated."""
+    nbx, nby, nbz = block_index.shape
+    if inner and bx < nbx and by < nby and bz < nbz and block_index[bx, by, bz] >= 0:
+        s = trunc / 65535.0
+        blk = blocks[block_index[bx, by, bz]]
+        return _lerp(blk[lx, ly, lz] * s, blk[lx, ly, lz + 1] * s, blk[lx, ly + 1, lz] * s,
+                     blk[lx, ly + 1, lz + 1] * s, blk[lx + 1, ly, lz] * s, blk[lx + 1, ly, lz + 1] * s,
+                     blk[lx + 1, ly + 1, lz] * s, blk[lx + 1, ly + 1, lz + 1] * s, fx, fy, fz, inv_res)
+    return _lerp(_node(block_index, blocks, ix, iy, iz, trunc), _node(block_index, blocks, ix, iy, iz + 1, trunc),
+                 _node(block_index, blocks, ix, iy + 1, iz, trunc), _node(block_index, blocks, ix, iy + 1, iz + 1, trunc),
+                 _node(block_index, blocks, ix + 1, iy, iz, trunc), _node(block_index, blocks, ix + 1, iy, iz + 1, trunc),
+                 _node(block_index, blocks, ix + 1, iy + 1, iz, trunc),
+                 _node(block_index, blocks, ix + 1, iy + 1, iz + 1, trunc), fx, fy, fz, inv_res)
 
-    The corners' surface-to-node vectors v are interpolated and the distance is |v| (exact on a plane). Where
+
+@nb.njit(cache=True, inline="always", fastmath=True)
+def trilinear(px, py, pz, origin, inv_res, block_index, blocks, trunc):
+    """Distance to the map at a map-frame point and its gradient (m, m/m).
+
+    A distance level (uint16 blocks) interpolates its corners' distances. On a surface level the corners'
+    surface-to-node vectors v are interpolated and the distance is |v| (exact on a plane). Where
     the interpolated v changes faster than the point moves (|dv/dp| > 2: two surfaces facing each other meet in
     the cell, whose vectors would cancel), the corners' distances |v| are interpolated instead. With a corner
     FAR, the point is about the truncation away: trunc, no gradient."""
@@ -99,6 +125,9 @@ def trilinear(px, py, pz, origin, inv_res, block_index, blocks, trunc):
     lx, ly, lz = ix - bx * B, iy - by * B, iz - bz * B
     nbx, nby, nbz = block_index.shape
     inner = lx < B - 1 and ly < B - 1 and lz < B - 1 and ix >= 0 and iy >= 0 and iz >= 0
+    if blocks.itemsize == 2:  # a distance level (folded at compile time: the dtype is the array's type)
+        return _distance_level(block_index, blocks, ix, iy, iz, lx, ly, lz, bx, by, bz, inner, fx, fy, fz, inv_res,
+                               trunc)
     if inner and bx < nbx and by < nby and bz < nbz and block_index[bx, by, bz] >= 0:
         # all eight corners in one block (the common case): one index lookup
         blk = blocks[block_index[bx, by, bz]]

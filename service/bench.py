@@ -150,7 +150,7 @@ def run_bench(dataset: str | Path, config: Config, hard: bool = False, limit: in
               threads: int = 2) -> dict:
     """Run P1 (or --hard) and P2 for fieldloc and the peers, every method's registration on `threads` threads
     (fieldloc's matcher.threads, the peers' own setting); returns the benchmark JSON (SPEC shape). Keys beyond
-    SPEC's: `threads`; top-level `groundtruth_sigma` {"trans_m", "rot_deg"} (the dataset's groundtruth.yaml, added
+    SPEC's: `threads`; `field.shapes` (map points by local shape: plane, line, point); top-level `groundtruth_sigma` {"trans_m", "rot_deg"} (the dataset's groundtruth.yaml, added
     to fieldloc's covariance for P2's NEES) or None for exact poses; in `p1` and `p2`, `mean_error_rpy_deg`
     beside `mean_error_xyz_m` (the rotation vector of R_gt^T R_est in degrees); `p2.scans_over_1m`,
     `p2.nees_median`."""
@@ -190,7 +190,7 @@ def run_bench(dataset: str | Path, config: Config, hard: bool = False, limit: in
     result = {"dataset": str(ds.root), "hard": hard, "threads": threads, "queries_scored": len(scored),
               "unscored": sorted(ds.unscored),
               "map": {"points": len(map_points), "build_s": map_s},
-              "field": {"build_s": field_s, "bytes": field_.nbytes, "load_s": load_s},
+              "field": {"build_s": field_s, "bytes": field_.nbytes, "load_s": load_s, "shapes": field_.shapes},
               "groundtruth_sigma": None if gt_sigma is None else {"trans_m": gt_sigma[0], "rot_deg": gt_sigma[1]},
               "methods": {}, "skipped": skipped}
     for m in methods:

@@ -9,8 +9,11 @@ from fieldloc.matching.config import FieldConfig, FieldLevel
 from fieldloc.matching.field import LikelihoodField, surface_vector
 from fieldloc.matching.surface import surface_shapes
 
-# two levels, truncation 5 sigma, the finer one with sigma != resolution (its truncation is 8 nodes)
-CONFIG = FieldConfig(levels=[FieldLevel(resolution=0.5, sigma_hit=0.5), FieldLevel(resolution=0.2, sigma_hit=0.25)])
+# two surface levels, truncation 5 sigma, the finer one with sigma != resolution (its truncation is 8 nodes); the
+# same two as distance levels
+CONFIG = FieldConfig(levels=[FieldLevel(resolution=0.5, sigma_hit=0.5, surface=True),
+                             FieldLevel(resolution=0.2, sigma_hit=0.25, surface=True)])
+DISTANCE = FieldConfig(levels=[FieldLevel(resolution=0.5, sigma_hit=0.5), FieldLevel(resolution=0.2, sigma_hit=0.25)])
 
 
 def _planes(n: int = 1500, seed: int = 0) -> np.ndarray:
@@ -74,6 +77,22 @@ def test_stored_nodes_equal_brute_force(built, level):
     step = grid.truncation / 511
     assert np.abs(stored[within & ~edge] - expected).max() <= step / 2 + 1e-9
     assert within.mean() > 0.2 and (kinds == 2).mean() > 0.5  # not vacuous: mostly planes (they cross)
+
+
+@pytest.mark.parametrize("level", [0, 1])
+def test_distance_levels_equal_brute_force(built, level):
+    points = surface_shapes(built[0], DISTANCE)[2]
+    grid = LikelihoodField.build(built[0], DISTANCE).levels[level]
+    assert not grid.surface and grid.blocks.dtype == np.uint16
+    B = grid.blocks.shape[1]
+    bxyz = np.argwhere(grid.block_index >= 0)
+    local = np.argwhere(np.ones((B, B, B), dtype=bool))
+    nodes = (bxyz[:, None, :] * B + local[None]).reshape(-1, 3) * grid.resolution + grid.origin
+    stored = grid.blocks.reshape(-1).astype(np.float64) * (grid.truncation / 65535)
+    exact = np.minimum(_nearest(nodes, points)[0], grid.truncation)
+    # exact to the uint16 quantisation (half a step; a few um)
+    assert np.abs(stored - exact).max() <= grid.truncation / 65535 / 2 + 1e-6
+    assert (stored < grid.truncation).mean() > 0.2
 
 
 @pytest.mark.parametrize("level", [0, 1])

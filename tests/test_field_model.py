@@ -118,7 +118,7 @@ def test_matcher_recovers_a_known_offset(finest_sigma):
     bound = 0.002
     map_points = plane_points(20000, 1)
     levels = [FieldLevel(resolution=r, sigma_hit=r) for r in (2.0, 1.0, 0.5)] + [FieldLevel(resolution=0.2,
-                                                                                  sigma_hit=finest_sigma)]
+                                                                                  sigma_hit=finest_sigma, surface=True)]
     field = LikelihoodField.build(map_points, FieldConfig(levels=levels))
     cfg = Config()
     matcher = ScanMatcher(field, cfg.matcher, cfg.model)
