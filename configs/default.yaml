@@ -30,7 +30,7 @@ matcher:
   min_step: 0.0005        # converged when every tangent component of a step is below this (rad, m)
   inlier_sigmas: 3.0      # a point within this many sigma_hit of the map counts as an inlier
   residual_correlation_m: 10.0 # m, residuals of query points closer than this count as correlated (the match covariance; the scale saturates by 10: sim 12.4 at 10, 12.3 at 20)
-  correlation_anchors: 100  # ... summed around this many query points, scaled to all (about 10% of the scale)
+  correlation_cell: 2.0      # m, ... pairs within one cube of this edge summed exactly, pairs of cubes by the cubes' sums
   count_weight_power: 0.5    # a query point weighs (raw points in its voxel) ** this; 0 = all equal, 1 = every beam
   coarse_spacing: 0.25       # m; a level of resolution r uses every (r / this)-th query point (all at the finest)
   threads: 1                 # >1: the normal equations summed in this many runs on numba's threads (bench: 2, as the peers)

@@ -64,7 +64,7 @@ class MatcherConfig(_Section):
     min_step: float = 5e-4
     inlier_sigmas: float = 3.0
     residual_correlation_m: float = Field(10.0, gt=0.0)
-    correlation_anchors: int = Field(100, ge=1)
+    correlation_cell: float = Field(2.0, gt=0.0)
     count_weight_power: float = 0.5
     coarse_spacing: float = 0.25
     threads: int = Field(1, ge=1)  # >1: the normal equations summed on this many of numba's threads

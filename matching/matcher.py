@@ -82,4 +82,4 @@ class ScanMatcher:
         hit = model.z_hit * np.exp(-0.5 * (d / sigma) ** 2) / (sigma * np.sqrt(2 * np.pi))
         w = weights * hit / (hit + model.z_rand / model.z_max)
         return float(kernels.correlated_scale(points_map, d[:, None] * g, w, sigma,
-                                              self.config.residual_correlation_m, self.config.correlation_anchors))
+                                              self.config.residual_correlation_m, self.config.correlation_cell))
