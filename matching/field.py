@@ -223,10 +223,11 @@ class LikelihoodField:
         kinds, axes, anchors = surface_shapes(map_points, config)
         shapes = {"plane": int((kinds == PLANE).sum()), "line": int((kinds == LINE).sum())}
         shapes["point"] = len(kinds) - shapes["plane"] - shapes["line"]
-        # every level measures distance to the full map (each point moved onto its plane or line): the splat costs the same per point at any resolution
-        # (truncation = 5 sigma = 5 nodes)
+        # every level measures distance to the full map (a plane's points moved onto it): the splat costs the same
+        # per point at any resolution (truncation = 5 sigma = 5 nodes)
         levels = [build_grid(anchors, kinds, axes, config.surface_radius, lv.resolution, lv.sigma_hit,
-                             config.truncation_sigmas * lv.sigma_hit, config.block, lv.surface) for lv in config.levels]
+                             config.truncation_sigmas * lv.sigma_hit, config.block, lv.surface)
+                  for lv in config.levels]
         return cls(levels, key, shapes)
 
     def save(self, path: str | Path) -> None:
@@ -254,7 +255,8 @@ class LikelihoodField:
                 levels = []
                 for i, (res, sigma, trunc) in enumerate(meta["levels"]):
                     grid = FieldGrid(res, sigma, trunc, z[f"origin{i}"], z[f"index{i}"], z[f"blocks{i}"])
-                    if grid.block_index.max(initial=-1) >= len(grid.blocks) or grid.blocks.dtype not in (np.uint16, np.uint32):
+                    if (grid.block_index.max(initial=-1) >= len(grid.blocks)
+                            or grid.blocks.dtype not in (np.uint16, np.uint32)):
                         raise ValueError(f"level {i} is inconsistent")
                     levels.append(grid)
         except Exception as e:  # zip, pickle-free npz, JSON and key errors all mean a bad cache

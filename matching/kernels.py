@@ -1,4 +1,5 @@
-"""Compiled inner loops (numba): the sparse field's packed vectors and their trilinear lookup and the endpoint model's normal equations.
+"""Compiled inner loops (numba): the sparse field's lookup (distances and packed surface vectors, trilinear), the
+endpoint model's normal equations, the covariance scale and the voxel grouping of scans.
 
 Plain array arguments only, so tests can call them directly. numba because one LM iteration is a loop of
 eight scattered lookups per point; numpy's gather-and-combine over temporaries measured several times slower.
@@ -98,11 +99,12 @@ def _distance_level(block_index, blocks, ix, iy, iz, lx, ly, lz, bx, by, bz, inn
         return _lerp(blk[lx, ly, lz] * s, blk[lx, ly, lz + 1] * s, blk[lx, ly + 1, lz] * s,
                      blk[lx, ly + 1, lz + 1] * s, blk[lx + 1, ly, lz] * s, blk[lx + 1, ly, lz + 1] * s,
                      blk[lx + 1, ly + 1, lz] * s, blk[lx + 1, ly + 1, lz + 1] * s, fx, fy, fz, inv_res)
-    return _lerp(_node(block_index, blocks, ix, iy, iz, trunc), _node(block_index, blocks, ix, iy, iz + 1, trunc),
-                 _node(block_index, blocks, ix, iy + 1, iz, trunc), _node(block_index, blocks, ix, iy + 1, iz + 1, trunc),
-                 _node(block_index, blocks, ix + 1, iy, iz, trunc), _node(block_index, blocks, ix + 1, iy, iz + 1, trunc),
-                 _node(block_index, blocks, ix + 1, iy + 1, iz, trunc),
-                 _node(block_index, blocks, ix + 1, iy + 1, iz + 1, trunc), fx, fy, fz, inv_res)
+    bi, bl = block_index, blocks
+    return _lerp(_node(bi, bl, ix, iy, iz, trunc), _node(bi, bl, ix, iy, iz + 1, trunc),
+                 _node(bi, bl, ix, iy + 1, iz, trunc), _node(bi, bl, ix, iy + 1, iz + 1, trunc),
+                 _node(bi, bl, ix + 1, iy, iz, trunc), _node(bi, bl, ix + 1, iy, iz + 1, trunc),
+                 _node(bi, bl, ix + 1, iy + 1, iz, trunc), _node(bi, bl, ix + 1, iy + 1, iz + 1, trunc),
+                 fx, fy, fz, inv_res)
 
 
 @nb.njit(cache=True, inline="always", fastmath=True)

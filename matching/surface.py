@@ -12,7 +12,8 @@ _MIN_NEIGHBOURS = 5
 
 def surface_shapes(map_points: np.ndarray, config: FieldConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Shape kind (M,) int8 (POINT, LINE, PLANE), unit axis (M, 3) (a plane's normal, a line's direction, zero for
-    a point) and anchor (M, 3) (a plane's point projected onto the plane, else the point) of map points (M, 3), map frame.
+    a point) and anchor (M, 3) (a plane's point projected onto the plane, else the point) of map points (M, 3),
+    map frame.
 
     A point's neighbours are the map points in the 3 x 3 x 3 cells of edge surface_cell around its own. With
     sorted eigenvalues l0 <= l1 <= l2 of their covariance, a plane is thin (sqrt(l0 / l1) below
