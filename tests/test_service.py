@@ -55,12 +55,14 @@ def street(tmp_path_factory):
 
 
 @contextmanager
-def service(street, config: Config | None = None):
-    """The service in-process on an embedded peer at a fresh port; yields (endpoint, server)."""
+def service(street, config: Config | None = None, warm_up: bool = False):
+    """The service in-process on an embedded peer at a fresh port; yields (endpoint, server). With `warm_up` its
+    trackers warm up before the first input, as `fieldloc serve`'s do."""
     config = config or Config()
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     with open_session(zenoh_config("peer", listen=[endpoint])) as session, \
-            Server(session, street.field, config, map_info(street.map_points, street.field)) as server:
+            Server(session, street.field, config, map_info(street.map_points, street.field),
+                   street.map_points if warm_up else None) as server:
         yield endpoint, server
 
 
@@ -192,7 +194,9 @@ def test_every_bad_input_gets_a_code_and_the_service_goes_on(street, caplog):
 @pytest.mark.parametrize("processes", [0, 2])  # the trackers in the service's process, or in two children
 def test_robots_at_once_and_latest_only(street, processes):
     config = Config.model_validate({"service": {"processes": processes}})
-    with service(street, config) as (endpoint, server), ExitStack() as stack:
+    # warmed up, as `fieldloc serve` is: a tracker process loading its compiled kernels at its first scan would
+    # drop the robots' first scans on a slow machine, which is not what this test is about
+    with service(street, config, warm_up=True) as (endpoint, server), ExitStack() as stack:
         clients = {name: stack.enter_context(Client(endpoint, robot=name)) for name in ("a", "b", "c")}
         recorders = {name: Recorder(c) for name, c in clients.items()}
         c_statuses = []
