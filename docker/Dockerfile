@@ -34,7 +34,7 @@ COPY configs /src/configs
 RUN if [ -f /run/host-ca.crt ]; then export PIP_CERT=/run/host-ca.crt; fi \
  && pip install /src \
  && mkdir -p /work/docker && cp -r /src/configs /work/ && rm -rf /src \
- && python -c "import open3d, fieldloc.service.server, fieldloc.service.evaluate, distributed" && fieldloc --version
+ && python -c "import open3d, fieldloc.service.transport.server, fieldloc.service.evaluation.evaluate, distributed" && fieldloc --version
 
 # the image test's eval spec and the Zenoh client config of docker/compose.yaml
 COPY docker/smoke-eval.yaml docker/zenoh-client.json5 /work/docker/

@@ -9,8 +9,6 @@ from typing import Optional
 
 import numpy as np
 import typer
-from tqdm import tqdm
-
 from fieldloc.landmarks.fused import make_localizer
 from fieldloc.landmarks.observations import load_observations
 from fieldloc.matching.atomic import atomic_write_text
@@ -19,8 +17,8 @@ from fieldloc.matching.config import config_to_yaml, load_config
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.fieldcache import load_field
 from fieldloc.matching.se3 import pose_error, pose_from_xyzrpy
-
-from .dataset import dataset_map, open_dataset, write_kitti_poses
+from fieldloc.service.datasets.kitti import dataset_map, open_dataset, write_kitti_poses
+from tqdm import tqdm
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False, help="fieldloc: 3D lidar localisation against a prior map.")
 map_app = typer.Typer(no_args_is_help=True, help="Build point-cloud maps.")
@@ -156,7 +154,7 @@ def bench(dataset: Path, hard: bool = typer.Option(False, "--hard", help="4x the
 
     Example: fieldloc bench ../shared/data/kitti00-keyframes --json bench.json
     """
-    from .bench import format_table, run_bench
+    from fieldloc.service.bench.matching import format_table, run_bench
 
     names = [p for p in peers.split(",") if p] if peers is not None else None
     result = run_bench(dataset, load_config(config), hard, limit, seed, names, not no_peer_p2, threads=threads)
@@ -175,7 +173,7 @@ def bench_landmarks(log_dir: Path = typer.Argument(..., metavar="DIR", help="An 
 
     Example: fieldloc bench-landmarks ../shared/data/mrclam-ds1 --json landmarks.json --plot landmarks.png
     """
-    from .bench_landmarks import format_landmarks_table, run_bench_landmarks
+    from fieldloc.service.bench.landmarks import format_landmarks_table, run_bench_landmarks
 
     result = run_bench_landmarks(log_dir, robot, load_config(config), plot, typer.echo)
     typer.echo(format_landmarks_table(result))
@@ -193,7 +191,7 @@ def calibrate_motion(log_dir: Path = typer.Argument(..., metavar="DIR", help="An
 
     Example: fieldloc calibrate motion ../shared/data/mrclam-ds1 --exclude 1 -o configs/mrclam-loo1.yaml
     """
-    from .calibrate import calibrate_mrclam
+    from fieldloc.service.evaluation.calibrate import calibrate_mrclam
 
     fitted = calibrate_mrclam(log_dir, exclude, load_config(config))
     atomic_write_text(output, config_to_yaml(fitted))
@@ -213,7 +211,7 @@ def demo(dataset: Optional[Path] = typer.Option(None, help="A KITTI-like folder 
 
     Example: fieldloc demo    |    fieldloc demo --dataset ../shared/data/kitti00-keyframes --robots 2
     """
-    from .demo import run_demo
+    from fieldloc.service.demo import run_demo
 
     run_demo(load_config(config), dataset, scans, typer.echo, robots, rate)
 
@@ -232,7 +230,7 @@ def simulate(directory: Path = typer.Argument(..., metavar="DIR", help="Folder t
 
     Example: fieldloc simulate sim100 --scans 100 --spacing 2 --yaw 30 && fieldloc bench sim100
     """
-    from .simulate import simulate as run_simulate
+    from fieldloc.service.datasets.simulate import simulate as run_simulate
 
     result = run_simulate(directory, scans, spacing, speed, noise, seed, yaw,
                           progress=lambda it: tqdm(it, desc="simulating", unit="scan"))
@@ -256,8 +254,8 @@ def serve(map_file: Path = typer.Option(..., "--map", help="Prior map (.pcd/.ply
 
     Example: fieldloc serve --map map.pcd --mode router --listen tcp/0.0.0.0:7447
     """
-    from .server import serve as run_serve
-    from .session import zenoh_config
+    from fieldloc.service.transport.server import serve as run_serve
+    from fieldloc.service.transport.session import zenoh_config
 
     run_serve(map_file, load_config(config), zenoh_config(mode, listen, connect, zenoh_config_file), typer.echo)
 
@@ -273,7 +271,7 @@ def router(listen: list[str] = ListenOption, connect: list[str] = ConnectOption,
     import signal
     import threading
 
-    from .session import endpoints, open_session, zenoh_config
+    from fieldloc.service.transport.session import endpoints, open_session, zenoh_config
 
     zconfig = zenoh_config("router", listen, connect, zenoh_config_file)
     stop = threading.Event()
@@ -305,8 +303,9 @@ def replay(dataset: Path, connect: list[str] = typer.Option(["tcp/127.0.0.1:7447
 
     Example: fieldloc replay ../shared/data/kitti00-keyframes --connect tcp/127.0.0.1:7447 --robot r1 --offset 1 --every 2
     """
-    from .client import Client
-    from .replay import Recorder, replay as run_replay, summarize
+    from fieldloc.service.transport.client import Client
+    from fieldloc.service.transport.replay import Recorder, summarize
+    from fieldloc.service.transport.replay import replay as run_replay
 
     cfg = load_config(config)
     ds, selected, T0 = _selection(dataset, every, offset, initial_pose, topic, groundtruth)
@@ -342,7 +341,7 @@ def bench_service(dataset: Optional[Path] = typer.Option(None, help="Default: $F
 
     Example: fieldloc bench-service --json bench-service.json
     """
-    from .bench_service import default_dataset, format_table, run_bench_service
+    from fieldloc.service.bench.service import default_dataset, format_table, run_bench_service
 
     result = run_bench_service(dataset or default_dataset(), load_config(config), config, robots, rate, seconds,
                                echo=typer.echo)
@@ -363,8 +362,8 @@ def eval_(spec: Path = typer.Argument(..., metavar="SPEC.yaml", help="The runs t
 
     Example: fieldloc eval configs/eval/kitti00-shared.yaml --out eval-results/kitti00 --workers 2
     """
-    from .evalspec import load_spec
-    from .evaluate import run_eval
+    from fieldloc.service.evaluation.evaluate import run_eval
+    from fieldloc.service.evaluation.spec import load_spec
 
     runs = load_spec(spec)
     out = out or Path("eval-results") / spec.stem

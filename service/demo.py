@@ -7,23 +7,21 @@ from pathlib import Path
 from typing import Callable
 
 import numpy as np
-
-from fieldloc.matching.cloud import read_points, write_pcd
+from fieldloc.matching.cloud import read_points
 from fieldloc.matching.config import Config
 from fieldloc.matching.field import LikelihoodField
-from fieldloc.matching.fieldcache import generated_map_file, load_field
+from fieldloc.matching.fieldcache import load_field
 from fieldloc.matching.maps import merge_scans
 from fieldloc.matching.se3 import pose_error
-
-from .client import Client
-from .dataset import Dataset, dataset_map, open_dataset
-from .replay import Answer, Recorder, replay_robots, summarize
-from .server import Server, map_info
-from .session import free_port, open_session, zenoh_config
+from fieldloc.service.datasets.kitti import even_scans_map, open_dataset
+from fieldloc.service.transport.client import Client
+from fieldloc.service.transport.replay import Answer, Recorder, replay_robots, summarize
+from fieldloc.service.transport.server import Server, map_info
+from fieldloc.service.transport.session import free_port, open_session, zenoh_config
 
 
 def _synthetic(config: Config, n_scans: int, echo: Callable):
-    from .synthetic import simulate_dataset
+    from fieldloc.service.datasets.synthetic import simulate_dataset
 
     t0 = time.perf_counter()
     scans, poses = simulate_dataset(n_scans, seed=0)
@@ -35,15 +33,6 @@ def _synthetic(config: Config, n_scans: int, echo: Callable):
     echo(f"map of the even scans: {len(map_points)} points; field built in {time.perf_counter() - t0:.1f} s, "
          f"{field.nbytes / 1e6:.1f} MB")
     return field, map_points, [(i, scans[i], 0.1 * i, poses[i]) for i in range(1, len(scans), 2)]
-
-
-def even_scans_map(ds: Dataset, config: Config) -> Path:
-    """The map of a dataset's even scans, built once into FIELDLOC_CACHE (the demo's and bench-service's map)."""
-    pre = config.preprocess
-    map_path = generated_map_file("demo", ds.cache_key, len(ds), config.map.voxel, pre.min_range, pre.max_range)
-    if not map_path.is_file():
-        write_pcd(map_path, dataset_map(ds, range(0, len(ds), 2), config.map.voxel, pre.min_range, pre.max_range))
-    return map_path
 
 
 def _dataset(config: Config, root: Path, echo: Callable):

@@ -5,13 +5,19 @@ import shutil
 
 import numpy as np
 import pytest
-
 from conftest import KITTI
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.se3 import pose_error, pose_from_xyzrpy, se3_exp
-from fieldloc.service.bench import (_p1_scores, _p2_scores, format_table, groundtruth_covariance, mean_signed_error,
-                                    nees, signed_error)
-from fieldloc.service.dataset import open_dataset, read_groundtruth_noise
+from fieldloc.service.bench.matching import (
+    _p1_scores,
+    _p2_scores,
+    format_table,
+    groundtruth_covariance,
+    mean_signed_error,
+    nees,
+    signed_error,
+)
+from fieldloc.service.datasets.kitti import open_dataset, read_groundtruth_noise
 
 
 def test_signed_error_is_in_the_lidar_frame_of_the_ground_truth():

@@ -3,13 +3,20 @@ codecs, bad scans with their codes, and the covariance conversion against sample
 
 import numpy as np
 import pytest
-from rosbags.typesys import Stores, get_typestore
-
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.se3 import inverse, pose_from_xyzrpy, se3_exp, se3_log, so3_log
-from fieldloc.service.codecs import (check_robot_id, covariance_from_ros, covariance_to_ros, decode_json, decode_pose,
-                                     decode_scan, encode_pose, encode_scan)
-from fieldloc.service.track import lidar_to_base
+from fieldloc.service.transport.codecs import (
+    check_robot_id,
+    covariance_from_ros,
+    covariance_to_ros,
+    decode_json,
+    decode_pose,
+    decode_scan,
+    encode_pose,
+    encode_scan,
+)
+from fieldloc.service.transport.track import lidar_to_base
+from rosbags.typesys import Stores, get_typestore
 
 ts = get_typestore(Stores.ROS2_HUMBLE)
 PointField = ts.types["sensor_msgs/msg/PointField"]

@@ -2,7 +2,6 @@ import math
 
 import numpy as np
 import pytest
-
 from fieldloc.landmarks.detection import (
     Association,
     landmark_detection_model,

@@ -3,7 +3,6 @@ grid offsets and angles; lines and isolated points; the gradient against finite 
 
 import numpy as np
 import pytest
-
 from fieldloc.matching.config import FieldConfig
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.field import LikelihoodField
@@ -127,7 +126,7 @@ def test_matcher_recovers_simulated_poses(yaw):
     from fieldloc.matching.matcher import ScanMatcher
     from fieldloc.matching.preprocess import voxel_points
     from fieldloc.matching.se3 import pose_error
-    from fieldloc.service.synthetic import simulate_dataset
+    from fieldloc.service.datasets.synthetic import simulate_dataset
 
     scans, poses = simulate_dataset(60, spacing=2.0, noise_sigma=0.0, yaw=np.radians(yaw))
     cfg = Config()

@@ -4,18 +4,20 @@ import math
 
 import numpy as np
 import pytest
-
 from conftest import plane_points
 from fieldloc.matching import kernels
+from fieldloc.matching.cloud import write_pcd
 from fieldloc.matching.config import Config, FieldConfig, FieldLevel, ModelConfig
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.field import LikelihoodField
 from fieldloc.matching.fieldcache import load_field
-from fieldloc.matching.cloud import write_pcd
 from fieldloc.matching.matcher import ScanMatcher
-from fieldloc.matching.se3 import pose_from_xyzrpy, pose_error, se3_exp
-from fieldloc.matching.sensor import (endpoint_log_likelihood, endpoint_log_likelihoods,
-                                      likelihood_field_range_finder_model)
+from fieldloc.matching.se3 import pose_error, pose_from_xyzrpy, se3_exp
+from fieldloc.matching.sensor import (
+    endpoint_log_likelihood,
+    endpoint_log_likelihoods,
+    likelihood_field_range_finder_model,
+)
 
 ONE_LEVEL = FieldConfig(levels=[FieldLevel(resolution=0.1, sigma_hit=0.2)], truncation_sigmas=5.0)
 

@@ -2,7 +2,6 @@
 
 import numpy as np
 import pytest
-
 from fieldloc.landmarks.fused import FusedLocalizer, make_localizer
 from fieldloc.landmarks.landmark_map import make_landmark_map
 from fieldloc.landmarks.observations import LandmarkMessage, Observation, parse_landmark_message
@@ -12,7 +11,7 @@ from fieldloc.matching.field import LikelihoodField
 from fieldloc.matching.localizer import TRACKING, WAITING_FOR_POSE, Localizer
 from fieldloc.matching.maps import merge_scans
 from fieldloc.matching.se3 import inverse, pose_error
-from fieldloc.service.synthetic import LIDAR_HEIGHT, simulate_dataset
+from fieldloc.service.datasets.synthetic import LIDAR_HEIGHT, simulate_dataset
 
 POLES = np.array([[2.0, -6.0], [12.0, 6.5], [20.0, -6.0], [28.0, 7.0], [36.0, -6.5]])
 

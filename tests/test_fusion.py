@@ -6,7 +6,7 @@ import json
 import gtsam
 import numpy as np
 import pytest
-
+from conftest import DATA
 from fieldloc.landmarks.calibration import fit_common_instant, fit_scale, fit_sighting_noise
 from fieldloc.landmarks.factors import bias_link_factor, sighting_error, sighting_factor
 from fieldloc.landmarks.fusion import Fusion, planar
@@ -16,8 +16,6 @@ from fieldloc.matching.config import Config, load_config
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.motion import increment_covariance, integrate_velocity
 from fieldloc.matching.se3 import inverse, pose_from_xyzrpy
-
-from conftest import DATA
 
 MRCLAM = DATA / "mrclam-ds1"
 
@@ -300,8 +298,8 @@ def test_integrate_velocity_is_exact_on_a_circle():
 
 @pytest.mark.skipif(not MRCLAM.is_dir(), reason="shared MRCLAM data not found")
 def test_real_mrclam_first_minutes_of_robot1_within_bounds():
-    from fieldloc.service import bench_landmarks as bl
-    from fieldloc.service.mrclam import open_mrclam
+    from fieldloc.service.bench import landmarks as bl
+    from fieldloc.service.datasets.mrclam import open_mrclam
 
     log = open_mrclam(MRCLAM)
     config = bl.fit_leave_one_out(log, 1, Config())
@@ -321,7 +319,7 @@ def test_real_mrclam_first_minutes_of_robot1_within_bounds():
 @pytest.fixture(scope="module")
 def small_mrclam(tmp_path_factory):
     """The first 200 s of robots 1-3 of the real log, unzipped into a folder."""
-    from fieldloc.service.mrclam import _read_files
+    from fieldloc.service.datasets.mrclam import _read_files
 
     out = tmp_path_factory.mktemp("mrclam")
     texts = _read_files(MRCLAM)

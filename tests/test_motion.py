@@ -2,7 +2,6 @@ import math
 
 import numpy as np
 import pytest
-
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.motion import (
     motion_model_odometry,

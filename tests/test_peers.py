@@ -4,9 +4,8 @@ import sys
 
 import numpy as np
 import pytest
-
 from fieldloc.matching.errors import FieldlocError
-from fieldloc.service.peers import PEER_NAMES, make_peers
+from fieldloc.service.bench.peers import PEER_NAMES, make_peers
 
 
 def _rot(axis: int, angle: float) -> np.ndarray:

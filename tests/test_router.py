@@ -6,8 +6,7 @@ import sys
 import threading
 import time
 
-
-from fieldloc.service.session import free_port, open_session, zenoh_config
+from fieldloc.service.transport.session import free_port, open_session, zenoh_config
 
 
 def test_router_routes_between_clients_and_stops_on_sigterm():

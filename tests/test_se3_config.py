@@ -2,7 +2,6 @@ import gtsam
 import numpy as np
 import pytest
 import yaml
-
 from conftest import ROOT
 from fieldloc.matching.config import Config, load_config
 from fieldloc.matching.errors import FieldlocError

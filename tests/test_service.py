@@ -15,21 +15,20 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 import zenoh
-from rosbags.typesys import Stores, get_typestore
-
 from conftest import ROOT
-from test_codecs import FIELDS, LAYOUT, cloud, records
 from fieldloc.matching.cloud import write_pcd
 from fieldloc.matching.config import Config
 from fieldloc.matching.field import LikelihoodField
 from fieldloc.matching.maps import merge_scans
-from fieldloc.service.client import Client
-from fieldloc.service.codecs import encode_landmarks, encode_pose, encode_scan
-from fieldloc.service.dataset import write_kitti_poses
-from fieldloc.service.replay import Recorder, replay
-from fieldloc.service.server import Server, map_info
-from fieldloc.service.session import free_port, open_session, zenoh_config
-from fieldloc.service.synthetic import simulate_dataset
+from fieldloc.service.datasets.kitti import write_kitti_poses
+from fieldloc.service.datasets.synthetic import simulate_dataset
+from fieldloc.service.transport.client import Client
+from fieldloc.service.transport.codecs import encode_landmarks, encode_pose, encode_scan
+from fieldloc.service.transport.replay import Recorder, replay
+from fieldloc.service.transport.server import Server, map_info
+from fieldloc.service.transport.session import free_port, open_session, zenoh_config
+from rosbags.typesys import Stores, get_typestore
+from test_codecs import FIELDS, LAYOUT, cloud, records
 
 ts = get_typestore(Stores.ROS2_HUMBLE)
 STATUS_KEYS = {"robot", "state", "stamp", "score", "inlier_fraction", "latency_ms", "scans_received",
@@ -344,6 +343,6 @@ def test_bench_service_smoke(kitti12, tmp_path):
 
 
 def test_back_and_forth():
-    from fieldloc.service.bench_service import back_and_forth
+    from fieldloc.service.bench.service import back_and_forth
     assert back_and_forth(4, 12) == [0, 1, 2, 3, 2, 1, 0, 1, 2, 3, 2, 1]
     assert back_and_forth(1, 3) == [0, 0, 0]

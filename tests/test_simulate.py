@@ -4,13 +4,12 @@ import sys
 
 import numpy as np
 import pytest
-
 from conftest import fieldloc
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.o3d import o3d
-from fieldloc.service import synthetic as sy
-from fieldloc.service.dataset import open_dataset
-from fieldloc.service.simulate import simulate
+from fieldloc.service.datasets import synthetic as sy
+from fieldloc.service.datasets.kitti import open_dataset
+from fieldloc.service.datasets.simulate import simulate
 
 
 def _main(monkeypatch, capsys, *args) -> tuple[int, str]:
@@ -133,7 +132,7 @@ def test_existing_folder(tmp_path, monkeypatch, capsys):
 
 
 def test_an_interrupted_run_leaves_nothing(tmp_path, monkeypatch):
-    import fieldloc.service.simulate as sim
+    import fieldloc.service.datasets.simulate as sim
 
     def fail(path, points):
         raise KeyboardInterrupt

@@ -1,6 +1,5 @@
 import numpy as np
-
-from fieldloc.service import synthetic as sy
+from fieldloc.service.datasets import synthetic as sy
 
 
 def _pose(x: float, y: float, z: float, yaw: float) -> np.ndarray:

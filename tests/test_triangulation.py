@@ -2,7 +2,6 @@ import math
 
 import numpy as np
 import pytest
-
 from fieldloc.landmarks.triangulation import triangulate_bearings, triangulate_distances
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.motion import normalize_angle

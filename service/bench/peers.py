@@ -11,7 +11,6 @@ import importlib
 from typing import Protocol
 
 import numpy as np
-
 from fieldloc.matching.errors import FieldlocError
 
 MAX_CORRESPONDENCE_DISTANCE = 1.0  # m

@@ -17,7 +17,6 @@ road and 1.73 m above its surface (along the lidar's z); scans are (N,3) float32
 """
 
 import numpy as np
-
 from fieldloc.matching.o3d import o3d
 
 LIDAR_HEIGHT = 1.73  # m above the road surface
@@ -354,7 +353,7 @@ def simulate_scan(
 def simulate_dataset(n_scans: int = 40, seed: int = 0, *, spacing: float = 1.5, noise_sigma: float = 0.02,
                      yaw: float = 0.0) -> tuple[list[np.ndarray], list[np.ndarray]]:
     """(scans, T_world_lidar poses) of a drive down street_world(seed); deterministic for the seed. The scans are
-    those `fieldloc simulate` writes for the same arguments (service/simulate.py casts them one at a time)."""
+    those `fieldloc simulate` writes for the same arguments (service/datasets/simulate.py casts them one at a time)."""
     scene, poses, rng = simulation(n_scans, seed, spacing, yaw)
     return [simulate_scan(scene, T, noise_sigma=noise_sigma, rng=rng) for T in poses], poses
 

@@ -9,14 +9,15 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 import yaml
+from fieldloc.matching.cloud import SUFFIXES, read_points, write_pcd
+from fieldloc.matching.config import Config
+from fieldloc.matching.errors import FieldlocError
+from fieldloc.matching.fieldcache import generated_map_file
+from fieldloc.matching.maps import merge_scans
 from tqdm import tqdm
 
-from fieldloc.matching.cloud import SUFFIXES, read_points
-from fieldloc.matching.errors import FieldlocError
-from fieldloc.matching.maps import merge_scans
-
 if TYPE_CHECKING:
-    from .bags import BagDataset
+    from fieldloc.service.datasets.bags import BagDataset
 
 
 @dataclass
@@ -149,7 +150,7 @@ def _kitti_odometry_poses(root: Path, path: Path) -> list[np.ndarray] | None:
 
 def is_dataset(path: Path) -> bool:
     """Whether `path` looks like a dataset open_dataset reads: a folder with scans/ or velodyne/, or a bag."""
-    from .bags import is_bag
+    from fieldloc.service.datasets.bags import is_bag
 
     return is_bag(path) or (path / "scans").is_dir() or (path / "velodyne").is_dir()
 
@@ -160,7 +161,7 @@ def open_dataset(root: str | Path, topic: str | None = None,
     line count differs from the scans is an error. A .bag, .mcap, .db3 or rosbag2 folder opens as a bag: its
     PointCloud2 `topic`, poses from a TUM or KITTI `groundtruth` file (bags.py)."""
     root = Path(root)
-    from .bags import is_bag, open_bag  # bags.py imports this module
+    from fieldloc.service.datasets.bags import is_bag, open_bag  # bags.py imports this module
 
     if is_bag(root):
         return open_bag(root, topic, groundtruth)
@@ -205,3 +206,12 @@ def dataset_map(ds: "Dataset | BagDataset", indices: range, voxel: float, min_ra
         raise FieldlocError("POSES_MISSING", f"{ds.root}: a map needs poses (poses.txt; a bag's groundtruth file)")
     scans = ((ds.scan(i), ds.poses[i]) for i in tqdm(indices, desc="merging scans", disable=not progress))
     return merge_scans(scans, voxel, min_range, max_range)
+
+
+def even_scans_map(ds: "Dataset | BagDataset", config: Config) -> Path:
+    """The map of a dataset's even scans, built once into FIELDLOC_CACHE (the demo's and bench-service's map)."""
+    pre = config.preprocess
+    map_path = generated_map_file("demo", ds.cache_key, len(ds), config.map.voxel, pre.min_range, pre.max_range)
+    if not map_path.is_file():
+        write_pcd(map_path, dataset_map(ds, range(0, len(ds), 2), config.map.voxel, pre.min_range, pre.max_range))
+    return map_path

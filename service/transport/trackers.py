@@ -9,13 +9,11 @@ import signal
 from multiprocessing.shared_memory import SharedMemory
 
 import numpy as np
-
 from fieldloc.matching.config import Config
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.field import LikelihoodField
 from fieldloc.matching.localizer import WAITING_FOR_POSE
-
-from .track import Outcome, Track, warm_up
+from fieldloc.service.transport.track import Outcome, Track, warm_up
 
 log = logging.getLogger("fieldloc")
 

@@ -8,7 +8,6 @@ from pathlib import Path
 from typing import Sequence
 
 import zenoh
-
 from fieldloc.matching.errors import FieldlocError
 
 MODES = ("peer", "router", "client")

@@ -7,14 +7,21 @@ other robots at run time (leave-one-out); nothing is fitted on the scored robot'
 """
 
 import time
-from dataclasses import replace
 from collections import Counter
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
-
-from fieldloc.landmarks.calibration import (fit_common_instant, fit_common_mode, fit_group_offsets, fit_latency,
-                                            fit_odometry_alphas, fit_range_by_bearing, fit_scale, fit_sighting_noise)
+from fieldloc.landmarks.calibration import (
+    fit_common_instant,
+    fit_common_mode,
+    fit_group_offsets,
+    fit_latency,
+    fit_odometry_alphas,
+    fit_range_by_bearing,
+    fit_scale,
+    fit_sighting_noise,
+)
 from fieldloc.landmarks.fusion import Fusion, planar
 from fieldloc.landmarks.landmark_map import LandmarkMap
 from fieldloc.landmarks.observations import Observation
@@ -22,8 +29,7 @@ from fieldloc.matching.config import Config
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.motion import increment_covariance, integrate_velocity, normalize_angle, odometry_deltas
 from fieldloc.matching.se3 import inverse, pose_from_xyzrpy
-
-from .mrclam import MrclamLog, groundtruth_at, motion_windows, open_mrclam, sighting_errors
+from fieldloc.service.datasets.mrclam import MrclamLog, groundtruth_at, motion_windows, open_mrclam, sighting_errors
 
 SWAPPED = ("11", "17")  # the published files' mislabelled pair (data README)
 LEVER_PRIOR_M = 0.05  # generic prior sigma of the camera's lever arm (learned online) when the config leaves it off
@@ -258,7 +264,7 @@ def run_bench_landmarks(root: Path, robot: int, config: Config, plot: Path | Non
     result["rejected"] = {k: int(rejected[k]) for k in ("other_robot", "unknown_barcode", "gate")}
     result["rejected"]["ambiguous"] = int(rejected["ambiguous"])
     if plot is not None:
-        from .plots import plot_landmark_run
+        from fieldloc.service.bench.plots import plot_landmark_run
 
         r = log.robots[robot]
         grid = np.arange(r.odometry[0, 0], r.odometry[-1, 0], 0.1)

@@ -1,4 +1,4 @@
-"""`fieldloc eval`: the runs of a spec (service/evalspec.py) executed in a local process pool or on a Dask cluster,
+"""`fieldloc eval`: the runs of a spec (service/evaluation/spec.py) executed in a local process pool or on a Dask cluster,
 each scored with evo as `fieldloc bench` scores P2 (no alignment, the dataset's unscored.txt left out), written to
 OUT/<run>/, then compared in OUT/report.json and OUT/report.md. A run whose metrics.json exists is skipped on a
 re-run."""
@@ -17,14 +17,12 @@ from typing import Callable, Iterator
 from uuid import uuid4
 
 import numpy as np
-from tqdm import tqdm
-
 from fieldloc.matching.atomic import atomic_write_text
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.odometry import threads_per_worker
-
-from .bench import DIVERGED_M, SUCCESS_DEG, SUCCESS_M
-from .evalspec import RunSpec
+from fieldloc.service.bench.matching import DIVERGED_M, SUCCESS_DEG, SUCCESS_M
+from fieldloc.service.evaluation.spec import RunSpec
+from tqdm import tqdm
 
 RPE_DELTA_M = 100.0
 REPORT_KEYS = ("ape_trans_rmse_m", "ape_rot_mean_deg", "rpe_trans_pct", "diverged", "median_ms", "p95_ms")
@@ -65,8 +63,7 @@ def _map_file(run: RunSpec, cfg, ds) -> Path:
     """The run's map: its file, or the dataset's every-Nth scans merged (cached in FIELDLOC_CACHE by inputs)."""
     from fieldloc.matching.cloud import write_pcd
     from fieldloc.matching.fieldcache import generated_map_file
-
-    from .dataset import dataset_map
+    from fieldloc.service.datasets.kitti import dataset_map
 
     if run.map_file:
         return Path(run.map_file)
@@ -87,7 +84,6 @@ def plot_eval_run(folder: Path, name: str, map_points: np.ndarray, truth_xyz: np
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-
     from fieldloc.matching.atomic import atomic_write
 
     def save(fig, png):
@@ -144,8 +140,7 @@ def execute_run(run: RunSpec, out_dir: str, position: int = 1, threads: int = 0,
     from fieldloc.matching.fieldcache import load_field
     from fieldloc.matching.maps import load_map
     from fieldloc.matching.se3 import pose_from_xyzrpy
-
-    from .dataset import open_dataset, write_kitti_poses
+    from fieldloc.service.datasets.kitti import open_dataset, write_kitti_poses
 
     folder = Path(out_dir) / run.name
     t_start = time.perf_counter()

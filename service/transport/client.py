@@ -1,5 +1,5 @@
 """The client library for robot processes: publish scans, initial poses and landmarks to the service, receive poses
-and status, all in the wire contract of service/codecs.py."""
+and status, all in the wire contract of service/transport/codecs.py."""
 
 import logging
 import queue
@@ -9,12 +9,17 @@ from typing import Callable, Iterator, Sequence
 
 import numpy as np
 import zenoh
-
 from fieldloc.matching.errors import FieldlocError
-
-from .codecs import (check_robot_id, decode_json, decode_pose, encode_landmarks, encode_pose,
-                     encode_scan, key)
-from .session import DEFAULT_ENDPOINT, open_session, zenoh_config
+from fieldloc.service.transport.codecs import (
+    check_robot_id,
+    decode_json,
+    decode_pose,
+    encode_landmarks,
+    encode_pose,
+    encode_scan,
+    key,
+)
+from fieldloc.service.transport.session import DEFAULT_ENDPOINT, open_session, zenoh_config
 
 log = logging.getLogger("fieldloc")
 

@@ -3,12 +3,10 @@
 from pathlib import Path
 
 import numpy as np
-
 from fieldloc.landmarks.calibration import fit_velocity_alphas
 from fieldloc.matching.config import Config
-
-from .bench_landmarks import fit_leave_one_out
-from .mrclam import motion_windows, open_mrclam
+from fieldloc.service.bench.landmarks import fit_leave_one_out
+from fieldloc.service.datasets.mrclam import motion_windows, open_mrclam
 
 
 def calibrate_mrclam(root: Path, exclude: int | None, config: Config) -> Config:

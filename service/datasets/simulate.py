@@ -11,7 +11,6 @@ from pathlib import Path
 from typing import Callable, Iterable
 
 import numpy as np
-
 from fieldloc.matching.atomic import atomic_write, atomic_write_text
 from fieldloc.matching.errors import FieldlocError
 
@@ -66,7 +65,7 @@ def simulate(directory: str | Path, scans: int = 100, spacing: float = 2.0, spee
     """Write the drive of `scans` poses `spacing` m apart at `speed` m/s through street_world(seed) (rotated by `yaw`
     degrees about z, `noise` m Gaussian range noise) into `directory`; returns a summary. The scans are those of
     synthetic.simulate_dataset(scans, seed, spacing=spacing, noise_sigma=noise, yaw=radians(yaw))."""
-    from .synthetic import simulate_scan, simulation
+    from fieldloc.service.datasets.synthetic import simulate_scan, simulation
 
     directory = Path(directory)
     check_arguments(directory, scans, spacing, speed, noise, seed, yaw)

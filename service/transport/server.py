@@ -1,5 +1,5 @@
 """The localisation service: one Zenoh session, one shared likelihood field, per robot a latest-only scan slot,
-an inbox, counters and a track (service/track.py) in one of the server's lanes (service/trackers.py: this process or
+an inbox, counters and a track (service/transport/track.py) in one of the server's lanes (service/transport/trackers.py: this process or
 a tracker process), and worker threads that take the robots in turn. Zenoh callbacks only hand payloads over;
 decoding and tracking run in the lanes."""
 
@@ -14,17 +14,15 @@ from typing import Callable
 
 import numpy as np
 import zenoh
-
 from fieldloc.matching.config import Config
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.field import LikelihoodField
 from fieldloc.matching.fieldcache import load_field
 from fieldloc.matching.maps import load_map
-
-from .codecs import check_robot_id, encode_json, key, peek_stamp
-from .session import endpoints, open_session
-from .track import Outcome, warm_up_scan
-from .trackers import LocalTracks, TrackerProcess
+from fieldloc.service.transport.codecs import check_robot_id, encode_json, key, peek_stamp
+from fieldloc.service.transport.session import endpoints, open_session
+from fieldloc.service.transport.track import Outcome, warm_up_scan
+from fieldloc.service.transport.trackers import LocalTracks, TrackerProcess
 
 log = logging.getLogger("fieldloc")
 

@@ -8,13 +8,10 @@ from dataclasses import dataclass
 from typing import Callable, Iterable
 
 import numpy as np
-
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.se3 import pose_error
-
-from .client import Client, PoseUpdate
-from .codecs import stamp_to_time, time_to_stamp
-
+from fieldloc.service.transport.client import Client, PoseUpdate
+from fieldloc.service.transport.codecs import stamp_to_time, time_to_stamp
 
 COUNTERS = ("scans_received", "scans_processed", "scans_dropped", "scans_rejected")
 

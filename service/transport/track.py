@@ -7,7 +7,6 @@ from dataclasses import dataclass, field
 
 import gtsam
 import numpy as np
-
 from fieldloc.landmarks import make_localizer
 from fieldloc.landmarks.observations import parse_landmark_message
 from fieldloc.matching.config import Config
@@ -15,9 +14,16 @@ from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.field import LikelihoodField
 from fieldloc.matching.localizer import WAITING_FOR_POSE
 from fieldloc.matching.se3 import inverse, pose_from_xyzrpy
-
-from .codecs import (covariance_from_ros, covariance_to_ros, decode_json, decode_pose, decode_scan, encode_pose,
-                     encode_scan, key)
+from fieldloc.service.transport.codecs import (
+    covariance_from_ros,
+    covariance_to_ros,
+    decode_json,
+    decode_pose,
+    decode_scan,
+    encode_pose,
+    encode_scan,
+    key,
+)
 
 log = logging.getLogger("fieldloc")
 

@@ -7,8 +7,6 @@ from pathlib import Path
 from typing import Callable
 
 import numpy as np
-from tqdm import tqdm
-
 from fieldloc.matching.cloud import write_pcd
 from fieldloc.matching.config import Config
 from fieldloc.matching.errors import FieldlocError
@@ -19,9 +17,9 @@ from fieldloc.matching.matcher import ScanMatcher
 from fieldloc.matching.odometry import KissOdometry
 from fieldloc.matching.preprocess import clean_and_crop, voxel_points
 from fieldloc.matching.se3 import inverse, pose_error, pose_from_xyzrpy, se3_log, so3_log
-
-from .dataset import Dataset, dataset_map, open_dataset
-from .peers import make_peers
+from fieldloc.service.bench.peers import make_peers
+from fieldloc.service.datasets.kitti import Dataset, dataset_map, open_dataset
+from tqdm import tqdm
 
 # the protocol's numbers (data README), not model parameters
 CROP = (1.5, 80.0)  # m

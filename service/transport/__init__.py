@@ -1,0 +1,1 @@
+"""The transport: wire codecs, the Zenoh session, the server and its tracker processes, the client, replay."""

@@ -1,0 +1,45 @@
+import ast
+
+from conftest import ROOT
+
+# A module may import only from its own rank or a lower one: matching <- landmarks <- service's parts <- the CLI.
+RANKS = {"matching": 0, "landmarks": 1, "service.transport": 2, "service.datasets": 2, "service.bench": 3,
+         "service.evaluation": 4, "service": 5}
+
+
+def _rank(dotted: str) -> tuple[str, int]:
+    for prefix in sorted(RANKS, key=len, reverse=True):
+        if dotted == prefix or dotted.startswith(prefix + "."):
+            return prefix, RANKS[prefix]
+    raise AssertionError(f"{dotted}: not in a known folder")
+
+
+def _imports(path, module: str):
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.ImportFrom) and node.level:  # relative: resolved against the module's package
+            yield ".".join(module.split(".")[:-node.level] + ([node.module] if node.module else []))
+        elif isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("fieldloc."):
+            yield node.module.removeprefix("fieldloc.")
+        elif isinstance(node, ast.Import):
+            yield from (a.name.removeprefix("fieldloc.") for a in node.names if a.name.startswith("fieldloc."))
+
+
+def test_imports_run_one_way():
+    wrong = []
+    for path in sorted(p for folder in ("matching", "landmarks", "service") for p in (ROOT / folder).rglob("*.py")):
+        module = ".".join(path.relative_to(ROOT).with_suffix("").parts)
+        own, rank = _rank(module)
+        for target in _imports(path, module):
+            if target == "configs":
+                continue
+            other, other_rank = _rank(target)
+            if other_rank > rank or (other_rank == rank and other != own):
+                wrong.append(f"{module} imports {target}")
+    assert not wrong, wrong
+
+
+def test_service_parts_are_folders_and_only_the_cli_and_demo_sit_at_the_top():
+    top = sorted(p.name for p in (ROOT / "service").glob("*.py"))
+    assert top == ["__init__.py", "cli.py", "demo.py"]
+    for part in ("transport", "datasets", "bench", "evaluation"):
+        assert (ROOT / "service" / part / "__init__.py").is_file()
