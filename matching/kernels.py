@@ -6,6 +6,7 @@ eight scattered lookups per point; numpy's gather-and-combine over temporaries m
 """
 
 import math
+import os
 
 import numba as nb
 import numpy as np
@@ -13,6 +14,12 @@ import numpy as np
 from .se3 import se3_exp
 
 _LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
+
+# OpenMP first: numba tries TBB first by default, and a system TBB older than 2021.6 makes every process print a
+# warning at its first parallel launch. libgomp is there anyway (open3d needs it); workqueue is the last resort.
+if "NUMBA_THREADING_LAYER_PRIORITY" not in os.environ:
+    os.environ["NUMBA_THREADING_LAYER_PRIORITY"] = "omp tbb workqueue"  # inherited by the tracker processes
+    nb.config.reload_config()
 
 
 FAR = np.uint32(0xFFFFFFFF)  # a node with no surface within the truncation

@@ -9,6 +9,8 @@ from typing import Optional
 
 import numpy as np
 import typer
+from tqdm import tqdm
+
 from fieldloc.landmarks.fused import make_localizer
 from fieldloc.landmarks.observations import load_observations
 from fieldloc.matching.atomic import atomic_write_text
@@ -18,9 +20,11 @@ from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.fieldcache import load_field
 from fieldloc.matching.se3 import pose_error, pose_from_xyzrpy
 from fieldloc.service.datasets.kitti import dataset_map, open_dataset, write_kitti_poses
-from tqdm import tqdm
 
-app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False, help="fieldloc: 3D lidar localisation against a prior map.")
+app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
+                  help="fieldloc: 3D lidar localisation against a prior map.\n\nFirst: fieldloc demo (a simulated "
+                       "robot localised through the Zenoh service, every pose printed); then `fieldloc COMMAND "
+                       "--help` for any command below, each with an example.")
 map_app = typer.Typer(no_args_is_help=True, help="Build point-cloud maps.")
 field_app = typer.Typer(no_args_is_help=True, help="Build likelihood fields.")
 app.add_typer(map_app, name="map")
@@ -42,6 +46,14 @@ def _version(value: bool) -> None:
 @app.callback()
 def _root(_: bool = typer.Option(False, "--version", callback=_version, is_eager=True, help="Print the version.")):
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(message)s")
+
+
+def _write_bench_json(path: Path | None, result: dict) -> None:
+    """A bench's results as JSON (when --json is given), headed by the command that made them and the machine."""
+    if path:
+        from fieldloc.service.bench.report import provenance
+
+        atomic_write_text(path, json.dumps(provenance() | result, indent=2) + "\n")
 
 
 def parse_initial_pose(text: str) -> np.ndarray:
@@ -159,8 +171,7 @@ def bench(dataset: Path, hard: bool = typer.Option(False, "--hard", help="4x the
     names = [p for p in peers.split(",") if p] if peers is not None else None
     result = run_bench(dataset, load_config(config), hard, limit, seed, names, not no_peer_p2, threads=threads)
     typer.echo(format_table(result))
-    if json_out:
-        atomic_write_text(json_out, json.dumps(result, indent=2) + "\n")
+    _write_bench_json(json_out, result)
 
 
 @app.command("bench-landmarks")
@@ -177,8 +188,7 @@ def bench_landmarks(log_dir: Path = typer.Argument(..., metavar="DIR", help="An 
 
     result = run_bench_landmarks(log_dir, robot, load_config(config), plot, typer.echo)
     typer.echo(format_landmarks_table(result))
-    if json_out:
-        atomic_write_text(json_out, json.dumps(result, indent=2) + "\n")
+    _write_bench_json(json_out, result)
 
 
 @calibrate_app.command("motion")
@@ -346,8 +356,29 @@ def bench_service(dataset: Optional[Path] = typer.Option(None, help="Default: $F
     result = run_bench_service(dataset or default_dataset(), load_config(config), config, robots, rate, seconds,
                                echo=typer.echo)
     typer.echo(format_table(result))
-    if json_out:
-        atomic_write_text(json_out, json.dumps(result, indent=2) + "\n")
+    _write_bench_json(json_out, result)
+
+
+@app.command()
+def report(files: list[Path] = typer.Argument(..., metavar="JSON...", help="bench, bench-landmarks and bench-service "
+                                                                          "JSON files (--json)."),
+           output: Path = typer.Option(..., "-o", "--output", help="Markdown file to write (docs/benchmarks.md)."),
+           readme: Optional[Path] = typer.Option(None, "--readme", help="Also rewrite this README's results block.")):
+    """Write the benchmark document from bench JSON files: one section per dataset (the commands, the machine, every
+    method's figures), the landmark and service benchmarks; with --readme, the README's results table too.
+
+    Example: fieldloc report docs/results/*.json -o docs/benchmarks.md --readme README.md
+    """
+    from fieldloc.service.bench.report import build, replace_readme_block
+
+    if readme and not readme.is_file():
+        raise FieldlocError("REPORT_INVALID", f"--readme {readme}: no such file")
+    document, block = build(files)
+    readme_text = replace_readme_block(readme.read_text(), block, str(readme)) if readme else None
+    atomic_write_text(output, document)
+    if readme:
+        atomic_write_text(readme, readme_text)
+    typer.echo(f"{output}: {len(files)} bench files" + (f"; {readme}: results table" if readme else ""))
 
 
 @app.command("eval")

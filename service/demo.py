@@ -7,6 +7,7 @@ from pathlib import Path
 from typing import Callable
 
 import numpy as np
+
 from fieldloc.matching.cloud import read_points
 from fieldloc.matching.config import Config
 from fieldloc.matching.field import LikelihoodField

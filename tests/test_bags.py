@@ -7,15 +7,16 @@ import shutil
 import numpy as np
 import pytest
 from conftest import KITTI, plane_points
-from fieldloc.matching.cloud import read_points
-from fieldloc.matching.errors import FieldlocError
-from fieldloc.matching.se3 import inverse, pose_from_xyzrpy, transform_points
-from fieldloc.service.datasets.kitti import dataset_map, open_dataset, write_kitti_poses
 from rosbags.rosbag1 import Writer as Writer1
 from rosbags.rosbag2 import StoragePlugin
 from rosbags.rosbag2 import Writer as Writer2
 from rosbags.typesys import Stores, get_typestore
 from scipy.spatial.transform import Rotation
+
+from fieldloc.matching.cloud import read_points
+from fieldloc.matching.errors import FieldlocError
+from fieldloc.matching.se3 import inverse, pose_from_xyzrpy, transform_points
+from fieldloc.service.datasets.kitti import dataset_map, open_dataset, write_kitti_poses
 
 ROS1 = get_typestore(Stores.ROS1_NOETIC)
 ROS2 = get_typestore(Stores.ROS2_HUMBLE)

@@ -6,6 +6,7 @@ import shutil
 import numpy as np
 import pytest
 from conftest import KITTI
+
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.se3 import pose_error, pose_from_xyzrpy, se3_exp
 from fieldloc.service.bench.matching import (

@@ -3,6 +3,8 @@ codecs, bad scans with their codes, and the covariance conversion against sample
 
 import numpy as np
 import pytest
+from rosbags.typesys import Stores, get_typestore
+
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.se3 import inverse, pose_from_xyzrpy, se3_exp, se3_log, so3_log
 from fieldloc.service.transport.codecs import (
@@ -16,7 +18,6 @@ from fieldloc.service.transport.codecs import (
     encode_scan,
 )
 from fieldloc.service.transport.track import lidar_to_base
-from rosbags.typesys import Stores, get_typestore
 
 ts = get_typestore(Stores.ROS2_HUMBLE)
 PointField = ts.types["sensor_msgs/msg/PointField"]

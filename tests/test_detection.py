@@ -2,6 +2,7 @@ import math
 
 import numpy as np
 import pytest
+
 from fieldloc.landmarks.detection import (
     Association,
     landmark_detection_model,

@@ -6,6 +6,7 @@ import shutil
 import numpy as np
 import pytest
 from conftest import KITTI, fieldloc
+
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.se3 import pose_error, pose_from_xyzrpy
 from fieldloc.service.evaluation.evaluate import REPORT_KEYS, run_eval, score
@@ -137,9 +138,10 @@ def test_unreachable_scheduler_refused_before_running(small_dataset, tmp_path):
 def test_eval_of_a_bag_agrees_with_its_folder(kitti12, tmp_path):
     """The 12 real scans written into an MCAP bag with the folder's poses.txt as its ground truth (TUM matching
     is test_bags'): the spec's topic and groundtruth keys, the folder's trajectory; `fieldloc localize` on it."""
-    from fieldloc.service.datasets.kitti import open_dataset
     from rosbags.rosbag2 import StoragePlugin
     from test_bags import stream, write_bag
+
+    from fieldloc.service.datasets.kitti import open_dataset
 
     folder = open_dataset(kitti12)
     stamps = 1.0e9 + np.array([folder.stamp(i) for i in range(len(folder))])

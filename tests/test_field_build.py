@@ -4,6 +4,7 @@ import time
 
 import numpy as np
 import pytest
+
 from fieldloc.matching.config import FieldConfig, FieldLevel
 from fieldloc.matching.field import LikelihoodField, surface_vector
 from fieldloc.matching.surface import surface_shapes

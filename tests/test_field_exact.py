@@ -3,6 +3,7 @@ grid offsets and angles; lines and isolated points; the gradient against finite 
 
 import numpy as np
 import pytest
+
 from fieldloc.matching.config import FieldConfig
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.field import LikelihoodField

@@ -5,6 +5,7 @@ import math
 import numpy as np
 import pytest
 from conftest import plane_points
+
 from fieldloc.matching import kernels
 from fieldloc.matching.cloud import write_pcd
 from fieldloc.matching.config import Config, FieldConfig, FieldLevel, ModelConfig

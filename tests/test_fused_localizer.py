@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+
 from fieldloc.landmarks.fused import FusedLocalizer, make_localizer
 from fieldloc.landmarks.landmark_map import make_landmark_map
 from fieldloc.landmarks.observations import LandmarkMessage, Observation, parse_landmark_message

@@ -7,6 +7,7 @@ import gtsam
 import numpy as np
 import pytest
 from conftest import DATA
+
 from fieldloc.landmarks.calibration import fit_common_instant, fit_scale, fit_sighting_noise
 from fieldloc.landmarks.factors import bias_link_factor, sighting_error, sighting_factor
 from fieldloc.landmarks.fusion import Fusion, planar

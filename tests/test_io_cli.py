@@ -7,6 +7,7 @@ import laspy
 import numpy as np
 import pytest
 from conftest import fieldloc, plane_points
+
 from fieldloc.matching.cloud import read_points, write_pcd
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.o3d import o3d

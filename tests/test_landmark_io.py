@@ -4,6 +4,7 @@ import math
 
 import numpy as np
 import pytest
+
 from fieldloc.landmarks.landmark_map import load_landmark_map
 from fieldloc.landmarks.observations import load_observations, parse_landmark_message
 from fieldloc.matching.errors import FieldlocError

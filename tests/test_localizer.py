@@ -4,6 +4,7 @@ match fits poorly, and only then."""
 import numpy as np
 import pytest
 from conftest import KITTI
+
 from fieldloc.matching.config import Config
 from fieldloc.matching.field import LikelihoodField
 from fieldloc.matching.localizer import Localizer
@@ -88,9 +89,10 @@ def test_odometry_velocity_follows_the_stamps(kitti_field):
 def test_deskew_by_the_sweep_not_the_gap(kitti_field):
     """A real scan distorted as if taken over a 0.1 s sweep at 10 m/s and 0.5 rad/s: deskewed with the true
     velocity it is the scan seen from the end of the sweep, whatever the gap since the last scan."""
+    from scipy.spatial import cKDTree
+
     from fieldloc.matching.odometry import KissOdometry
     from fieldloc.matching.se3 import se3_log
-    from scipy.spatial import cKDTree
     ds, _ = kitti_field
     world = ds.scan(0).astype(np.float64)
     world = world[(np.linalg.norm(world, axis=1) > 3.0) & (np.linalg.norm(world, axis=1) < 70.0)]

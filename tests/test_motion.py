@@ -2,6 +2,7 @@ import math
 
 import numpy as np
 import pytest
+
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.motion import (
     motion_model_odometry,

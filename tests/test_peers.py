@@ -4,6 +4,7 @@ import sys
 
 import numpy as np
 import pytest
+
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.service.bench.peers import PEER_NAMES, make_peers
 

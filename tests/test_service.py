@@ -16,6 +16,9 @@ import numpy as np
 import pytest
 import zenoh
 from conftest import ROOT
+from rosbags.typesys import Stores, get_typestore
+from test_codecs import FIELDS, LAYOUT, cloud, records
+
 from fieldloc.matching.cloud import write_pcd
 from fieldloc.matching.config import Config
 from fieldloc.matching.field import LikelihoodField
@@ -27,8 +30,6 @@ from fieldloc.service.transport.codecs import encode_landmarks, encode_pose, enc
 from fieldloc.service.transport.replay import Recorder, replay
 from fieldloc.service.transport.server import Server, map_info
 from fieldloc.service.transport.session import free_port, open_session, zenoh_config
-from rosbags.typesys import Stores, get_typestore
-from test_codecs import FIELDS, LAYOUT, cloud, records
 
 ts = get_typestore(Stores.ROS2_HUMBLE)
 STATUS_KEYS = {"robot", "state", "stamp", "score", "inlier_fraction", "latency_ms", "scans_received",

@@ -5,11 +5,12 @@ import sys
 import numpy as np
 import pytest
 from conftest import fieldloc
+
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.o3d import o3d
 from fieldloc.service.datasets import synthetic as sy
 from fieldloc.service.datasets.kitti import open_dataset
-from fieldloc.service.datasets.simulate import simulate
+from fieldloc.service.datasets.simulate import simulate, simulated_arguments
 
 
 def _main(monkeypatch, capsys, *args) -> tuple[int, str]:
@@ -41,7 +42,8 @@ def exact(tmp_path_factory):
 
 def test_folder_opens_and_poses_are_exact(exact):
     root, r = exact
-    assert sorted(p.name for p in root.iterdir()) == ["poses.txt", "scans", "times.txt"]  # no unscored.txt
+    assert sorted(p.name for p in root.iterdir()) == ["poses.txt", "scans", "simulate.json", "times.txt"]
+    assert simulated_arguments(root) == {"scans": 6, "spacing": 2.0, "speed": 10.0, "noise": 0.0, "seed": 0, "yaw": 0.0}
     assert "6 scans" in r.stdout
     ds = open_dataset(root)
     assert len(ds) == 6 and [f.name for f in ds.scan_files] == [f"{i:06d}.laz" for i in range(6)]

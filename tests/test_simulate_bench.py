@@ -22,6 +22,8 @@ def test_simulate_then_bench(tmp_path):
     assert r.returncode == 0, r.stderr
     result = json.loads(out.read_text())
     assert result["queries_scored"] == 8 and set(result["methods"]) == {"fieldloc", "open3d_icp"}
+    assert result["simulated"]["scans"] == 56 and result["command"].startswith("fieldloc bench ")
+    assert result["machine"]["cores"] >= 1 and "numba" in result["machine"]["packages"]
     p1, p2 = result["methods"]["fieldloc"]["p1"], result["methods"]["fieldloc"]["p2"]
     print(f"\nsimulate+bench {time.perf_counter() - t0:.1f} s; P1 median {p1['median_trans_m']:.4f} m, "
           f"mean {p1['mean_error_xyz_m']}; P2 ATE {p2['ate_rmse_m']:.4f} m, mean {p2['mean_error_xyz_m']}, "

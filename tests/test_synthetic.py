@@ -1,4 +1,5 @@
 import numpy as np
+
 from fieldloc.service.datasets import synthetic as sy
 
 

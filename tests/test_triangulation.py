@@ -2,6 +2,7 @@ import math
 
 import numpy as np
 import pytest
+
 from fieldloc.landmarks.triangulation import triangulate_bearings, triangulate_distances
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.motion import normalize_angle

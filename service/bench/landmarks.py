@@ -12,6 +12,7 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
+
 from fieldloc.landmarks.calibration import (
     fit_common_instant,
     fit_common_mode,

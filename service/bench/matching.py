@@ -7,6 +7,8 @@ from pathlib import Path
 from typing import Callable
 
 import numpy as np
+from tqdm import tqdm
+
 from fieldloc.matching.cloud import write_pcd
 from fieldloc.matching.config import Config
 from fieldloc.matching.errors import FieldlocError
@@ -19,7 +21,7 @@ from fieldloc.matching.preprocess import clean_and_crop, voxel_points
 from fieldloc.matching.se3 import inverse, pose_error, pose_from_xyzrpy, se3_log, so3_log
 from fieldloc.service.bench.peers import make_peers
 from fieldloc.service.datasets.kitti import Dataset, dataset_map, open_dataset
-from tqdm import tqdm
+from fieldloc.service.datasets.simulate import simulated_arguments
 
 # the protocol's numbers (data README), not model parameters
 CROP = (1.5, 80.0)  # m
@@ -151,7 +153,7 @@ def run_bench(dataset: str | Path, config: Config, hard: bool = False, limit: in
     SPEC's: `threads`; `field.shapes` (map points by local shape: plane, line, point); top-level `groundtruth_sigma` {"trans_m", "rot_deg"} (the dataset's groundtruth.yaml, added
     to fieldloc's covariance for P2's NEES) or None for exact poses; in `p1` and `p2`, `mean_error_rpy_deg`
     beside `mean_error_xyz_m` (the rotation vector of R_gt^T R_est in degrees); `p2.scans_over_1m`,
-    `p2.nees_median`."""
+    `p2.nees_median`; `simulated`, the arguments of the `fieldloc simulate` that wrote the dataset (or None)."""
     config = config.model_copy(update={"matcher": config.matcher.model_copy(update={"threads": threads})})
     ds = open_dataset(dataset)
     if ds.poses is None:
@@ -190,7 +192,7 @@ def run_bench(dataset: str | Path, config: Config, hard: bool = False, limit: in
               "map": {"points": len(map_points), "build_s": map_s},
               "field": {"build_s": field_s, "bytes": field_.nbytes, "load_s": load_s, "shapes": field_.shapes},
               "groundtruth_sigma": None if gt_sigma is None else {"trans_m": gt_sigma[0], "rot_deg": gt_sigma[1]},
-              "methods": {}, "skipped": skipped}
+              "simulated": simulated_arguments(ds.root), "methods": {}, "skipped": skipped}
     for m in methods:
         errors, signed = {}, {}
         for i in tqdm(queries, desc=f"P1 {m.name}", disable=not progress):

@@ -11,6 +11,7 @@ import importlib
 from typing import Protocol
 
 import numpy as np
+
 from fieldloc.matching.errors import FieldlocError
 
 MAX_CORRESPONDENCE_DISTANCE = 1.0  # m

@@ -13,6 +13,8 @@ from pathlib import Path
 from typing import Callable
 
 import numpy as np
+from tqdm import tqdm
+
 from fieldloc.matching.config import Config
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.fieldcache import load_field
@@ -20,7 +22,6 @@ from fieldloc.service.datasets.kitti import even_scans_map, open_dataset
 from fieldloc.service.transport.client import Client
 from fieldloc.service.transport.replay import Recorder, replay_robots, summarize
 from fieldloc.service.transport.session import free_port
-from tqdm import tqdm
 
 SINGLE_KEYS = ("scans_sent", "answered", "unanswered", "rejected", "overhead_median_ms", "latency_p50_ms",
                "latency_p99_ms", "ate_rmse_m", "dropped", "lost_in_transport", "max_err_m", "step_median_ms",

@@ -28,8 +28,6 @@ from pathlib import Path
 from typing import Iterator
 
 import numpy as np
-from fieldloc.matching.errors import FieldlocError
-from fieldloc.service.datasets.kitti import read_kitti_poses
 from kiss_icp.tools.point_cloud2 import read_points
 from rosbags.highlevel import AnyReader, AnyReaderError
 from rosbags.rosbag1 import ReaderError as Rosbag1Error
@@ -37,6 +35,9 @@ from rosbags.rosbag2 import ReaderError as Rosbag2Error
 from rosbags.serde import SerdeError
 from rosbags.typesys import Stores, get_typestore
 from scipy.spatial.transform import Rotation
+
+from fieldloc.matching.errors import FieldlocError
+from fieldloc.service.datasets.kitti import read_kitti_poses
 
 POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"
 BAG_SUFFIXES = (".bag", ".mcap", ".db3")

@@ -9,12 +9,13 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 import yaml
+from tqdm import tqdm
+
 from fieldloc.matching.cloud import SUFFIXES, read_points, write_pcd
 from fieldloc.matching.config import Config
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.fieldcache import generated_map_file
 from fieldloc.matching.maps import merge_scans
-from tqdm import tqdm
 
 if TYPE_CHECKING:
     from fieldloc.service.datasets.bags import BagDataset

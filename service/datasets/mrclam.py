@@ -12,6 +12,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
 from fieldloc.landmarks.landmark_map import LandmarkMap, make_landmark_map
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.motion import integrate_velocity, normalize_angle

@@ -1,8 +1,10 @@
 """`fieldloc simulate`: a drive through the synthetic street world (synthetic.py) written as a KITTI-like dataset
 folder: scans/000000.laz ... (lidar frame, 0.1 mm scale), poses.txt (exact T_world_lidar, row-major top 3x4, full
-float precision) and times.txt (i * spacing / speed, seconds). No unscored.txt, no groundtruth.yaml: the poses are
+float precision), times.txt (i * spacing / speed, seconds) and simulate.json (the arguments, which the bench
+records). No unscored.txt, no groundtruth.yaml: the poses are
 exact. The folder is written beside DIR under a temporary name and renamed into place when complete."""
 
+import json
 import math
 import os
 import shutil
@@ -11,10 +13,12 @@ from pathlib import Path
 from typing import Callable, Iterable
 
 import numpy as np
+
 from fieldloc.matching.atomic import atomic_write, atomic_write_text
 from fieldloc.matching.errors import FieldlocError
 
 LAZ_SCALE = 1e-4  # m: quantisation (at most 0.05 mm an axis) far below the range noise
+SIMULATE_FILE = "simulate.json"
 
 
 def check_arguments(directory: Path, scans: int, spacing: float, speed: float, noise: float, seed: int,
@@ -39,6 +43,20 @@ def check_arguments(directory: Path, scans: int, spacing: float, speed: float, n
         bad(f"--seed {seed}: must be >= 0")
     if directory.exists() and (not directory.is_dir() or any(directory.iterdir())):
         bad(f"DIR {directory}: exists and is not an empty folder (choose a new one)")
+
+
+def simulated_arguments(root: Path) -> dict | None:
+    """The arguments `simulate` wrote into the dataset folder `root` (simulate.json), None for any other folder."""
+    path = Path(root) / SIMULATE_FILE
+    if not path.is_file():
+        return None
+    try:
+        arguments = json.loads(path.read_text())
+    except (ValueError, UnicodeDecodeError) as e:
+        raise FieldlocError("DATASET_INVALID", f"{path}: not JSON ({e})") from None
+    if not isinstance(arguments, dict):
+        raise FieldlocError("DATASET_INVALID", f"{path}: expected an object of simulate's arguments")
+    return arguments
 
 
 def write_laz(path: Path, points: np.ndarray) -> None:
@@ -84,6 +102,8 @@ def simulate(directory: str | Path, scans: int = 100, spacing: float = 2.0, spee
             counts.append(len(points))
         atomic_write_text(tmp / "poses.txt", "".join(pose_line(T) for T in poses))
         atomic_write_text(tmp / "times.txt", "".join(f"{repr(i * spacing / speed)}\n" for i in range(scans)))
+        atomic_write_text(tmp / SIMULATE_FILE, json.dumps({"scans": scans, "spacing": spacing, "speed": speed,
+                                                           "noise": noise, "seed": seed, "yaw": yaw}) + "\n")
         if directory.exists():  # an empty folder (checked above): rename replaces it
             directory.rmdir()
         os.replace(tmp, directory)

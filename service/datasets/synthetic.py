@@ -17,6 +17,7 @@ road and 1.73 m above its surface (along the lidar's z); scans are (N,3) float32
 """
 
 import numpy as np
+
 from fieldloc.matching.o3d import o3d
 
 LIDAR_HEIGHT = 1.73  # m above the road surface

@@ -3,6 +3,7 @@
 from pathlib import Path
 
 import numpy as np
+
 from fieldloc.landmarks.calibration import fit_velocity_alphas
 from fieldloc.matching.config import Config
 from fieldloc.service.bench.landmarks import fit_leave_one_out

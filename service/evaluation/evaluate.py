@@ -17,12 +17,13 @@ from typing import Callable, Iterator
 from uuid import uuid4
 
 import numpy as np
+from tqdm import tqdm
+
 from fieldloc.matching.atomic import atomic_write_text
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.odometry import threads_per_worker
 from fieldloc.service.bench.matching import DIVERGED_M, SUCCESS_DEG, SUCCESS_M
 from fieldloc.service.evaluation.spec import RunSpec
-from tqdm import tqdm
 
 RPE_DELTA_M = 100.0
 REPORT_KEYS = ("ape_trans_rmse_m", "ape_rot_mean_deg", "rpe_trans_pct", "diverged", "median_ms", "p95_ms")
@@ -84,6 +85,7 @@ def plot_eval_run(folder: Path, name: str, map_points: np.ndarray, truth_xyz: np
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
     from fieldloc.matching.atomic import atomic_write
 
     def save(fig, png):

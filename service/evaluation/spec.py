@@ -8,11 +8,12 @@ from pathlib import Path
 
 import numpy as np
 import yaml
+from pydantic import ValidationError
+
 from fieldloc.matching.config import Config
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.service.datasets.bags import is_bag
 from fieldloc.service.datasets.kitti import is_dataset
-from pydantic import ValidationError
 
 RUN_KEYS = {"name", "dataset", "topic", "groundtruth", "map", "config", "localize", "initial_pose"}
 MAP_KEYS = {"file", "every", "offset"}

@@ -9,6 +9,7 @@ from typing import Callable, Iterator, Sequence
 
 import numpy as np
 import zenoh
+
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.service.transport.codecs import (
     check_robot_id,

@@ -8,9 +8,10 @@ import struct
 from dataclasses import dataclass
 
 import numpy as np
-from fieldloc.matching.errors import FieldlocError
 from rosbags.typesys import Stores, get_typestore
 from scipy.spatial.transform import Rotation
+
+from fieldloc.matching.errors import FieldlocError
 
 TYPESTORE = get_typestore(Stores.ROS2_HUMBLE)
 POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"

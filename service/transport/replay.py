@@ -8,6 +8,7 @@ from dataclasses import dataclass
 from typing import Callable, Iterable
 
 import numpy as np
+
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.se3 import pose_error
 from fieldloc.service.transport.client import Client, PoseUpdate

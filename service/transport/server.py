@@ -14,6 +14,7 @@ from typing import Callable
 
 import numpy as np
 import zenoh
+
 from fieldloc.matching.config import Config
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.field import LikelihoodField
@@ -21,7 +22,7 @@ from fieldloc.matching.fieldcache import load_field
 from fieldloc.matching.maps import load_map
 from fieldloc.service.transport.codecs import check_robot_id, encode_json, key, peek_stamp
 from fieldloc.service.transport.session import endpoints, open_session
-from fieldloc.service.transport.track import Outcome, warm_up_scan
+from fieldloc.service.transport.track import Outcome, warm_up, warm_up_scan
 from fieldloc.service.transport.trackers import LocalTracks, TrackerProcess
 
 log = logging.getLogger("fieldloc")
@@ -163,6 +164,8 @@ class Server:
         n = config.service.processes
         if n:
             t0 = time.perf_counter()
+            if warm is not None:  # compiles (or loads) the kernels once, here, before the children load them
+                log.info("warmed up in %.1f s", warm_up(field, config, *warm))
             self.lanes = [TrackerProcess(k, field, config, warm) for k in range(n)]
             for lane in self.lanes:
                 lane.ready()

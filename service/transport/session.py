@@ -8,6 +8,7 @@ from pathlib import Path
 from typing import Sequence
 
 import zenoh
+
 from fieldloc.matching.errors import FieldlocError
 
 MODES = ("peer", "router", "client")

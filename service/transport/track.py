@@ -2,11 +2,13 @@
 an input, check it, step or reset the tracker, encode the pose. Every answer is a plain, picklable `Outcome`."""
 
 import logging
+import threading
 import time
 from dataclasses import dataclass, field
 
 import gtsam
 import numpy as np
+
 from fieldloc.landmarks import make_localizer
 from fieldloc.landmarks.observations import parse_landmark_message
 from fieldloc.matching.config import Config
@@ -26,6 +28,7 @@ from fieldloc.service.transport.codecs import (
 )
 
 log = logging.getLogger("fieldloc")
+COMPILE_NOTICE_S = 3.0  # a warm-up with cached kernels takes about 1 s on 2 cores
 
 
 @dataclass
@@ -129,8 +132,13 @@ def warm_up_scan(points_map: np.ndarray, config: Config) -> tuple[np.ndarray, np
 
 def warm_up(field: LikelihoodField, config: Config, T: np.ndarray, scan: np.ndarray) -> float:
     """Run a throwaway tracker on `scan` at T (from warm_up_scan) and one scan/pose encode and decode, so a robot's
-    first scans do not pay for loading compiled kernels and rosbags' serialisers; returns the seconds it took."""
+    first scans do not pay for loading compiled kernels and rosbags' serialisers; returns the seconds it took.
+    If it takes longer than a cached load would, it says on the log that numba is compiling, and that this is once."""
     t0 = time.perf_counter()
+    notice = threading.Timer(COMPILE_NOTICE_S, log.info, ("compiling fieldloc's numba kernels (the field lookup, the "
+                             "matcher's normal equations, the scan voxelisation) for this machine: about a minute, "
+                             "once; they are cached for every later run",))
+    notice.start()
     decode_scan(encode_scan(scan, 0.0))
     decode_pose(encode_pose(T, np.eye(6), 0.0))
     tracker = make_localizer(field, config)
@@ -141,4 +149,5 @@ def warm_up(field: LikelihoodField, config: Config, T: np.ndarray, scan: np.ndar
         except FieldlocError as e:  # a map too small to make a scan of: nothing to warm up
             log.info("warm-up skipped: %s", e)
             break
+    notice.cancel()
     return time.perf_counter() - t0

@@ -9,6 +9,7 @@ import signal
 from multiprocessing.shared_memory import SharedMemory
 
 import numpy as np
+
 from fieldloc.matching.config import Config
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.field import LikelihoodField

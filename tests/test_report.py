@@ -1,0 +1,76 @@
+import json
+
+import pytest
+from conftest import ROOT, fieldloc
+
+from fieldloc.matching.errors import FieldlocError
+from fieldloc.service.bench.report import README_BEGIN, README_END, build, replace_readme_block
+
+MACHINE = {"cores": 2, "memory_gib": 24, "os": "Debian", "python": "3.11", "packages": {"numba": "0.68"}}
+
+
+def test_benchmarks_md_and_the_readme_table_are_what_the_checked_in_json_gives():
+    files = sorted((ROOT / "docs" / "results").glob("*.json"))
+    assert len(files) >= 3
+    document, block = build(files)
+    assert (ROOT / "docs" / "benchmarks.md").read_text() == document, \
+        "regenerate: fieldloc report docs/results/*.json -o docs/benchmarks.md --readme README.md"
+    readme = (ROOT / "README.md").read_text()
+    assert replace_readme_block(readme, block) == readme
+    for f in files:  # every file's command is shown with its figures
+        assert json.loads(f.read_text())["command"] in document
+
+
+def _bench(hard: bool, success: float, command: str, simulated=None) -> dict:
+    p1 = {"success_rate": success, "median_trans_m": 0.0381, "median_rot_deg": 0.134, "median_ms": 10.39,
+          "p95_ms": 15.76, "median_prep_ms": 4.3, "failed": [143], "mean_error_xyz_m": [-0.0012, -0.0031, 0.0084]}
+    p2 = {"ate_rmse_m": 0.0626, "max_err_m": 0.311, "mean_rot_deg": 0.17, "diverged": False, "median_ms": 9.7,
+          "median_step_ms": 70.6, "nees_mean": 6.25}
+    return {"command": command, "machine": MACHINE, "dataset": "data/kitti", "hard": hard, "queries_scored": 98,
+            "unscored": [141, 145], "map": {"points": 922375, "build_s": 6.7},
+            "field": {"build_s": 12.9, "bytes": 116258864, "load_s": 0.28}, "simulated": simulated,
+            "groundtruth_sigma": {"trans_m": 0.03, "rot_deg": 0.15},
+            "methods": {"fieldloc": {"p1": p1} if hard else {"p1": p1, "p2": p2}}, "skipped": {}}
+
+
+def test_a_bench_pair_becomes_one_table_row_with_its_figures_and_commands(tmp_path):
+    (tmp_path / "a.json").write_text(json.dumps(_bench(False, 0.9898, "fieldloc bench data/kitti --json a.json")))
+    (tmp_path / "b.json").write_text(json.dumps(_bench(True, 0.969, "fieldloc bench data/kitti --hard")))
+    document, block = build([tmp_path / "a.json", tmp_path / "b.json"])
+    assert ("| fieldloc | 99.0% | 0.0381 m, 0.134 deg | [-1.2, -3.1, +8.4] | 10.4 / 15.8 | 96.9% | 0.0626 m | "
+            "0.311 m | 6.25 | 71 |") in document
+    assert "fieldloc bench data/kitti --json a.json\nfieldloc bench data/kitti --hard\n" in document
+    assert "922,375 points" in document and "116.3 MB" in document and "failures: 143" in document
+    assert block.startswith(README_BEGIN) and block.endswith(README_END)
+    assert "| kitti | fieldloc | 99.0% | 0.0381 m, 0.134 deg | 10.4 | 96.9% | 0.0626 m | 6.25 |" in block
+
+
+def test_a_simulated_dataset_shows_the_simulate_command_that_made_it(tmp_path):
+    sim = {"scans": 100, "spacing": 2.0, "speed": 10.0, "noise": 0.02, "seed": 0, "yaw": 17.0}
+    (tmp_path / "s.json").write_text(json.dumps(_bench(False, 1.0, "fieldloc bench sim17", simulated=sim)))
+    document, _ = build([tmp_path / "s.json"])
+    assert "fieldloc simulate data/kitti --scans 100 --spacing 2 --speed 10 --noise 0.02 --seed 0 --yaw 17" \
+        in document and "simulated street, yaw 17 deg" in document
+
+
+@pytest.mark.parametrize("content, message", [
+    ("not json", "not JSON"),
+    ('{"methods": {}}', "not a bench JSON with its command and machine"),
+    (json.dumps({"command": "x", "machine": MACHINE, "other": 1}), "neither a bench"),
+])
+def test_bad_input_is_one_line_and_writes_nothing(tmp_path, content, message):
+    (tmp_path / "in.json").write_text(content)
+    readme = tmp_path / "README.md"
+    readme.write_text(f"x\n{README_BEGIN}\nold\n{README_END}\n")
+    r = fieldloc("report", tmp_path / "in.json", "-o", tmp_path / "out.md", "--readme", readme)
+    assert r.returncode == 2 and "REPORT_INVALID" in r.stderr and message in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "out.md").exists() and "old" in readme.read_text()
+
+
+def test_two_runs_of_the_same_bench_and_a_readme_without_its_block_are_refused(tmp_path):
+    (tmp_path / "a.json").write_text(json.dumps(_bench(False, 1.0, "fieldloc bench data/kitti")))
+    with pytest.raises(FieldlocError, match="a second bench of kitti"):
+        build([tmp_path / "a.json", tmp_path / "a.json"])
+    with pytest.raises(FieldlocError, match="no '<!-- results"):
+        replace_readme_block("no block here", "x")
