@@ -5,7 +5,7 @@ from .detection import (Association, landmark_detection_model, landmark_detectio
                         mahalanobis_associate_many, mahalanobis_distances, predict_range_bearing,
                         range_bearing_jacobian)
 from .fused import FusedLocalizer, make_localizer
-from .fusion import Fusion, planar
+from .smoother import Fusion, planar
 from .landmark_map import LandmarkMap, load_landmark_map
 from .observations import LandmarkMessage, Observation, load_observations, parse_landmark_message
 from .triangulation import triangulate_bearings, triangulate_distances

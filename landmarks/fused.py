@@ -21,7 +21,7 @@ from fieldloc.matching.localizer import TRACKING, WAITING_FOR_POSE, Estimate, Lo
 from fieldloc.matching.motion import increment_covariance
 from fieldloc.matching.se3 import inverse, pose_from_xyzrpy, se3_exp, se3_log
 
-from .fusion import Fusion
+from .smoother import Fusion
 from .landmark_map import LandmarkMap, load_landmark_map
 from .observations import LandmarkMessage, Observation
 from .triangulation import bearing_residuals, triangulate_bearings

@@ -10,7 +10,7 @@ from conftest import DATA
 
 from fieldloc.landmarks.calibration import fit_common_instant, fit_scale, fit_sighting_noise
 from fieldloc.landmarks.factors import bias_link_factor, sighting_error, sighting_factor
-from fieldloc.landmarks.fusion import Fusion, planar
+from fieldloc.landmarks.smoother import Fusion, planar
 from fieldloc.landmarks.landmark_map import make_landmark_map
 from fieldloc.landmarks.observations import Observation
 from fieldloc.matching.config import Config, load_config

@@ -23,7 +23,7 @@ from fieldloc.landmarks.calibration import (
     fit_scale,
     fit_sighting_noise,
 )
-from fieldloc.landmarks.fusion import Fusion, planar
+from fieldloc.landmarks.smoother import Fusion, planar
 from fieldloc.landmarks.landmark_map import LandmarkMap
 from fieldloc.landmarks.observations import Observation
 from fieldloc.matching.config import Config
