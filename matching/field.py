@@ -135,7 +135,7 @@ def _splat(points, kinds, axes, radius, origin, resolution, truncation, block_in
                             out[b - first, i, j, l] = pack(vx, vy, vz, truncation)
 
 
-@nb.njit(cache=True, inline="always")
+@nb.njit(cache=True, forceinline=True)
 def surface_vector(wx, wy, wz, kind, ax, ay, az, radius):
     """The vector to a node from the surface a map point stands for, given w = node - point (m): from its plane
     (normal a) or line (direction a) within `radius` of the point along it, else from the point itself.

@@ -3,6 +3,13 @@ endpoint model's normal equations, the covariance scale and the voxel grouping o
 
 Plain array arguments only, so tests can call them directly. numba because one LM iteration is a loop of
 eight scattered lookups per point; numpy's gather-and-combine over temporaries measured several times slower.
+
+The lookup's helpers are `forceinline` (LLVM inlines them into each caller), not `inline="always"` (numba
+inlines its own IR, re-running its front end at every call site: a fresh install's first `fieldloc demo` then
+compiled for 241 s before its trackers were ready, against 33 s, the matcher as fast). Those that take the
+field's arrays are `_nrt=False`: they allocate nothing, and numba would otherwise count references to those
+arrays at every lookup. `_endpoint_sums` is one compiled loop, called by the threaded and the single-thread
+normal equations alike.
 """
 
 import math
@@ -27,7 +34,7 @@ Q = 511  # a vector component is a 10-bit step of truncation / Q, offset by Q
 _CONSISTENT_J2 = 4.0  # squared Frobenius norm of dv/dp above which a cell holds no single surface (see trilinear)
 
 
-@nb.njit(cache=True, inline="always")
+@nb.njit(cache=True, forceinline=True)
 def pack(vx, vy, vz, trunc):
     """A vector (m) with components within +-trunc as one uint32: three 10-bit fields, x high."""
     q = Q / trunc
@@ -37,7 +44,7 @@ def pack(vx, vy, vz, trunc):
     return np.uint32((a << 20) | (b << 10) | c)
 
 
-@nb.njit(cache=True, inline="always")
+@nb.njit(cache=True, forceinline=True, _nrt=False)
 def _node(block_index, blocks, ix, iy, iz, trunc):
     """The uint16 distance (m) stored at grid node (ix, iy, iz) of a distance level, or `trunc` outside every
     stored block."""
@@ -45,7 +52,7 @@ def _node(block_index, blocks, ix, iy, iz, trunc):
     return trunc if w == np.int64(FAR) else w * (trunc / 65535.0)
 
 
-@nb.njit(cache=True, inline="always")
+@nb.njit(cache=True, forceinline=True, _nrt=False)
 def _word(block_index, blocks, ix, iy, iz):
     """The packed vector at grid node (ix, iy, iz), or FAR outside every stored block."""
     B = blocks.shape[1]
@@ -59,7 +66,7 @@ def _word(block_index, blocks, ix, iy, iz):
     return np.int64(blocks[b, ix - bx * B, iy - by * B, iz - bz * B])
 
 
-@nb.njit(cache=True, inline="always", fastmath=True)
+@nb.njit(cache=True, forceinline=True, fastmath=True)
 def _lerp(c000, c001, c010, c011, c100, c101, c110, c111, fx, fy, fz, inv_res):
     """Trilinear value of eight corner values at fractions (fx, fy, fz) of a cell, and its gradient (per m)."""
     c00 = c000 + fx * (c100 - c000)
@@ -74,12 +81,12 @@ def _lerp(c000, c001, c010, c011, c100, c101, c110, c111, fx, fy, fz, inv_res):
             ((1 - fz) * (c10 - c00) + fz * (c11 - c01)) * inv_res, (c1 - c0) * inv_res)
 
 
-@nb.njit(cache=True, inline="always", fastmath=True)
+@nb.njit(cache=True, forceinline=True, fastmath=True)
 def _unpack(w, shift, step):
     return (((w >> shift) & 1023) - Q) * step
 
 
-@nb.njit(cache=True, inline="always", fastmath=True)
+@nb.njit(cache=True, forceinline=True, fastmath=True)
 def _component(w000, w001, w010, w011, w100, w101, w110, w111, shift, step, fx, fy, fz, inv_res):
     """One component of the corners' vectors, interpolated: the 10-bit fields are interpolated as they are,
     then offset and scaled (the same, once)."""
@@ -90,13 +97,13 @@ def _component(w000, w001, w010, w011, w100, w101, w110, w111, shift, step, fx, 
     return (v - Q) * step, gx * step, gy * step, gz * step
 
 
-@nb.njit(cache=True, inline="always", fastmath=True)
+@nb.njit(cache=True, forceinline=True, fastmath=True)
 def _norm(w, step):
     x, y, z = _unpack(w, 20, step), _unpack(w, 10, step), _unpack(w, 0, step)
     return math.sqrt(x * x + y * y + z * z)
 
 
-@nb.njit(cache=True, inline="always", fastmath=True)
+@nb.njit(cache=True, forceinline=True, _nrt=False, fastmath=True)
 def _distance_level(block_index, blocks, ix, iy, iz, lx, ly, lz, bx, by, bz, inner, fx, fy, fz, inv_res, trunc):
     """trilinear's lookup on a distance level: the eight corners' uint16 distances, interpolated."""
     nbx, nby, nbz = block_index.shape
@@ -114,7 +121,7 @@ def _distance_level(block_index, blocks, ix, iy, iz, lx, ly, lz, bx, by, bz, inn
                  fx, fy, fz, inv_res)
 
 
-@nb.njit(cache=True, inline="always", fastmath=True)
+@nb.njit(cache=True, forceinline=True, _nrt=False, fastmath=True)
 def trilinear(px, py, pz, origin, inv_res, block_index, blocks, trunc):
     """Distance to the map at a map-frame point and its gradient (m, m/m).
 
@@ -187,14 +194,14 @@ def distances(points, origin, inv_res, block_index, blocks, trunc):
     return d, g
 
 
-@nb.njit(cache=True, fastmath=True, inline="always")
+@nb.njit(cache=True, fastmath=True, error_model="numpy")
 def _endpoint_sums(points_lidar, weights, R, t, origin, inv_res, block_index, blocks, trunc, sigma, z_hit,
-                   c_rand, inlier_d, lo, hi, a):
-    """Adds points lo..hi-1 to a (29,): H's upper triangle (21), b (6), cost, inliers (see normal_equations)."""
+                   c_rand, inlier_d, a):
+    """Adds the points to a (29,): H's upper triangle (21), b (6), cost, inliers (see normal_equations)."""
     norm = z_hit / (sigma * math.sqrt(2.0 * math.pi))
     inv_sigma = 1.0 / sigma
     J = np.empty(6)
-    for k in range(lo, hi):
+    for k in range(points_lidar.shape[0]):
         lx, ly, lz = points_lidar[k, 0], points_lidar[k, 1], points_lidar[k, 2]
         px = R[0, 0] * lx + R[0, 1] * ly + R[0, 2] * lz + t[0]
         py = R[1, 0] * lx + R[1, 1] * ly + R[1, 2] * lz + t[1]
@@ -234,8 +241,9 @@ def _threaded_sums(points_lidar, weights, R, t, origin, inv_res, block_index, bl
     n = points_lidar.shape[0]
     acc = np.zeros((chunks, 29))
     for c in nb.prange(chunks):
-        _endpoint_sums(points_lidar, weights, R, t, origin, inv_res, block_index, blocks, trunc, sigma,
-                       z_hit, c_rand, inlier_d, c * n // chunks, (c + 1) * n // chunks, acc[c])
+        lo, hi = c * n // chunks, (c + 1) * n // chunks
+        _endpoint_sums(points_lidar[lo:hi], weights[lo:hi], R, t, origin, inv_res, block_index, blocks, trunc,
+                       sigma, z_hit, c_rand, inlier_d, acc[c])
     return acc
 
 
@@ -260,7 +268,7 @@ def normal_equations(points_lidar, weights, R, t, origin, inv_res, block_index, 
     else:
         total = np.zeros(29)
         _endpoint_sums(points_lidar, weights, R, t, origin, inv_res, block_index, blocks, trunc, sigma, z_hit,
-                       c_rand, inlier_d, 0, points_lidar.shape[0], total)
+                       c_rand, inlier_d, total)
     u = 0
     for i in range(6):
         b[i] = total[21 + i]
@@ -399,7 +407,7 @@ def nearest_members(points, member, centres):
     return index
 
 
-@nb.njit(cache=True, inline="always", fastmath=True)
+@nb.njit(cache=True, forceinline=True, fastmath=True)
 def _wendland(s2, inv_c):
     """Wendland's kernel (1 - s/c)^4 (1 + 4 s/c) of squared distance s2, zero beyond c (positive definite in 3D)."""
     u = 1.0 - math.sqrt(s2) * inv_c
