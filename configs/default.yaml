@@ -27,7 +27,7 @@ matcher:
   query_point: nearest    # a voxel's point: the scan point nearest its centroid (on the surface), or centroid
   max_iterations: 30      # LM iterations per level at most
   lambda_init: 1.0        # initial LM damping (Marquardt, relative to diag H); 1e-3 overshot: bench P1 8.9 ms vs 5.0 ms, same success
-  min_step: 0.0005        # converged when every tangent component of a step is below this (rad, m)
+  min_step: 0.0005        # converged when every tangent component of a step is below this (rad, m; coarse levels: scaled by resolution)
   inlier_sigmas: 3.0      # a point within this many sigma_hit of the map counts as an inlier
   residual_correlation_m: 10.0 # m, residuals of query points closer than this count as correlated (the match covariance; the scale saturates by 10: sim 12.4 at 10, 12.3 at 20)
   correlation_cell: 2.0      # m, ... pairs within one cube of this edge summed exactly, pairs of cubes by the cubes' sums

@@ -1,4 +1,5 @@
-"""The `fieldloc` command line: map, field, localize, bench, demo, simulate, serve, replay, bench-service."""
+"""The `fieldloc` command line: every command, each a thin layer over service's parts (transport, datasets, bench,
+evaluation) and the demo; errors become one line and exit status 2."""
 
 import json
 import logging
