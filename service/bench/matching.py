@@ -150,7 +150,8 @@ def run_bench(dataset: str | Path, config: Config, hard: bool = False, limit: in
               threads: int = 2) -> dict:
     """Run P1 (or --hard) and P2 for fieldloc and the peers, every method's registration on `threads` threads
     (fieldloc's matcher.threads, the peers' own setting); returns the benchmark JSON (SPEC shape). Keys beyond
-    SPEC's: `threads`; `field.shapes` (map points by local shape: plane, line, point); top-level `groundtruth_sigma` {"trans_m", "rot_deg"} (the dataset's groundtruth.yaml, added
+    SPEC's: `threads`; `field.shapes` (map points by local shape: plane, line, point); top-level
+    `groundtruth_sigma` {"trans_m", "rot_deg"} (the dataset's groundtruth.yaml, added
     to fieldloc's covariance for P2's NEES) or None for exact poses; in `p1` and `p2`, `mean_error_rpy_deg`
     beside `mean_error_xyz_m` (the rotation vector of R_gt^T R_est in degrees); `p2.scans_over_1m`,
     `p2.nees_median`; `simulated`, the arguments of the `fieldloc simulate` that wrote the dataset (or None)."""

@@ -252,7 +252,8 @@ def build(paths: list[Path]) -> tuple[str, str]:
 
 
 def _readme_block(groups: list[_Matching], landmarks: list[dict], service: list[dict]) -> str:
-    lines = [README_BEGIN, "| data | method | P1 success | P1 median error | P1 ms | `--hard` | P2 ATE RMSE | P2 NEES |",
+    lines = [README_BEGIN,
+             "| data | method | P1 success | P1 median error | P1 ms | `--hard` | P2 ATE RMSE | P2 NEES |",
              "| --- | --- | --- | --- | --- | --- | --- | --- |"]
     for group in groups:
         label = _label(group.first)

@@ -1,6 +1,6 @@
 """The localisation service: one Zenoh session, one shared likelihood field, per robot a latest-only scan slot,
-an inbox, counters and a track (service/transport/track.py) in one of the server's lanes (service/transport/trackers.py: this process or
-a tracker process), and worker threads that take the robots in turn. Zenoh callbacks only hand payloads over;
+an inbox, counters and a track (track.py) in one of the server's lanes (trackers.py: this process or a tracker
+process), and worker threads that take the robots in turn. Zenoh callbacks only hand payloads over;
 decoding and tracking run in the lanes."""
 
 import json

@@ -135,9 +135,9 @@ def warm_up(field: LikelihoodField, config: Config, T: np.ndarray, scan: np.ndar
     first scans do not pay for loading compiled kernels and rosbags' serialisers; returns the seconds it took.
     If it takes longer than a cached load would, it says on the log that numba is compiling, and that this is once."""
     t0 = time.perf_counter()
-    notice = threading.Timer(COMPILE_NOTICE_S, log.info, ("compiling fieldloc's numba kernels (the field lookup, the "
-                             "matcher's normal equations, the scan voxelisation) for this machine: about half a minute, "
-                             "once; they are cached for every later run",))
+    notice = threading.Timer(COMPILE_NOTICE_S, log.info, (
+        "compiling fieldloc's numba kernels (the field lookup, the matcher's normal equations, the scan "
+        "voxelisation) for this machine: about half a minute, once; they are cached for every later run",))
     notice.start()
     decode_scan(encode_scan(scan, 0.0))
     decode_pose(encode_pose(T, np.eye(6), 0.0))
