@@ -5,8 +5,8 @@ Plain array arguments only, so tests can call them directly. numba because one L
 eight scattered lookups per point; numpy's gather-and-combine over temporaries measured several times slower.
 
 The lookup's helpers are `forceinline` (LLVM inlines them into each caller), not `inline="always"` (numba
-inlines its own IR, re-running its front end at every call site: a fresh install's first `fieldloc demo` then
-compiled for 241 s before its trackers were ready, against 33 s, the matcher as fast). Those that take the
+inlines its own IR, re-running its front end at every call site: several times the compile time, the matcher
+as fast; docs/design.md). Those that take the
 field's arrays are `_nrt=False`: they allocate nothing, and numba would otherwise count references to those
 arrays at every lookup. `_endpoint_sums` is one compiled loop, called by the threaded and the single-thread
 normal equations alike.
