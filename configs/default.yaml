@@ -42,7 +42,6 @@ odometry:
   threads: 0              # KISS-ICP registration threads, 0: all cores (fieldloc eval sets cores / workers)
   stamp_scaled: true      # KISS-ICP's prediction (its last increment) scaled to the gap between stamps (drops)
 localizer:
-  lost_inlier_fraction: 0.3   # state LOST when fewer query points than this fraction are inliers
   seed_disagreement_m: 1.0    # when KISS-ICP's prediction and the track's constant velocity differ by more than this
   seed_disagreement_deg: 5.0  # ... or this, the scan is matched from both and the likelier kept (needs stamps)
   search_below: 0.8       # a match with fewer inliers than this fraction (good ones: 0.97-0.99) triggers a wider search:
@@ -72,6 +71,31 @@ ground:                   # the map's ground height and free space (matching/gro
   scan_rounds: 5          # rounds of that plane fit
   scan_min_columns: 20    # columns on the final plane at least, else SCAN_NO_GROUND
   scan_max_tilt_deg: 20.0 # the scan's ground tilted more than this from the lidar's x/y plane is SCAN_NO_GROUND
+mcl:                      # Monte Carlo localisation (relocalisation over several scans), particles over (x, y, yaw)
+  particles_global: 20000 # drawn uniformly over the ground map's free cells at a map-wide start
+  particles_local: 3000   # drawn within recovery.near_radius_m of the last good pose at a start near it
+  particles_min: 300      # KLD-sampling keeps between these many particles after resampling
+  particles_max: 20000
+  kld_epsilon: 0.05       # KLD-sampling (Table 8.4): the KL divergence to the true posterior stays below this ...
+  kld_z: 2.326            # ... with probability 1 - delta: the standard normal quantile of 1 - delta (delta 0.01)
+  bin_xy_m: 1.0           # m, KLD-sampling's histogram bins in x and y
+  bin_yaw_deg: 10.0       # deg, ... and in yaw
+  points: 256             # scan points weighing the particles (every k-th of the matcher's query points)
+  likelihood_power: 0.05  # particles weigh p(z | x)^this: the endpoints are not independent (see the match covariance)
+  mode_xy_m: 3.0          # m, the particles' main mode: those within this of the likeliest particle ...
+  mode_yaw_deg: 15.0      # deg, ... and within this of its yaw (the matcher's basin: --hard's 4 m and 20 deg)
+  converged_mass: 0.8     # MCL has a candidate when its main mode holds this share of the weight (a second place
+                          # as likely keeps it relocalising); the candidate is refined by the matcher and checked
+recovery:                 # lost detection and relocalisation (the tracking state machine, docs/matching.md)
+  track_inlier_fraction: 0.8  # a match with fewer inliers than this is LOST (KITTI P2: correct matches 0.93-0.99; from 70-210 m off: 0.37-0.63)
+  track_min_score: 0.0    # ... or a lower per-point log-likelihood at the finest level (correct: 0.54-0.78; 70-210 m off: -2.95 to -1.31)
+  track_max_sigma_m: 0.5  # m, ... or a larger position sigma (a degenerate direction; correct KITTI matches: up to 0.011)
+  lost_scans: 2           # this many LOST scans in a row start RELOCALISING (near the last good pose first)
+  confirm_scans: 1        # scans tracked from a candidate, each passing the checks, before it is TRACKING again
+  auto: true              # scans with no initial pose start RELOCALISING map-wide (false: NO_INITIAL_POSE errors)
+  near_radius_m: 30.0     # m, the first search after losing the track is within this of the last good pose
+  near_scans: 2           # MCL near the last good pose starts over map-wide after this many scans without a candidate
+  mcl_max_scans: 30       # MCL that has not converged after this many scans starts over map-wide
 motion:                   # motion models: noise of odometry between-factors and of dead reckoning
   odometry_alpha: [0.1, 0.01, 0.1, 0.01]   # alpha1..4 of the odometry model (rot from rot, rot from trans, trans from trans, trans from rot); `fieldloc calibrate motion` fits them
   velocity_alpha: [0.01, 0.01, 0.01, 0.01, 0.01, 0.01]   # alpha1..6 of the velocity model (variances per v^2, w^2)

@@ -80,7 +80,6 @@ class OdometryConfig(_Section):
 
 
 class LocalizerConfig(_Section):
-    lost_inlier_fraction: float = 0.3
     seed_disagreement_m: float = 1.0
     seed_disagreement_deg: float = 5.0
     search_below: float = Field(0.8, ge=0.0, le=1.0)  # inlier fraction under which a wider search runs; 0: never
@@ -112,6 +111,32 @@ class GroundConfig(_Section):
     scan_rounds: int = Field(5, ge=1)
     scan_min_columns: int = Field(20, ge=3)
     scan_max_tilt_deg: float = Field(20.0, gt=0.0, lt=90.0)
+class MclConfig(_Section):
+    particles_global: int = Field(20000, ge=1)  # drawn over every free cell at a map-wide start
+    particles_local: int = Field(3000, ge=1)  # drawn within recovery.near_radius_m of a pose
+    particles_min: int = Field(300, ge=1)  # KLD-sampling's bounds on the count after resampling
+    particles_max: int = Field(20000, ge=1)
+    kld_epsilon: float = Field(0.05, gt=0.0)  # KLD-sampling: the bound on the KL divergence ...
+    kld_z: float = Field(2.326, gt=0.0)  # ... with probability 1 - delta (z quantile; 2.326: delta 0.01)
+    bin_xy_m: float = Field(1.0, gt=0.0)  # KLD-sampling's histogram bins
+    bin_yaw_deg: float = Field(10.0, gt=0.0)
+    points: int = Field(256, ge=1)  # scan points (every k-th of the matcher's query points) that weigh particles
+    likelihood_power: float = Field(0.05, gt=0.0, le=1.0)  # log-likelihood tempering (correlated endpoints)
+    mode_xy_m: float = Field(3.0, gt=0.0)  # the main mode: particles this near the likeliest one
+    mode_yaw_deg: float = Field(15.0, gt=0.0)
+    converged_mass: float = Field(0.8, gt=0.0, le=1.0)  # converged when the main mode holds this share of the weight
+
+
+class RecoveryConfig(_Section):
+    track_inlier_fraction: float = Field(0.8, ge=0.0, le=1.0)  # a match below: LOST
+    track_min_score: float = 0.0  # per-point log-likelihood at the finest level below: LOST
+    track_max_sigma_m: float = Field(0.5, gt=0.0)  # a match whose largest position sigma is above: LOST
+    lost_scans: int = Field(2, ge=1)  # this many LOST scans in a row start RELOCALISING
+    confirm_scans: int = Field(1, ge=1)  # scans tracked from a candidate, each passing the checks, before TRACKING
+    auto: bool = True  # scans without an initial pose start RELOCALISING map-wide (False: NO_INITIAL_POSE)
+    near_radius_m: float = Field(30.0, gt=0.0)  # the first relocalisation attempt searches this far from the last pose
+    near_scans: int = Field(2, ge=1)  # MCL near the last good pose gives up for the whole map after this many scans
+    mcl_max_scans: int = Field(30, ge=1)  # MCL gives up and starts over map-wide after this many scans
 
 
 def _nonnegative(n: int):
@@ -215,6 +240,8 @@ class Config(_Section):
     odometry: OdometryConfig = OdometryConfig()
     localizer: LocalizerConfig = LocalizerConfig()
     ground: GroundConfig = GroundConfig()
+    mcl: MclConfig = MclConfig()
+    recovery: RecoveryConfig = RecoveryConfig()
     service: ServiceConfig = ServiceConfig()
     robot: RobotConfig = RobotConfig()
     motion: MotionConfig = MotionConfig()

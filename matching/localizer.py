@@ -8,7 +8,7 @@ import numpy as np
 from .config import Config, LocalizerConfig
 from .errors import FieldlocError
 from .field import LikelihoodField
-from .matcher import MatchResult, ScanMatcher
+from .matcher import MatchResult, ScanMatcher, match_failure
 from .odometry import KissOdometry
 from .preprocess import clean_and_crop, voxel_points
 from .se3 import inverse, pose_error, pose_from_xyzrpy, se3_exp, se3_log
@@ -166,7 +166,7 @@ class Localizer:
         self._previous = (self._T_map_lidar if self._T_odom_lidar is not None else None, self._stamp)
         self._stamp = stamp
         self._T_map_lidar, self._T_odom_lidar = match.T_map_lidar, T_odom_lidar
-        self.state = TRACKING if match.inlier_fraction >= self.config.localizer.lost_inlier_fraction else LOST
+        self.state = TRACKING if match_failure(match, self.config.recovery) is None else LOST
         return Estimate(match.T_map_lidar, match.covariance, match, self.state, (t3 - t0) * 1e3, (t1 - t0) * 1e3,
                         (t3 - t2) * 1e3, cleaned.dropped_nonfinite, stamp, T_odom_lidar)
 

@@ -5,7 +5,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import kernels
-from .config import MatcherConfig, ModelConfig
+from .config import MatcherConfig, ModelConfig, RecoveryConfig
 from .field import FieldGrid, LikelihoodField
 
 
@@ -83,3 +83,15 @@ class ScanMatcher:
         w = weights * hit / (hit + model.z_rand / model.z_max)
         return float(kernels.correlated_scale(points_map, d[:, None] * g, w, sigma,
                                               self.config.residual_correlation_m, self.config.correlation_cell))
+
+
+def match_failure(match: MatchResult, c: RecoveryConfig) -> str | None:
+    """Why a match cannot be TRACKING (the recovery section's checks), or None when it passes."""
+    if match.inlier_fraction < c.track_inlier_fraction:
+        return f"inlier fraction {match.inlier_fraction:.2f} < {c.track_inlier_fraction}"
+    if match.score < c.track_min_score:
+        return f"score {match.score:.2f} < {c.track_min_score}"
+    sigma = float(np.sqrt(max(np.linalg.eigvalsh(match.covariance[3:, 3:])[-1], 0.0)))
+    if not sigma <= c.track_max_sigma_m:
+        return f"position sigma {sigma:.2f} m > {c.track_max_sigma_m} m"
+    return None

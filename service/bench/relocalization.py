@@ -1,0 +1,162 @@
+"""`fieldloc bench-global`: global localisation and kidnap recovery on a dataset with ground truth, the map from its
+even scans (the bench protocol's map). (a) every 5th odd scan with no prior: the branch-and-bound search on that
+scan alone, and MCL started over the whole map there and fed the odd scans that follow (wrapping at the end);
+(b) P2 tracking of the odd scans with three kidnaps: at a quarter, a half and three quarters of the stream it
+continues from the odd scan nearest to KIDNAP_M from the current one's ground truth."""
+
+import time
+
+import numpy as np
+from tqdm import tqdm
+
+from fieldloc.matching.config import Config
+from fieldloc.matching.errors import FieldlocError
+from fieldloc.matching.field import LikelihoodField
+from fieldloc.matching.ground import GroundMap
+from fieldloc.matching.localizer import Localizer, TRACKING
+from fieldloc.matching.preprocess import clean_and_crop
+from fieldloc.matching.recovery import Recovery
+from fieldloc.matching.relocalizer import Relocalizer
+from fieldloc.matching.se3 import pose_error
+from fieldloc.service.bench.matching import CROP, bench_map
+from fieldloc.service.datasets.kitti import open_dataset
+from fieldloc.service.datasets.simulate import simulated_arguments
+
+SUCCESS_M, SUCCESS_DEG = 0.5, 2.0  # SPEC: a global localisation succeeds within these
+WRONG_M, WRONG_DEG = 1.0, 5.0  # SPEC: a TRACKING pose farther off than these is false tracking
+KIDNAP_M = 100.0  # m, the kidnap's jump (the issue: 50-200 m)
+MCL_MAX_SCANS = 40  # an MCL start not confirmed within this many scans has failed
+
+
+def kidnap_stream(positions: np.ndarray) -> tuple[list[int], list[int]]:
+    """(stream, kidnaps): indices into the odd scans' positions (n, 3) in the order fed, and the stream positions
+    where a kidnap lands. Four quarters: each kidnap continues from the scan nearest to KIDNAP_M away."""
+    n = len(positions)
+    stream, kidnaps, k = [], [], 0
+    for quarter in range(4):
+        length = n // 4 if quarter < 3 else n - 3 * (n // 4)
+        stream += [min(k + j, n - 1) for j in range(length)]
+        if quarter < 3:
+            here = positions[stream[-1]]
+            d = np.linalg.norm(positions - here, axis=1)
+            k = int(np.argmin(np.abs(d - KIDNAP_M)))
+            if not 50.0 <= d[k] <= 200.0:
+                raise FieldlocError("BENCH_GLOBAL_SMALL", f"no scan 50-200 m from scan position {stream[-1]} "
+                                                          f"(the nearest to {KIDNAP_M:.0f} m is {d[k]:.0f} m away)")
+            kidnaps.append(len(stream))
+    return stream, kidnaps
+
+
+def _success(T_gt: np.ndarray, T: np.ndarray | None) -> bool:
+    if T is None:
+        return False
+    m, deg = pose_error(T_gt, T)
+    return m < SUCCESS_M and deg < SUCCESS_DEG
+
+
+def _wrong(T_gt: np.ndarray, T: np.ndarray) -> bool:
+    m, deg = pose_error(T_gt, T)
+    return m > WRONG_M or deg > WRONG_DEG
+
+
+def run_mcl(ds, odd: list[int], scans: dict, field_: LikelihoodField, ground: GroundMap, config: Config,
+            starts: list[int], progress: bool) -> dict:
+    """MCL from particles over the whole map at each start, fed the odd scans from there on (wrapping) through the
+    recovery state machine: scans until TRACKING (its candidate confirmed), and whether that pose is right."""
+    outcomes, counts = [], []
+    for s in tqdm(starts, desc="MCL", disable=not progress):
+        recovery = Recovery(Localizer(field_, config), Relocalizer(field_, ground, config), config)
+        first = odd.index(s)
+        done = None
+        for k in range(MCL_MAX_SCANS):
+            i = odd[(first + k) % len(odd)]
+            est = recovery.step(scans[i], name=ds.name(i))
+            if recovery.state == TRACKING:
+                done = (k + 1, _success(ds.poses[i], est.T_map_lidar))
+                break
+        outcomes.append(done is not None and done[1])
+        if done is not None:
+            counts.append(done[0])
+    return {"success_rate": float(np.mean(outcomes)), "median_scans": float(np.median(counts)) if counts else None,
+            "confirmed": len(counts), "starts": len(starts)}
+
+
+def run_kidnap(ds, odd: list[int], scans: dict, field_: LikelihoodField, ground: GroundMap, config: Config,
+               search, progress: bool) -> dict:
+    """Track the kidnap stream from the ground truth of its first scan: per kidnap the scans and seconds until the
+    state is TRACKING again within SUCCESS_M / SUCCESS_DEG, and every TRACKING pose farther off than WRONG_M /
+    WRONG_DEG over the whole stream (false tracking)."""
+    positions = np.array([ds.poses[i][:3, 3] for i in odd])
+    stream, kidnaps = kidnap_stream(positions)
+    recovery = Recovery(Localizer(field_, config), Relocalizer(field_, ground, config, search), config)
+    recovery.reset(ds.poses[odd[stream[0]]])
+    gap = float(np.median(np.diff(ds.times[odd]))) if ds.times is not None else 0.1
+    states, right, seconds, false_tracking = [], [], [], 0
+    for k, p in enumerate(tqdm(stream, desc="kidnap", disable=not progress)):
+        i = odd[p]
+        t0 = time.perf_counter()
+        est = recovery.step(scans[i], name=ds.name(i), stamp=k * gap)
+        seconds.append(time.perf_counter() - t0)
+        states.append(recovery.state)
+        right.append(est is not None and _success(ds.poses[i], est.T_map_lidar))
+        if recovery.state == TRACKING and est is not None and _wrong(ds.poses[i], est.T_map_lidar):
+            false_tracking += 1
+    recover_scans, recover_s = [], []
+    for j, start in enumerate(kidnaps):
+        end = kidnaps[j + 1] if j + 1 < len(kidnaps) else len(stream)
+        back = [k for k in range(start, end) if states[k] == TRACKING and right[k]]
+        if back:
+            recover_scans.append(back[0] - start + 1)
+            recover_s.append(float(sum(seconds[start:back[0] + 1])))
+    return {"recovered": len(recover_scans), "kidnaps": len(kidnaps),
+            "median_scans_to_recover": float(np.median(recover_scans)) if recover_scans else None,
+            "median_s_to_recover": float(np.median(recover_s)) if recover_s else None,
+            "scans_to_recover": recover_scans, "false_tracking": false_tracking,
+            "transitions": [[t.before, t.after, t.reason] for t in recovery.transitions]}
+
+
+def run_bench_global(dataset, config: Config, search_factory=None, progress: bool = True,
+                     limit: int | None = None, kidnap: bool = True) -> dict:
+    """The bench-global JSON (SPEC shape, plus `dataset`, `starts`, `simulated` and the per-kidnap figures);
+    `search_factory(field, ground, config)` makes the branch-and-bound search (None: MCL only, no `bnb` entry)."""
+    ds = open_dataset(dataset)
+    if ds.poses is None:
+        raise FieldlocError("POSES_MISSING", f"{ds.root}: bench-global needs poses.txt (ground truth)")
+    odd = list(range(1, len(ds), 2))
+    starts = odd[::5][:limit] if limit else odd[::5]
+    map_points, _, _ = bench_map(ds, progress)
+    field_ = LikelihoodField.build(map_points, config.field)
+    ground = GroundMap.from_points(map_points, config.ground)
+    scans = {i: clean_and_crop(ds.scan(i), *CROP, name=ds.name(i)).points
+             for i in tqdm(odd, desc="reading scans", disable=not progress)}
+    search = None if search_factory is None else search_factory(field_, ground, config)
+    result = {"dataset": str(ds.root), "simulated": simulated_arguments(ds.root), "starts": starts, "global": {}}
+    if search is not None:
+        ok, secs = [], []
+        for s in tqdm(starts, desc="branch and bound", disable=not progress):
+            t0 = time.perf_counter()
+            found = search(scans[s], None, None)
+            secs.append(time.perf_counter() - t0)
+            ok.append(bool(found) and _success(ds.poses[s], found[0]))
+        result["global"]["bnb"] = {"success_rate": float(np.mean(ok)), "median_s": float(np.median(secs)),
+                                   "p95_s": float(np.percentile(secs, 95))}
+    result["global"]["mcl"] = run_mcl(ds, odd, scans, field_, ground, config, starts, progress)
+    if kidnap:
+        result["kidnap"] = run_kidnap(ds, odd, scans, field_, ground, config, search, progress)
+    return result
+
+
+def format_table(result: dict) -> str:
+    g, k = result["global"], result["kidnap"]
+    lines = ["| part | figure |", "| --- | --- |"]
+    if "bnb" in g:
+        b = g["bnb"]
+        lines.append(f"| branch and bound, no prior | {b['success_rate']:.0%} of {len(result['starts'])} scans, "
+                     f"median {b['median_s']:.2f} s, p95 {b['p95_s']:.2f} s |")
+    m = g["mcl"]
+    med = "-" if m["median_scans"] is None else f"{m['median_scans']:.0f}"
+    lines.append(f"| MCL over the whole map | {m['success_rate']:.0%} of {m['starts']} starts, median {med} scans |")
+    med = "-" if k["median_scans_to_recover"] is None else f"{k['median_scans_to_recover']:.0f}"
+    lines.append(f"| kidnap | {k['recovered']} of {k['kidnaps']} recovered, median {med} scans, "
+                 f"{k['false_tracking']} wrong poses as TRACKING |")
+    return "\n".join(lines)
