@@ -45,6 +45,11 @@ class Recovery:
         self._confirm = 0  # scans still to confirm a candidate with; 0: none pending
         self._last_good: np.ndarray | None = None
 
+    @property
+    def relocalises(self) -> bool:
+        """Whether a scan with no initial pose starts a relocalisation (recovery.auto and a relocaliser)."""
+        return self.config.recovery.auto and self.relocalizer is not None
+
     def __getattr__(self, name: str):  # the tracker's own interface (add_landmarks, counters, ...)
         return getattr(self.__dict__["tracker"], name)
 
@@ -74,7 +79,7 @@ class Recovery:
              times: np.ndarray | None = None) -> Estimate | None:
         """One scan; its estimate, with `state` set, or None while relocalising has no candidate."""
         if self.state == WAITING_FOR_POSE:
-            if not self.config.recovery.auto or self.relocalizer is None:
+            if not self.relocalises:
                 raise FieldlocError("NO_INITIAL_POSE", f"{name}: no initial pose yet")
             self.relocalize(None, "scan without an initial pose")
         if self.state == RELOCALISING:

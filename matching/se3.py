@@ -1,5 +1,7 @@
 """SE(3) helpers: 4x4 float64 poses T_a_b (p_a = T_a_b @ p_b), tangent (rx, ry, rz, x, y, z), T * Exp(xi)."""
 
+import math
+
 import numba as nb
 import numpy as np
 
@@ -87,6 +89,15 @@ def pose_from_xyzrpy(x: float, y: float, z: float, roll: float, pitch: float, ya
     T[:3, :3] = rpy_matrix(roll, pitch, yaw)
     T[:3, 3] = (x, y, z)
     return T
+
+
+def xyzrpy(T: np.ndarray) -> list[float]:
+    """[x, y, z] in m and [roll, pitch, yaw] in degrees of T, R = Rz(yaw) Ry(pitch) Rx(roll) (pose_from_xyzrpy's
+    inverse, pitch within +-90 deg)."""
+    R = T[:3, :3]
+    roll, yaw = math.atan2(R[2, 1], R[2, 2]), math.atan2(R[1, 0], R[0, 0])
+    pitch = math.asin(max(-1.0, min(1.0, -R[2, 0])))
+    return [float(T[0, 3]), float(T[1, 3]), float(T[2, 3]), *(math.degrees(a) for a in (roll, pitch, yaw))]
 
 
 def rotation_angle_deg(R: np.ndarray) -> float:

@@ -44,3 +44,21 @@ def kitti12(tmp_path_factory):
     (root / "poses.txt").write_text("\n".join(lines) + "\n")
     (root / "times.txt").write_text("\n".join(times) + "\n")
     return root
+
+
+@pytest.fixture(scope="session")
+def sim_street(tmp_path_factory):
+    """`fieldloc simulate` of 40 scans 2 m apart (exact poses), the map of its even scans, its field and ground:
+    (dataset, map points, field, ground)."""
+    from fieldloc.matching.config import Config
+    from fieldloc.matching.field import LikelihoodField
+    from fieldloc.matching.ground import GroundMap
+    from fieldloc.service.datasets.kitti import dataset_map, open_dataset
+    from fieldloc.service.datasets.simulate import simulate
+
+    root = tmp_path_factory.mktemp("sim_street") / "sim"
+    simulate(root, scans=40, spacing=2.0)
+    ds = open_dataset(root)
+    points = dataset_map(ds, range(0, len(ds), 2), 0.2, 1.5, 80.0, progress=False)
+    config = Config()
+    return ds, points, LikelihoodField.build(points, config.field), GroundMap.from_points(points, config.ground)

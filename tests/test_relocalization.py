@@ -8,27 +8,19 @@ import pytest
 
 from fieldloc.matching.config import Config
 from fieldloc.matching.errors import FieldlocError
-from fieldloc.matching.field import LikelihoodField
-from fieldloc.matching.ground import GroundMap
 from fieldloc.matching.localizer import LOST, TRACKING, WAITING_FOR_POSE, Localizer
 from fieldloc.matching.particles import ParticleFilter, kld_bound, low_variance_sampler
 from fieldloc.matching.recovery import RELOCALISING, Recovery
 from fieldloc.matching.relocalizer import Relocalizer
 from fieldloc.matching.se3 import pose_error
-from fieldloc.service.datasets.kitti import dataset_map, open_dataset
-from fieldloc.service.datasets.simulate import simulate
 
 CONFIG = Config()
 
 
 @pytest.fixture(scope="module")
-def street(tmp_path_factory):
-    """A simulated drive of 40 scans 2 m apart; the map of its even scans, its field and ground."""
-    root = tmp_path_factory.mktemp("street") / "sim"
-    simulate(root, scans=40, spacing=2.0)
-    ds = open_dataset(root)
-    points = dataset_map(ds, range(0, len(ds), 2), 0.2, 1.5, 80.0, progress=False)
-    return ds, LikelihoodField.build(points, CONFIG.field), GroundMap.from_points(points, CONFIG.ground)
+def street(sim_street):
+    ds, _, field, ground = sim_street
+    return ds, field, ground
 
 
 def test_low_variance_sampler_draws_each_index_its_share():

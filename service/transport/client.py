@@ -174,6 +174,17 @@ class Client:
         replies = [r for r in self._get(key(self.prefix, self._robot(robot), "state"), timeout) if "robot" in r]
         return replies[0] if replies else None
 
+    def relocalize(self, robot: str | None = None, timeout: float = 30.0) -> dict:
+        """Ask the service to relocalise the robot on its last scan (map-wide): the reply {"robot", "state",
+        "reason", "candidate": {"pose": [x, y, z, roll, pitch, yaw] (m, deg, T_map_base), "score",
+        "inlier_fraction"} or None}, or an error {"code", "message"} (ROBOT_UNKNOWN, NO_SCAN, ...);
+        SERVICE_UNREACHABLE when nothing answers within `timeout` s."""
+        selector = key(self.prefix, self._robot(robot), "relocalize")
+        replies = self._get(selector, timeout)
+        if not replies:
+            raise FieldlocError("SERVICE_UNREACHABLE", f"no answer to {selector} within {timeout:.0f} s")
+        return replies[0]
+
     def robots(self, timeout: float = 2.0) -> list[str]:
         """The robots the service knows."""
         replies = self._get(f"{self.prefix}/robots", timeout)

@@ -19,6 +19,7 @@ from fieldloc.matching.config import Config
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.field import LikelihoodField
 from fieldloc.matching.fieldcache import load_field
+from fieldloc.matching.ground import GroundMap
 from fieldloc.matching.maps import load_map
 from fieldloc.service.transport.codecs import check_robot_id, encode_json, key, peek_stamp
 from fieldloc.service.transport.session import endpoints, open_session
@@ -41,6 +42,15 @@ def map_info(points_map: np.ndarray, field: LikelihoodField) -> dict:
             "field_bytes": int(field.nbytes)}
 
 
+def ground_map(points: np.ndarray, config: Config) -> GroundMap | None:
+    """The map's ground map, for relocalisation; None (logged: robots then need an initial pose) without ground."""
+    try:
+        return GroundMap.from_points(points, config.ground)
+    except FieldlocError as e:
+        log.warning("%s: relocalisation is off, robots need an initial pose", e)
+        return None
+
+
 def _number(value) -> float | None:
     return float(value) if value is not None and np.isfinite(value) else None
 
@@ -58,6 +68,7 @@ class Robot:
         self.last_status: dict | None = None
         self.latencies: deque = deque(maxlen=1000)  # (monotonic s, latency ms) of processed scans, for the log
         self.state = "starting"  # the track's state after the robot's last input
+        self.reason = ""  # ... and why it is in that state
         self.started = False  # publishers declared, by the first worker that takes this robot
         self.scheduled = False  # in the server's ready queue or being worked on
         self._scan = None  # (payload, receipt time): the newest scan not yet taken
@@ -100,11 +111,13 @@ class Robot:
             self._pose_pub.undeclare()
             self._status_pub.undeclare()
 
-    def handle(self, kind: str, payload: zenoh.ZBytes, t_received: float) -> None:
-        """Process one input in the robot's lane and publish its answer: a processed scan gets a pose and a status,
-        every failure one error status, so an accepted scan is always answered."""
+    def handle(self, kind: str, payload: zenoh.ZBytes | zenoh.Query, t_received: float) -> None:
+        """Process one input in the robot's lane and publish its answer: a processed scan gets a status (and a
+        pose, unless it is relocalising without a candidate), every failure one error status, so an accepted scan
+        is always answered; a relocalise request (its Zenoh query) gets its reply and a status."""
         wait_ms = (time.monotonic() - t_received) * 1e3  # in the slot, while this robot's previous input ran
-        data = payload.to_bytes()
+        query = payload if kind == "relocalize" else None
+        data = b"" if query is not None else payload.to_bytes()
         try:
             outcome = self.server.lanes[self.lane].handle(self.robot, kind, data)
         except Exception as e:  # a bug must not kill the robot's worker: report it, go on
@@ -115,19 +128,27 @@ class Robot:
             outcome.stamp = outcome.stamp if outcome.stamp is not None else peek_stamp(data)  # failed undecoded
         self.state = outcome.state
         self.landmarks_rejected.update(outcome.landmarks_rejected)
+        self.reason = outcome.reason
+        if query is not None:
+            if outcome.error is not None:
+                query.reply_err(encode_json(outcome.error))
+            else:
+                query.reply(key(self.server.prefix, self.robot, "relocalize"), encode_json(outcome.reply))
+            query.drop()  # the reply is final (the asker stops waiting)
         if outcome.error is not None:
             with self.server.lock:
                 self.counts["scans_rejected" if kind == "scan" else "messages_rejected"] += 1
             self._publish_status(kind, outcome.stamp, outcome.error)
-        elif outcome.pose is not None:
+        elif kind == "scan":
             latency_ms = (time.monotonic() - t_received) * 1e3
-            self._pose_pub.put(outcome.pose)
+            if outcome.pose is not None:
+                self._pose_pub.put(outcome.pose)
             with self.server.lock:
                 self.counts["scans_processed"] += 1
             self.latencies.append((time.monotonic(), latency_ms))
             self._publish_status(kind, outcome.stamp, None, outcome.score, outcome.inlier_fraction, latency_ms,
                                  outcome.step_ms, wait_ms)
-        elif kind == "initialpose":
+        elif kind in ("initialpose", "relocalize"):
             self._publish_status(kind, outcome.stamp)
 
     def _publish_status(self, kind: str, stamp: float | None, error: dict | None = None, score=None,
@@ -135,7 +156,7 @@ class Robot:
         """The status JSON; all but the state and counters describe the input it answers (`input`, `stamp`)."""
         with self.server.lock:
             counts = dict(self.counts)
-        status = {"robot": self.robot, "state": self.state, "input": kind, "stamp": stamp,
+        status = {"robot": self.robot, "state": self.state, "reason": self.reason, "input": kind, "stamp": stamp,
                   "score": _number(score), "inlier_fraction": _number(inlier_fraction),
                   "latency_ms": _number(latency_ms), "step_ms": _number(step_ms), "wait_ms": _number(wait_ms),
                   **counts, "last_error": error}
@@ -161,19 +182,20 @@ class Server:
         self.session, self.config, self.info = session, config, info
         self.prefix = config.service.prefix
         warm = warm_up_scan(warm_up_points, config) if warm_up_points is not None else None
+        ground = ground_map(warm_up_points, config) if warm_up_points is not None else None
         n = config.service.processes
         if n:
             t0 = time.perf_counter()
             if warm is not None:  # compiles (or loads) the kernels once, here, before the children load them
                 log.info("warmed up in %.1f s", warm_up(field, config, *warm))
-            self.lanes = [TrackerProcess(k, field, config, warm) for k in range(n)]
+            self.lanes = [TrackerProcess(k, field, config, warm, ground) for k in range(n)]
             for lane in self.lanes:
                 lane.ready()
             workers = list(range(n))
             log.info("%d tracker processes (pids %s) ready in %.1f s", n, ", ".join(str(p.pid) for p in self.lanes),
                      time.perf_counter() - t0)
         else:
-            self.lanes = [LocalTracks(field, config)]
+            self.lanes = [LocalTracks(field, config, ground)]
             workers = [0] * config.service.workers
             if warm is not None:
                 log.info("warmed up in %.1f s", self.lanes[0].warm_up(*warm))
@@ -192,7 +214,8 @@ class Server:
                           for topic in self.TOPICS]
         self._declared += [session.declare_queryable(f"{self.prefix}/map/info", self._reply_map_info),
                            session.declare_queryable(f"{self.prefix}/*/state", self._reply_state),
-                           session.declare_queryable(f"{self.prefix}/robots", self._reply_robots)]
+                           session.declare_queryable(f"{self.prefix}/robots", self._reply_robots),
+                           session.declare_queryable(f"{self.prefix}/*/relocalize", self._relocalize)]
 
     def __enter__(self) -> "Server":
         return self
@@ -289,6 +312,20 @@ class Server:
         if not replied and "*" not in str(query.key_expr):
             query.reply_err(encode_json({"code": "ROBOT_UNKNOWN", "message": f"{query.key_expr}: no status yet"}))
 
+    def _relocalize(self, query: zenoh.Query) -> None:
+        """Hand a relocalise request to the robot's lane (replied there, after the robot's earlier inputs)."""
+        robot_id = str(query.key_expr).split("/")[-2]
+        with self.lock:
+            robot = self.robots.get(robot_id)
+            if robot is not None:
+                robot.offer("relocalize", query, time.monotonic())
+                if not robot.scheduled:
+                    robot.scheduled = True
+                    self._ready[robot.lane].append(robot)
+                    self._ready_cond[robot.lane].notify()
+        if robot is None:
+            query.reply_err(encode_json({"code": "ROBOT_UNKNOWN", "message": f"{query.key_expr}: no such robot"}))
+
     def _reply_robots(self, query: zenoh.Query) -> None:
         with self.lock:
             robots = sorted(self.robots)
@@ -324,7 +361,7 @@ def serve(map_file: Path, config: Config, zconfig: zenoh.Config, echo: Callable[
             mode = json.loads(zconfig.get_json("mode"))
             echo(f"fieldloc service ({mode}) listening on {', '.join(endpoints(zconfig, 'listen')) or 'nothing'}"
                  f"{'; connecting to ' + ', '.join(endpoints(zconfig, 'connect')) if endpoints(zconfig, 'connect') else ''}"
-                 f"; keys {config.service.prefix}/<robot>/{{scan,initialpose,landmarks,pose,status,state}}")
+                 f"; keys {config.service.prefix}/<robot>/{{scan,initialpose,landmarks,pose,status,state,relocalize}}")
             while not stop.wait(0.5):
                 pass
             echo("stopping: finishing the inputs in hand")

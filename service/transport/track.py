@@ -14,8 +14,11 @@ from fieldloc.landmarks.observations import parse_landmark_message
 from fieldloc.matching.config import Config
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.field import LikelihoodField
+from fieldloc.matching.ground import GroundMap
 from fieldloc.matching.localizer import WAITING_FOR_POSE
-from fieldloc.matching.se3 import inverse, pose_from_xyzrpy
+from fieldloc.matching.recovery import Recovery
+from fieldloc.matching.relocalizer import Relocalizer
+from fieldloc.matching.se3 import inverse, pose_from_xyzrpy, xyzrpy
 from fieldloc.service.transport.codecs import (
     covariance_from_ros,
     covariance_to_ros,
@@ -33,9 +36,11 @@ COMPILE_NOTICE_S = 3.0  # a warm-up with cached kernels takes about 1 s on 2 cor
 
 @dataclass
 class Outcome:
-    """What one input gave: the state after it, the stamp it answers (None when it has none), and either an
-    error {"code", "message"} or, for a processed scan, the encoded pose and the match's figures."""
+    """What one input gave: the state after it and its reason, the stamp it answers (None when it has none), and
+    either an error {"code", "message"} or, for a processed scan, the encoded pose (None while relocalising has no
+    candidate) and the match's figures; for a relocalise request, its `reply`."""
     state: str
+    reason: str = ""
     stamp: float | None = None
     error: dict | None = None
     pose: bytes | None = None
@@ -43,6 +48,7 @@ class Outcome:
     inlier_fraction: float | None = None
     step_ms: float | None = None
     landmarks_rejected: dict = field(default_factory=dict)
+    reply: dict | None = None
 
 
 def lidar_to_base(T_map_lidar: np.ndarray, cov_lidar: np.ndarray,
@@ -60,22 +66,28 @@ def base_lidar(config: Config) -> np.ndarray:
 
 
 class Track:
-    """A robot's tracker (made by landmarks.make_localizer from the config) and the stamp of its last scan."""
+    """A robot's tracker (made by landmarks.make_localizer from the config, inside the recovery state machine, which
+    relocalises it when the map has a ground map), the stamp and points of its last scan."""
 
-    def __init__(self, robot: str, field: LikelihoodField, config: Config):
+    def __init__(self, robot: str, field: LikelihoodField, config: Config, ground: GroundMap | None = None):
         self.robot, self.config = robot, config
-        self.tracker = make_localizer(field, config)
+        relocalizer = Relocalizer(field, ground, config) if ground is not None else None
+        self.tracker = Recovery(make_localizer(field, config), relocalizer, config)
         self.T_base_lidar = base_lidar(config)
         self._last_stamp: float | None = None
+        self._last_scan = None  # the last decoded scan, for a relocalise request
 
     def handle(self, kind: str, payload: bytes) -> Outcome:
-        """Process one input ("scan", "initialpose" or "landmarks"); every failure is an Outcome with an error."""
+        """Process one input ("scan", "initialpose", "landmarks" or "relocalize"); every failure is an Outcome
+        with an error."""
         name = f"{self.robot}/{kind}"
         try:
             if kind == "scan":
                 return self._scan(payload, name)
             if kind == "initialpose":
                 return self._initial_pose(payload, name)
+            if kind == "relocalize":
+                return self._relocalize(name)
             return self._landmarks(payload, name)
         except FieldlocError as e:
             return self.failed(e)
@@ -84,7 +96,7 @@ class Track:
             return self.failed(FieldlocError("INTERNAL_ERROR", f"{name}: {type(e).__name__}: {e}"))
 
     def failed(self, error: FieldlocError, stamp: float | None = None) -> Outcome:
-        return Outcome(self.tracker.state, stamp, {"code": error.code, "message": error.message})
+        return Outcome(self.tracker.state, self.tracker.reason, stamp, {"code": error.code, "message": error.message})
 
     def _scan(self, payload: bytes, name: str) -> Outcome:
         scan = decode_scan(payload, name, self.config.preprocess.max_points)
@@ -94,16 +106,34 @@ class Track:
                 raise FieldlocError("STAMP_BACKWARDS", f"{name}: stamp {stamp:.9f} s is not after "
                                                        f"{self._last_stamp:.9f} s")
             self._last_stamp = stamp
-            if self.tracker.state == WAITING_FOR_POSE:
+            self._last_scan = scan
+            if self.tracker.state == WAITING_FOR_POSE and not self.tracker.relocalises:
                 raise FieldlocError("NO_INITIAL_POSE", f"{name}: no initial pose yet; publish one to "
                                                        f"{key(self.config.service.prefix, self.robot, 'initialpose')}")
             est = self.tracker.step(scan.points, name=name, stamp=stamp, times=scan.times)
         except FieldlocError as e:  # answered with the scan's stamp, so the robot knows which scan failed
             return self.failed(e, stamp)
+        if est is None:  # relocalising, no candidate yet: a status without a pose
+            return Outcome(self.tracker.state, self.tracker.reason, stamp)
         T_map_base, cov_base = lidar_to_base(est.T_map_lidar, est.covariance, self.T_base_lidar)
         pose = encode_pose(T_map_base, covariance_to_ros(T_map_base[:3, :3], cov_base), (scan.sec, scan.nanosec))
-        return Outcome(self.tracker.state, stamp, pose=pose, score=est.match.score,
+        return Outcome(self.tracker.state, self.tracker.reason, stamp, pose=pose, score=est.match.score,
                        inlier_fraction=est.match.inlier_fraction, step_ms=est.step_ms)
+
+    def _relocalize(self, name: str) -> Outcome:
+        """Relocalise on the last scan (map-wide); the reply says the state after it and, when a candidate was
+        found, its pose T_map_base (x y z m, roll pitch yaw deg) and match figures."""
+        if self._last_scan is None:
+            raise FieldlocError("NO_SCAN", f"{name}: no scan from this robot yet to relocalise on")
+        self.tracker.relocalize(None, "relocalise requested")
+        scan = self._last_scan
+        est = self.tracker.step(scan.points, name=name, stamp=scan.stamp, times=scan.times)
+        reply = {"robot": self.robot, "state": self.tracker.state, "reason": self.tracker.reason, "candidate": None}
+        if est is not None:
+            T_map_base = est.T_map_lidar @ inverse(self.T_base_lidar)
+            reply["candidate"] = {"pose": xyzrpy(T_map_base), "score": est.match.score,
+                                  "inlier_fraction": est.match.inlier_fraction}
+        return Outcome(self.tracker.state, self.tracker.reason, scan.stamp, reply=reply)
 
     def _initial_pose(self, payload: bytes, name: str) -> Outcome:
         pose = decode_pose(payload, name)
@@ -113,13 +143,14 @@ class Track:
         T_map_lidar, cov_lidar = lidar_to_base(pose.T, cov_base, inverse(self.T_base_lidar))
         self.tracker.reset(T_map_lidar, cov_lidar)
         self._last_stamp = None  # a new run may replay earlier stamps
-        return Outcome(self.tracker.state, pose.stamp)
+        return Outcome(self.tracker.state, self.tracker.reason, pose.stamp)
 
     def _landmarks(self, payload: bytes, name: str) -> Outcome:
         message = parse_landmark_message(decode_json(payload, "LANDMARKS_INVALID", name), name)
         if not hasattr(self.tracker, "add_landmarks"):
             raise FieldlocError("LANDMARKS_UNUSED", f"{name}: landmarks need the fused tracker (config fusion)")
-        return Outcome(self.tracker.state, landmarks_rejected=dict(self.tracker.add_landmarks(message)))
+        return Outcome(self.tracker.state, self.tracker.reason,
+                       landmarks_rejected=dict(self.tracker.add_landmarks(message)))
 
 
 def warm_up_scan(points_map: np.ndarray, config: Config) -> tuple[np.ndarray, np.ndarray]:

@@ -13,6 +13,7 @@ import numpy as np
 from fieldloc.matching.config import Config
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.field import LikelihoodField
+from fieldloc.matching.ground import GroundMap
 from fieldloc.matching.localizer import WAITING_FOR_POSE
 from fieldloc.service.transport.track import Outcome, Track, warm_up
 
@@ -22,14 +23,14 @@ log = logging.getLogger("fieldloc")
 class LocalTracks:
     """The tracks of this process, one per robot, made on the robot's first input."""
 
-    def __init__(self, field: LikelihoodField, config: Config):
-        self.field, self.config = field, config
+    def __init__(self, field: LikelihoodField, config: Config, ground: GroundMap | None = None):
+        self.field, self.config, self.ground = field, config, ground
         self._tracks: dict[str, Track] = {}
 
     def handle(self, robot: str, kind: str, payload: bytes) -> Outcome:
         track = self._tracks.get(robot)
         if track is None:
-            track = self._tracks[robot] = Track(robot, self.field, self.config)
+            track = self._tracks[robot] = Track(robot, self.field, self.config, self.ground)
         return track.handle(kind, payload)
 
     def warm_up(self, T: np.ndarray, scan: np.ndarray) -> float:
@@ -40,12 +41,12 @@ class LocalTracks:
 
 
 def _child(conn, config: dict) -> None:
-    """A tracker process: receive the field and the warm-up scan, then answer (robot, kind, shared memory block,
+    """A tracker process: receive the field, the ground map and the warm-up scan, then answer (robot, kind, shared memory block,
     payload size) until None."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the service stops its children itself, after its last inputs
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(processName)s %(message)s")
-    field, T, scan = conn.recv()
-    tracks = LocalTracks(field, Config.model_validate(config))
+    field, ground, T, scan = conn.recv()
+    tracks = LocalTracks(field, Config.model_validate(config), ground)
     conn.send(tracks.warm_up(T, scan) if scan is not None else 0.0)
     shm = None
     while True:
@@ -74,8 +75,8 @@ class TrackerProcess:
     _context = multiprocessing.get_context("spawn")  # numba's, open3d's and zenoh's threads do not survive fork
 
     def __init__(self, index: int, field: LikelihoodField, config: Config,
-                 warm: tuple[np.ndarray, np.ndarray] | None):
-        self.index, self.field, self.config, self.warm = index, field, config, warm
+                 warm: tuple[np.ndarray, np.ndarray] | None, ground: GroundMap | None = None):
+        self.index, self.field, self.config, self.warm, self.ground = index, field, config, warm, ground
         self._shm: SharedMemory | None = None
         self._start()
 
@@ -86,7 +87,7 @@ class TrackerProcess:
         self._proc.start()
         child.close()
         T, scan = self.warm if self.warm is not None else (None, None)
-        self._conn.send((self.field, T, scan))
+        self._conn.send((self.field, self.ground, T, scan))
 
     def ready(self, timeout: float = 600.0) -> float:
         """Wait until the child has the field and has warmed up; returns its warm-up seconds."""

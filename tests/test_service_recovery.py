@@ -1,0 +1,61 @@
+"""Relocalisation over the service (real Zenoh sessions on 127.0.0.1): a robot that sends scans with no initial
+pose is relocalised, a kidnapped robot goes LOST, RELOCALISING and back to TRACKING with the reasons in its status
+stream and no wrong pose published as TRACKING; the relocalize queryable and its errors."""
+
+from contextlib import contextmanager
+
+from test_service import Raw, wait_for
+
+from fieldloc.matching.config import Config
+from fieldloc.matching.se3 import pose_error
+from fieldloc.service.transport.client import Client
+from fieldloc.service.transport.codecs import decode_pose
+from fieldloc.service.transport.server import Server, map_info
+from fieldloc.service.transport.session import free_port, open_session, zenoh_config
+
+
+@contextmanager
+def service(points, field):
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    with open_session(zenoh_config("peer", listen=[endpoint])) as session, \
+            Server(session, field, Config(), map_info(points, field), points):
+        yield endpoint
+
+
+def test_relocalised_with_no_prior_and_after_a_kidnap(sim_street):
+    ds, points, field, _ = sim_street
+    with service(points, field) as endpoint, Client(endpoint, robot="r") as client, \
+            Raw(endpoint, "fieldloc/r/*") as raw:
+        raw.ready()
+        client.wait_for_service()
+        statuses = []
+        client.on_status(statuses.append)
+        stream = list(range(1, 21, 2)) + list(range(39, 21, -2))  # then a 40 m kidnap, driving back
+        for k, i in enumerate(stream):
+            n = len(statuses)
+            client.publish_scan(ds.scan(i), 1.0 + 0.2 * k)
+            wait_for(lambda: len(statuses) > n, timeout=60)
+        truth = {round(1.0 + 0.2 * k, 6): ds.poses[i] for k, i in enumerate(stream)}
+        poses = {round(p.stamp, 6): p for p in (decode_pose(b, "pose") for key, b in raw.samples
+                                                  if key == "fieldloc/r/pose")}
+        states = [s["state"] for s in statuses]
+        assert states[0] == "RELOCALISING" and statuses[0]["reason"] == "scan without an initial pose"
+        changes = [(a["state"], b["state"], b["reason"]) for a, b in zip(statuses, statuses[1:])
+                   if a["state"] != b["state"]]
+        assert [c[:2] for c in changes] == [("RELOCALISING", "TRACKING"), ("TRACKING", "LOST"),
+                                            ("LOST", "RELOCALISING"), ("RELOCALISING", "TRACKING")], changes
+        assert changes[0][2] == "candidate confirmed" and changes[2][2] == "2 scans lost in a row"
+        tracking = [s for s in statuses if s["state"] == "TRACKING"]
+        assert statuses[-1]["state"] == "TRACKING" and len(tracking) >= 4
+        for s in tracking:  # every TRACKING status has its pose, and none is wrong
+            meters, degrees = pose_error(truth[round(s["stamp"], 6)], poses[round(s["stamp"], 6)].T)
+            assert meters < 1.0 and degrees < 5.0, s
+        assert all(s["last_error"] is None for s in statuses)
+
+        reply = client.relocalize("r")
+        assert reply["robot"] == "r" and reply["state"] in ("RELOCALISING", "TRACKING")
+        assert reply["candidate"] is None or len(reply["candidate"]["pose"]) == 6
+        assert client.relocalize("ghost")["code"] == "ROBOT_UNKNOWN"
+        client.set_initial_pose(ds.poses[1], robot="q")
+        wait_for(lambda: client.robots() == ["q", "r"])
+        assert client.relocalize("q")["code"] == "NO_SCAN"
