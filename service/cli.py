@@ -338,6 +338,24 @@ def replay(dataset: Path, connect: list[str] = typer.Option(["tcp/127.0.0.1:7447
         atomic_write_text(json_out, json.dumps(result, indent=2) + "\n")
 
 
+@app.command("bench-global")
+def bench_global(dataset: Path = typer.Argument(..., metavar="DATASET", help="A KITTI-like folder with poses.txt."),
+                 json_out: Optional[Path] = typer.Option(None, "--json", help="Write the results as JSON."),
+                 limit: Optional[int] = typer.Option(None, min=1, help="Only the first N starts of (a)."),
+                 config: Optional[Path] = ConfigOption):
+    """Global localisation and kidnap recovery, the map from the even scans: (a) every 5th odd scan with no prior,
+    branch and bound on that scan and MCL from there on; (b) tracking the odd scans with three kidnaps of about
+    100 m: scans to recover and wrong poses published as TRACKING.
+
+    Example: fieldloc bench-global ../shared/data/kitti00-keyframes --json bench-global.json
+    """
+    from fieldloc.service.bench.relocalization import format_table, run_bench_global
+
+    result = run_bench_global(dataset, load_config(config), limit=limit)
+    typer.echo(format_table(result))
+    _write_bench_json(json_out, result)
+
+
 @app.command("bench-service")
 def bench_service(dataset: Optional[Path] = typer.Option(None, help="Default: $FIELDLOC_DATA/kitti00-keyframes."),
                   robots: int = typer.Option(4, min=1, help="Robots of the multi run."),

@@ -56,7 +56,7 @@ def test_a_simulated_dataset_shows_the_simulate_command_that_made_it(tmp_path):
 @pytest.mark.parametrize("content, message", [
     ("not json", "not JSON"),
     ('{"methods": {}}', "not a bench JSON with its command and machine"),
-    (json.dumps({"command": "x", "machine": MACHINE, "other": 1}), "neither a bench"),
+    (json.dumps({"command": "x", "machine": MACHINE, "other": 1}), "not a bench, bench-landmarks"),
 ])
 def test_bad_input_is_one_line_and_writes_nothing(tmp_path, content, message):
     (tmp_path / "in.json").write_text(content)

@@ -116,7 +116,7 @@ def run_kidnap(ds, odd: list[int], scans: dict, field_: LikelihoodField, ground:
 
 
 def run_bench_global(dataset, config: Config, search_factory=None, progress: bool = True,
-                     limit: int | None = None, kidnap: bool = True) -> dict:
+                     limit: int | None = None) -> dict:
     """The bench-global JSON (SPEC shape, plus `dataset`, `starts`, `simulated` and the per-kidnap figures);
     `search_factory(field, ground, config)` makes the branch-and-bound search (None: MCL only, no `bnb` entry)."""
     ds = open_dataset(dataset)
@@ -141,8 +141,7 @@ def run_bench_global(dataset, config: Config, search_factory=None, progress: boo
         result["global"]["bnb"] = {"success_rate": float(np.mean(ok)), "median_s": float(np.median(secs)),
                                    "p95_s": float(np.percentile(secs, 95))}
     result["global"]["mcl"] = run_mcl(ds, odd, scans, field_, ground, config, starts, progress)
-    if kidnap:
-        result["kidnap"] = run_kidnap(ds, odd, scans, field_, ground, config, search, progress)
+    result["kidnap"] = run_kidnap(ds, odd, scans, field_, ground, config, search, progress)
     return result
 
 

@@ -57,10 +57,10 @@ def _load(path: Path) -> dict:
 
 
 def _kind(result: dict, path: Path) -> str:
-    for kind, key in (("matching", "methods"), ("landmarks", "robot"), ("service", "single")):
+    for kind, key in (("matching", "methods"), ("landmarks", "robot"), ("service", "single"), ("global", "kidnap")):
         if key in result:
             return kind
-    raise FieldlocError("REPORT_INVALID", f"{path}: neither a bench, a bench-landmarks nor a bench-service JSON")
+    raise FieldlocError("REPORT_INVALID", f"{path}: not a bench, bench-landmarks, bench-service or bench-global JSON")
 
 
 def _num(v, fmt: str, scale: float = 1.0, unit: str = "") -> str:
@@ -204,6 +204,24 @@ def _service_section(result: dict) -> list[str]:
             "step the service measured ([service.md](service.md)).", ""]
 
 
+def _global_section(results: list[dict]) -> list[str]:
+    lines = ["## Global localisation and kidnapping", "", "```sh"]
+    for r in results:
+        lines += ([_simulate_command(r)] if r.get("simulated") else []) + [r["command"]]
+    lines += ["```", "", f"Machine: {_machine_line(results[0]['machine'])}.", "",
+              "| data | branch and bound: success, median / p95 s | MCL: success, median scans to confirm | "
+              "kidnaps recovered, median scans (s) | wrong poses as TRACKING |", "| --- | --- | --- | --- | --- |"]
+    for r in results:
+        b, m, k = r["global"].get("bnb"), r["global"]["mcl"], r["kidnap"]
+        bnb = "-" if b is None else f"{_pct(b['success_rate'])}, {b['median_s']:.2f} / {b['p95_s']:.2f} s"
+        lines.append(f"| {_label(r)} | {bnb} | {_pct(m['success_rate'])}, {_num(m['median_scans'], '.0f')} | "
+                     f"{k['recovered']} of {k['kidnaps']}, {_num(k['median_scans_to_recover'], '.0f')} "
+                     f"({_num(k['median_s_to_recover'], '.1f', unit=' s')}) | {k['false_tracking']} |")
+    return lines + ["", f"Starts: every 5th odd scan with no prior; success within 0.5 m and 2 deg. Kidnaps: at a "
+                    "quarter, a half and three quarters of the odd scans the stream continues about 100 m away "
+                    "([matching.md](matching.md), \"Lost and found\").", ""]
+
+
 PROTOCOL = f"""\
 `fieldloc bench DATASET` builds the map from the even scans and registers each odd scan (the queries) in two
 ways: P1 from its ground truth perturbed by the protocol's seeded draw (`--hard`: x, y and yaw four times as
@@ -221,7 +239,7 @@ def build(paths: list[Path]) -> tuple[str, str]:
     if not paths:
         raise FieldlocError("REPORT_INVALID", "no bench JSON files given")
     matching: dict[str, _Matching] = {}
-    landmarks, service = [], []
+    landmarks, service, global_ = [], [], []
     for path in paths:
         result = _load(path)
         kind = _kind(result, path)
@@ -232,6 +250,10 @@ def build(paths: list[Path]) -> tuple[str, str]:
             if any(r["robot"] == result["robot"] for r in landmarks):
                 raise FieldlocError("REPORT_INVALID", f"{path}: a second bench-landmarks of robot {result['robot']}")
             landmarks.append(result)
+        elif kind == "global":
+            if any(r["dataset"] == result["dataset"] for r in global_):
+                raise FieldlocError("REPORT_INVALID", f"{path}: a second bench-global of {result['dataset']}")
+            global_.append(result)
         else:
             if service:
                 raise FieldlocError("REPORT_INVALID", f"{path}: a second bench-service JSON")
@@ -248,10 +270,13 @@ def build(paths: list[Path]) -> tuple[str, str]:
         doc += _landmarks_section(landmarks)
     if service:
         doc += _service_section(service[0])
-    return "\n".join(doc).rstrip() + "\n", _readme_block(groups, landmarks, service)
+    global_.sort(key=lambda r: (r.get("simulated") is not None, _label(r)))
+    if global_:
+        doc += _global_section(global_)
+    return "\n".join(doc).rstrip() + "\n", _readme_block(groups, landmarks, service, global_)
 
 
-def _readme_block(groups: list[_Matching], landmarks: list[dict], service: list[dict]) -> str:
+def _readme_block(groups: list[_Matching], landmarks: list[dict], service: list[dict], global_: list[dict]) -> str:
     lines = [README_BEGIN,
              "| data | method | P1 success | P1 median error | P1 ms | `--hard` | P2 ATE RMSE | P2 NEES |",
              "| --- | --- | --- | --- | --- | --- | --- | --- |"]
@@ -278,6 +303,13 @@ def _readme_block(groups: list[_Matching], landmarks: list[dict], service: list[
         lines.append(f"Service (`fieldloc bench-service`): one robot at 10 Hz answered {s['answered']} of "
                      f"{s['scans_sent']} scans, latency p50 {s['latency_p50_ms']:.0f} ms; {m['robots']} robots at "
                      f"{m['rate_hz']:g} Hz dropped {_pct(m['drop_rate'])}.")
+    for r in global_:
+        b, m, k = r["global"].get("bnb"), r["global"]["mcl"], r["kidnap"]
+        bnb = "" if b is None else f"branch and bound {_pct(b['success_rate'])} in {b['median_s']:.2f} s (median), "
+        lines.append(f"Global localisation on {_label(r)} (`fieldloc bench-global`): {bnb}MCL {_pct(m['success_rate'])} "
+                     f"in {_num(m['median_scans'], '.0f')} scans; {k['recovered']} of {k['kidnaps']} kidnaps recovered "
+                     f"in {_num(k['median_scans_to_recover'], '.0f')} scans (median), {k['false_tracking']} wrong poses "
+                     "published as TRACKING.")
     if groups:
         lines.append(f"Machine: {_machine_line(groups[0].first['machine'])}.")
     return "\n".join(lines + [README_END])
