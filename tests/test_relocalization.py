@@ -112,3 +112,25 @@ def test_without_initial_pose_or_ground(street):
     with pytest.raises(FieldlocError) as e:
         Recovery(Localizer(field, CONFIG), None, CONFIG).relocalize()
     assert e.value.code == "RELOCALISE_UNAVAILABLE"
+
+
+def test_lost_for_one_scan_comes_back_and_an_initial_pose_ends_a_relocalisation(street):
+    ds, field, ground = street
+    recovery = Recovery(Localizer(field, CONFIG), Relocalizer(field, ground, CONFIG), CONFIG)
+    recovery.reset(ds.poses[1])
+    recovery.step(ds.scan(1), name="1", stamp=0.0)
+    rng = np.random.default_rng(0)
+    scan = ds.scan(3)
+    clutter = rng.uniform(-30.0, 30.0, (2 * len(scan), 3))  # points where the map has nothing: inliers fall
+    est = recovery.step(np.concatenate([scan, clutter]), name="3", stamp=0.2)
+    assert recovery.state == LOST and recovery.reason.startswith("inlier fraction")
+    assert pose_error(ds.poses[3], est.T_map_lidar)[0] < 0.2  # the pose itself is fine: the next scan passes
+    recovery.step(ds.scan(5), name="5", stamp=0.4)
+    assert recovery.state == TRACKING
+    recovery.relocalize(reason="asked")
+    assert recovery.state == RELOCALISING
+    recovery.reset(ds.poses[7])
+    assert recovery.state == TRACKING and recovery.reason == "initial pose"
+    assert [(t.before, t.after) for t in recovery.transitions] == [
+        (WAITING_FOR_POSE, TRACKING), (TRACKING, LOST), (LOST, TRACKING), (TRACKING, RELOCALISING),
+        (RELOCALISING, TRACKING)]
