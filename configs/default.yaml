@@ -81,7 +81,8 @@ mcl:                      # Monte Carlo localisation (relocalisation over severa
   bin_xy_m: 1.0           # m, KLD-sampling's histogram bins in x and y
   bin_yaw_deg: 10.0       # deg, ... and in yaw
   points: 256             # scan points weighing the particles (every k-th of the matcher's query points)
-  likelihood_power: 0.05  # particles weigh p(z | x)^this: the endpoints are not independent (see the match covariance)
+  likelihood_power: 0.2   # particles weigh p(z | x)^this, the endpoints not being independent (bench-global, MCL only, KITTI / sim:
+                          # 0.05: 95% / 90% in 8 / 7 scans; 0.1: 100% in 5; 0.2: 100% / 100% in 3.5 / 2; 0.4: 100% in 3 / 2)
   mode_xy_m: 3.0          # m, the particles' main mode: those within this of the likeliest particle ...
   mode_yaw_deg: 15.0      # deg, ... and within this of its yaw (the matcher's basin: --hard's 4 m and 20 deg)
   converged_mass: 0.8     # MCL has a candidate when its main mode holds this share of the weight (a second place

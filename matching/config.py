@@ -121,7 +121,7 @@ class MclConfig(_Section):
     bin_xy_m: float = Field(1.0, gt=0.0)  # KLD-sampling's histogram bins
     bin_yaw_deg: float = Field(10.0, gt=0.0)
     points: int = Field(256, ge=1)  # scan points (every k-th of the matcher's query points) that weigh particles
-    likelihood_power: float = Field(0.05, gt=0.0, le=1.0)  # log-likelihood tempering (correlated endpoints)
+    likelihood_power: float = Field(0.2, gt=0.0, le=1.0)  # log-likelihood tempering (correlated endpoints)
     mode_xy_m: float = Field(3.0, gt=0.0)  # the main mode: particles this near the likeliest one
     mode_yaw_deg: float = Field(15.0, gt=0.0)
     converged_mass: float = Field(0.8, gt=0.0, le=1.0)  # converged when the main mode holds this share of the weight

@@ -63,6 +63,7 @@ class ParticleFilter:
         self.rng = np.random.default_rng(seed)
         self.particles = np.empty((0, 3))
         self.log_weights = np.empty(0)
+        self._mode = np.zeros(0, dtype=bool)  # the particles of the last summary's main mode
 
     def start(self, near: np.ndarray | None = None, radius: float = 0.0) -> None:
         """Particles over every free cell (uniform in position and yaw), or, given the pose `near` (4x4), over the
@@ -139,12 +140,20 @@ class ParticleFilter:
             self.weigh(np.ascontiguousarray(points_lidar, dtype=np.float64), R_level, height)
         return self.summary()
 
+    def reject_mode(self) -> None:
+        """The main mode of the last summary is not the place (its refined match failed the checks): its particles
+        lose their weight (all of them lost: a fresh start over the map)."""
+        self.log_weights[self._mode] = -np.inf
+        if not np.isfinite(self.log_weights).any():
+            self.start()
+
     def summary(self) -> ParticleSummary:
         w = np.exp(self.log_weights - self.log_weights.max())
         w /= w.sum()
         best = self.particles[np.argmax(w)]
         near = ((np.hypot(*(self.particles[:, :2] - best[:2]).T) < self.mcl.mode_xy_m)
                 & (np.abs(normalize_angle(self.particles[:, 2] - best[2])) < math.radians(self.mcl.mode_yaw_deg)))
+        self._mode = near
         p, w_mode = self.particles[near], w[near]
         mass = float(w_mode.sum())
         w_mode = w_mode / mass

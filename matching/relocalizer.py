@@ -66,10 +66,10 @@ class Relocalizer:
         s = self.summary
         if s.mass >= c.mcl.converged_mass:
             T = pose_on_ground(self.ground, s.mean[0], s.mean[1], s.mean[2], R_level, height)
-            if not np.isnan(T).any():
-                candidate = self._refine(query, counts, T, "mcl")
-                if candidate is not None:
-                    return candidate
+            candidate = None if np.isnan(T).any() else self._refine(query, counts, T, "mcl")
+            if candidate is not None:
+                return candidate
+            self.filter.reject_mode()  # the matcher, from the mode, finds no fit: another place takes over
         if self.search is not None:  # near the last good pose first (on the first scan), then map-wide
             areas = [(self.near, c.recovery.near_radius_m)] if self.near is not None and self.scans == 1 else []
             for near, radius in areas + [(None, None)]:

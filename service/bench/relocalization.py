@@ -30,12 +30,14 @@ MCL_MAX_SCANS = 40  # an MCL start not confirmed within this many scans has fail
 
 def kidnap_stream(positions: np.ndarray) -> tuple[list[int], list[int]]:
     """(stream, kidnaps): indices into the odd scans' positions (n, 3) in the order fed, and the stream positions
-    where a kidnap lands. Four quarters: each kidnap continues from the scan nearest to KIDNAP_M away."""
+    where a kidnap lands. Four quarters: each kidnap continues from the scan nearest to KIDNAP_M away, onwards, or
+    backwards where the drive ends before the quarter does."""
     n = len(positions)
     stream, kidnaps, k = [], [], 0
     for quarter in range(4):
         length = n // 4 if quarter < 3 else n - 3 * (n // 4)
-        stream += [min(k + j, n - 1) for j in range(length)]
+        step = 1 if k + length <= n else -1  # near the end of the drive, it drives back
+        stream += [k + step * j for j in range(length)]
         if quarter < 3:
             here = positions[stream[-1]]
             d = np.linalg.norm(positions - here, axis=1)
@@ -63,7 +65,7 @@ def run_mcl(ds, odd: list[int], scans: dict, field_: LikelihoodField, ground: Gr
             starts: list[int], progress: bool) -> dict:
     """MCL from particles over the whole map at each start, fed the odd scans from there on (wrapping) through the
     recovery state machine: scans until TRACKING (its candidate confirmed), and whether that pose is right."""
-    outcomes, counts = [], []
+    outcomes, counts, per_start = [], [], []
     for s in tqdm(starts, desc="MCL", disable=not progress):
         recovery = Recovery(Localizer(field_, config), Relocalizer(field_, ground, config), config)
         first = odd.index(s)
@@ -77,8 +79,9 @@ def run_mcl(ds, odd: list[int], scans: dict, field_: LikelihoodField, ground: Gr
         outcomes.append(done is not None and done[1])
         if done is not None:
             counts.append(done[0])
+        per_start.append({"scan": s, "scans": None if done is None else done[0], "success": outcomes[-1]})
     return {"success_rate": float(np.mean(outcomes)), "median_scans": float(np.median(counts)) if counts else None,
-            "confirmed": len(counts), "starts": len(starts)}
+            "confirmed": len(counts), "starts": len(starts), "per_start": per_start}
 
 
 def run_kidnap(ds, odd: list[int], scans: dict, field_: LikelihoodField, ground: GroundMap, config: Config,
@@ -86,8 +89,7 @@ def run_kidnap(ds, odd: list[int], scans: dict, field_: LikelihoodField, ground:
     """Track the kidnap stream from the ground truth of its first scan: per kidnap the scans and seconds until the
     state is TRACKING again within SUCCESS_M / SUCCESS_DEG, and every TRACKING pose farther off than WRONG_M /
     WRONG_DEG over the whole stream (false tracking)."""
-    positions = np.array([ds.poses[i][:3, 3] for i in odd])
-    stream, kidnaps = kidnap_stream(positions)
+    stream, kidnaps = kidnap_stream(np.array([ds.poses[i][:3, 3] for i in odd]))
     recovery = Recovery(Localizer(field_, config), Relocalizer(field_, ground, config, search), config)
     recovery.reset(ds.poses[odd[stream[0]]])
     gap = float(np.median(np.diff(ds.times[odd]))) if ds.times is not None else 0.1
@@ -123,6 +125,7 @@ def run_bench_global(dataset, config: Config, search_factory=None, progress: boo
     if ds.poses is None:
         raise FieldlocError("POSES_MISSING", f"{ds.root}: bench-global needs poses.txt (ground truth)")
     odd = list(range(1, len(ds), 2))
+    kidnap_stream(np.array([ds.poses[i][:3, 3] for i in odd]))  # a dataset too small for it fails before the work
     starts = odd[::5][:limit] if limit else odd[::5]
     map_points, _, _ = bench_map(ds, progress)
     field_ = LikelihoodField.build(map_points, config.field)
