@@ -22,6 +22,17 @@ model:
   z_hit: 0.9              # weight of the hit (Gaussian) term of the endpoint model
   z_rand: 0.1             # weight of the uniform random-measurement term
   z_max: 80.0             # m, maximum range: readings at or beyond it are skipped; z_rand / z_max is its density
+  by_angle: []            # per angle of incidence, [{up_to_deg, sigma_hit, z_hit, z_rand}] from `fieldloc calibrate sensor --by-angle`: the finest level weighs a point by (sigma_hit / its bin's)^2; [] off
+beam:                     # the beam-based sensor model (matching/beam.py); weights z_hit + z_short + z_max + z_rand = 1
+  z_hit: 0.7              # weight of the hit term: a Gaussian around the ray-cast expected range
+  z_short: 0.1            # weight of the short term: an exponential over [0, expected range] (unexpected objects)
+  z_max: 0.1              # weight of the max-range term: a point mass at max_range (a reading at or beyond it)
+  z_rand: 0.1             # weight of the random term: uniform 1 / max_range over [0, max_range)
+  sigma_hit: 0.2          # m, standard deviation of the hit term
+  lambda_short: 0.1       # 1/m, rate of the short term's exponential
+  max_range: 80.0         # m, the sensor's maximum range (the book's z_max); a beam that hits nothing expects it
+  hit_threshold: 0.1      # m, ray casting: a beam hits the map where the finest level's distance falls below this (half its resolution)
+  by_angle: []            # per angle of incidence, [{up_to_deg, z_hit, z_short, z_max, z_rand, sigma_hit, lambda_short}] (calibrate sensor --by-angle); [] off
 matcher:
   query_voxel: 1.0        # m, the scan is voxel-downsampled to this before matching
   query_point: nearest    # a voxel's point: the scan point nearest its centroid (on the surface), or centroid

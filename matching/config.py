@@ -4,7 +4,7 @@ from pathlib import Path
 from typing import Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from .errors import FieldlocError
 
@@ -50,10 +50,55 @@ class FieldConfig(_Section):
         return levels
 
 
+class AngleBin(_Section):
+    """A model's parameters for beams whose angle of incidence (beam against the surface normal) is below
+    `up_to_deg` (and at or above the previous bin's)."""
+
+    up_to_deg: float = Field(gt=0.0, le=90.0)
+    sigma_hit: float = Field(gt=0.0)
+    z_hit: float = Field(ge=0.0)
+    z_rand: float = Field(ge=0.0)
+    z_short: float = Field(0.0, ge=0.0)  # beam model only
+    z_max: float = Field(0.0, ge=0.0)  # beam model only
+    lambda_short: float = Field(1.0, gt=0.0)  # beam model only
+
+
+def _ascending(bins: list[AngleBin]) -> list[AngleBin]:
+    if any(a.up_to_deg >= b.up_to_deg for a, b in zip(bins, bins[1:])):
+        raise ValueError("angle bins must be in ascending up_to_deg")
+    if bins and bins[-1].up_to_deg != 90.0:
+        raise ValueError("the last angle bin must end at 90 deg")
+    return bins
+
+
 class ModelConfig(_Section):
     z_hit: float = 0.9
     z_rand: float = 0.1
     z_max: float = 80.0
+    by_angle: list[AngleBin] = []  # non-empty: the matcher's finest level weighs each point by its bin's sigma_hit
+
+    _by_angle = field_validator("by_angle")(_ascending)
+
+
+class BeamConfig(_Section):
+    z_hit: float = Field(0.7, ge=0.0, le=1.0)
+    z_short: float = Field(0.1, ge=0.0, le=1.0)
+    z_max: float = Field(0.1, ge=0.0, le=1.0)
+    z_rand: float = Field(0.1, ge=0.0, le=1.0)
+    sigma_hit: float = Field(0.2, gt=0.0)
+    lambda_short: float = Field(0.1, gt=0.0)
+    max_range: float = Field(80.0, gt=0.0)
+    hit_threshold: float = Field(0.1, gt=0.0)
+    by_angle: list[AngleBin] = []
+
+    _by_angle = field_validator("by_angle")(_ascending)
+
+    @model_validator(mode="after")
+    def _weights_sum_to_one(self) -> "BeamConfig":
+        total = self.z_hit + self.z_short + self.z_max + self.z_rand
+        if abs(total - 1.0) > 1e-6:
+            raise ValueError(f"z_hit + z_short + z_max + z_rand must be 1, got {total:.6g}")
+        return self
 
 
 class MatcherConfig(_Section):
@@ -188,6 +233,7 @@ class Config(_Section):
     map: MapConfig = MapConfig()
     field: FieldConfig = FieldConfig()
     model: ModelConfig = ModelConfig()
+    beam: BeamConfig = BeamConfig()
     matcher: MatcherConfig = MatcherConfig()
     odometry: OdometryConfig = OdometryConfig()
     localizer: LocalizerConfig = LocalizerConfig()

@@ -1,0 +1,151 @@
+"""The beam-based sensor model (Probabilistic Robotics 6.3): each beam's range against the range expected by ray
+casting through the map, a mixture of p_hit, p_short, p_max and p_rand.
+
+Ray casting is sphere tracing through the likelihood field's finest level: the distance to the map is a step the
+beam can take without passing a surface, an unstored block reads as the truncation (a step of it), and the beam
+hits where the distance falls below `hit_threshold`; its range is then moved onto the local plane seen from a
+threshold back along the beam (distance over the cosine of the angle of incidence: exact on a plane; a grazing
+beam, cosine below 0.1, is left where it came within the threshold). A beam that hits nothing within max_range expects max_range.
+"""
+
+import math
+
+import numba as nb
+import numpy as np
+from scipy.special import ndtr
+
+from . import kernels
+from .config import BeamConfig
+from .field import FieldGrid
+
+_GRAZING_COS = 0.1  # below this cosine of incidence (84 deg) the hit is left where the threshold found it
+
+
+def ray_cast(origin_map: np.ndarray, direction_map: np.ndarray, grid: FieldGrid, max_range: float,
+             hit_threshold: float) -> tuple[float, float]:
+    """Expected range (m) of one beam from origin_map (3,) along the unit direction_map (3,), and the cosine of its
+    angle of incidence at the hit (0 for no hit, range max_range); plain Python over `grid.distance`."""
+    t = 0.0
+    while t < max_range:
+        d, g = grid.distance((origin_map + t * direction_map)[None])
+        d, g = float(d[0]), g[0]
+        if d < hit_threshold:
+            # the surface's plane from a point a threshold back (at the surface itself the gradient vanishes)
+            t_back = max(t - hit_threshold, 0.0)
+            d, g = grid.distance((origin_map + t_back * direction_map)[None])
+            d, g = float(d[0]), g[0]
+            norm = float(np.linalg.norm(g))
+            cos = -float(direction_map @ g) / norm if norm > 0.0 else 0.0
+            if cos > _GRAZING_COS:
+                t = t_back + d / cos
+            return min(t, max_range), max(cos, 0.0)
+        t += d
+    return max_range, 0.0
+
+
+@nb.njit(cache=True, fastmath=True)
+def _ray_cast(ox, oy, oz, ux, uy, uz, origin, inv_res, block_index, blocks, trunc, max_range, hit_threshold):
+    """ray_cast, compiled: (expected range, cosine of incidence)."""
+    t = 0.0
+    while t < max_range:
+        d, gx, gy, gz = kernels.trilinear(ox + t * ux, oy + t * uy, oz + t * uz, origin, inv_res, block_index,
+                                          blocks, trunc)
+        if d < hit_threshold:
+            t_back = max(t - hit_threshold, 0.0)
+            d, gx, gy, gz = kernels.trilinear(ox + t_back * ux, oy + t_back * uy, oz + t_back * uz, origin, inv_res,
+                                              block_index, blocks, trunc)
+            norm = math.sqrt(gx * gx + gy * gy + gz * gz)
+            cos = -(ux * gx + uy * gy + uz * gz) / norm if norm > 0.0 else 0.0
+            if cos > _GRAZING_COS:
+                t = t_back + d / cos
+            return min(t, max_range), max(cos, 0.0)
+        t += d
+    return max_range, 0.0
+
+
+@nb.njit(cache=True, parallel=True)
+def _expected_ranges(units_lidar, Rs, ts, origin, inv_res, block_index, blocks, trunc, max_range, hit_threshold):
+    K, N = Rs.shape[0], units_lidar.shape[0]
+    ranges = np.empty((K, N))
+    cosines = np.empty((K, N))
+    for j in nb.prange(K * N):
+        q, k = j // N, j % N
+        R = Rs[q]
+        lx, ly, lz = units_lidar[k, 0], units_lidar[k, 1], units_lidar[k, 2]
+        ranges[q, k], cosines[q, k] = _ray_cast(
+            ts[q, 0], ts[q, 1], ts[q, 2], R[0, 0] * lx + R[0, 1] * ly + R[0, 2] * lz,
+            R[1, 0] * lx + R[1, 1] * ly + R[1, 2] * lz, R[2, 0] * lx + R[2, 1] * ly + R[2, 2] * lz,
+            origin, inv_res, block_index, blocks, trunc, max_range, hit_threshold)
+    return ranges, cosines
+
+
+def expected_ranges(directions_lidar: np.ndarray, T_map_lidar: np.ndarray, grid: FieldGrid, max_range: float,
+                    hit_threshold: float) -> tuple[np.ndarray, np.ndarray]:
+    """Expected ranges (K, N) in m of beams along directions_lidar (N, 3, lidar frame, any length) from each of K
+    poses T_map_lidar (K, 4, 4), and the cosines (K, N) of their angles of incidence (0 where nothing is hit)."""
+    T = np.asarray(T_map_lidar, dtype=np.float64).reshape(-1, 4, 4)
+    u = np.asarray(directions_lidar, dtype=np.float64)
+    u = np.ascontiguousarray(u / np.linalg.norm(u, axis=1, keepdims=True))
+    return _expected_ranges(u, np.ascontiguousarray(T[:, :3, :3]), np.ascontiguousarray(T[:, :3, 3]), *grid.args(),
+                            max_range, hit_threshold)
+
+
+def _phi(x):
+    return 0.5 * (1.0 + math.erf(x / math.sqrt(2.0)))
+
+
+def beam_range_finder_model(z: np.ndarray, T_map_lidar: np.ndarray, grid: FieldGrid, z_hit: float, z_short: float,
+                            z_max: float, z_rand: float, sigma_hit: float, lambda_short: float, max_range: float,
+                            hit_threshold: float) -> float:
+    """The book's box (Table 6.1), one beam at a time: log-likelihood of the endpoints z (N, 3, lidar frame) at a
+    pose. The book's z_max is both the max-range weight (z_max here) and the maximum range (max_range here)."""
+    log_q = 0.0
+    R, t = T_map_lidar[:3, :3], T_map_lidar[:3, 3]
+    for z_k in np.asarray(z, dtype=np.float64):
+        r = float(np.linalg.norm(z_k))
+        z_star, _ = ray_cast(t, R @ (z_k / r), grid, max_range, hit_threshold)
+        p_hit = 0.0
+        if 0.0 <= r <= max_range:
+            eta = 1.0 / (_phi((max_range - z_star) / sigma_hit) - _phi(-z_star / sigma_hit))
+            p_hit = eta * math.exp(-0.5 * ((r - z_star) / sigma_hit) ** 2) / math.sqrt(2 * math.pi * sigma_hit**2)
+        p_short = 0.0
+        if 0.0 <= r <= z_star:
+            eta = 1.0 / (1.0 - math.exp(-lambda_short * z_star))
+            p_short = eta * lambda_short * math.exp(-lambda_short * r)
+        p_max = 1.0 if r >= max_range else 0.0
+        p_rand = 1.0 / max_range if 0.0 <= r < max_range else 0.0
+        log_q += math.log(z_hit * p_hit + z_short * p_short + z_max * p_max + z_rand * p_rand)
+    return log_q
+
+
+def beam_densities(r: np.ndarray, z_star: np.ndarray, sigma_hit, lambda_short, max_range: float) -> np.ndarray:
+    """The four terms' densities (..., 4): p_hit, p_short, p_max (1 at r >= max_range: a point mass), p_rand, of
+    measured ranges r against expected ranges z_star (same shape, m); sigma_hit and lambda_short broadcast."""
+    r, z_star = np.broadcast_arrays(np.asarray(r, dtype=np.float64), np.asarray(z_star, dtype=np.float64))
+    sigma = np.asarray(sigma_hit, dtype=np.float64)
+    lam = np.asarray(lambda_short, dtype=np.float64)
+    inside = (r >= 0.0) & (r <= max_range)
+    eta_hit = 1.0 / (ndtr((max_range - z_star) / sigma) - ndtr(-z_star / sigma))
+    p_hit = np.where(inside, eta_hit * np.exp(-0.5 * ((r - z_star) / sigma) ** 2) / np.sqrt(2 * np.pi * sigma**2), 0.0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        eta_short = 1.0 / -np.expm1(-lam * z_star)
+    p_short = np.where((r >= 0.0) & (r <= z_star), eta_short * lam * np.exp(-lam * r), 0.0)
+    p_max = (r >= max_range).astype(np.float64)
+    p_rand = np.where((r >= 0.0) & (r < max_range), 1.0 / max_range, 0.0)
+    return np.stack(np.broadcast_arrays(p_hit, p_short, p_max, p_rand), axis=-1)
+
+
+def beam_weights(beam: BeamConfig) -> np.ndarray:
+    """(z_hit, z_short, z_max, z_rand) of a beam config."""
+    return np.array([beam.z_hit, beam.z_short, beam.z_max, beam.z_rand])
+
+
+def beam_log_likelihoods(points_lidar: np.ndarray, T_map_lidar: np.ndarray, grid: FieldGrid,
+                         beam: BeamConfig) -> np.ndarray:
+    """Log-likelihood of one scan (N, 3, lidar frame) at each of K poses T_map_lidar (K, 4, 4) under the beam model
+    of `beam`: (K,). Ray casting compiled, the mixture in numpy."""
+    points = np.asarray(points_lidar, dtype=np.float64)
+    r = np.linalg.norm(points, axis=1)
+    z_star, _ = expected_ranges(points, T_map_lidar, grid, beam.max_range, beam.hit_threshold)
+    p = beam_densities(r[None], z_star, beam.sigma_hit, beam.lambda_short, beam.max_range) @ beam_weights(beam)
+    return np.log(p).sum(axis=1)
