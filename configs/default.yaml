@@ -31,7 +31,7 @@ beam:                     # the beam-based sensor model (matching/beam.py); weig
   sigma_hit: 0.2          # m, standard deviation of the hit term
   lambda_short: 0.1       # 1/m, rate of the short term's exponential
   max_range: 80.0         # m, the sensor's maximum range (the book's z_max); a beam that hits nothing expects it
-  hit_threshold: 0.1      # m, ray casting: a beam hits the map where the finest level's distance falls below this (half its resolution)
+  hit_threshold: 0.05     # m, ray casting: a beam hits the map where the finest level's distance falls below this (KITTI held-out log-likelihood per beam: -2.05 at 0.05, -2.44 at 0.1)
   by_angle: []            # per angle of incidence, [{up_to_deg, z_hit, z_short, z_max, z_rand, sigma_hit, lambda_short}] (calibrate sensor --by-angle); [] off
 matcher:
   query_voxel: 1.0        # m, the scan is voxel-downsampled to this before matching

@@ -2,10 +2,15 @@
 casting through the map, a mixture of p_hit, p_short, p_max and p_rand.
 
 Ray casting is sphere tracing through the likelihood field's finest level: the distance to the map is a step the
-beam can take without passing a surface, an unstored block reads as the truncation (a step of it), and the beam
-hits where the distance falls below `hit_threshold`; its range is then moved onto the local plane seen from a
-threshold back along the beam (distance over the cosine of the angle of incidence: exact on a plane; a grazing
-beam, cosine below 0.1, is left where it came within the threshold). A beam that hits nothing within max_range expects max_range.
+beam can take without passing a surface. A lookup reads the truncation where a cell has a corner with no surface
+within the truncation (an unstored block, or a node beyond the truncation): such a point is at least the
+truncation less a cell's diagonal from the map, and that is the step (stepping by the truncation passed through
+walls: on KITTI, with a 0.03 m threshold, 36% of the beams' expected ranges lay over 0.5 m beyond their
+readings). The beam hits where the distance falls below `hit_threshold`. From there it goes on while the distance falls, to within 1 mm
+(a beam passing a surface by stops where it is nearest to it), and is then moved onto the local plane seen from a
+threshold back along the beam (the distance over the cosine of the angle of incidence: exact on a plane; not for
+a grazing beam, cosine below 0.1). Without that refinement, ground beams (incidence 75-90 deg) stopped up to
+threshold / cos short: on KITTI the measured ranges had a heavy tail beyond the expected ones (docs/matching.md). A beam that hits nothing within max_range expects max_range.
 """
 
 import math
@@ -18,7 +23,9 @@ from . import kernels
 from .config import BeamConfig
 from .field import FieldGrid
 
-_GRAZING_COS = 0.1  # below this cosine of incidence (84 deg) the hit is left where the threshold found it
+_GRAZING_COS = 0.1  # below this cosine of incidence (84 deg) the hit is not moved onto the local plane
+_SQRT3 = math.sqrt(3.0)
+_REFINE_TO, _REFINE_STEPS = 1e-3, 200  # m: after the threshold, on while the distance falls, to within this
 
 
 def ray_cast(origin_map: np.ndarray, direction_map: np.ndarray, grid: FieldGrid, max_range: float,
@@ -30,7 +37,16 @@ def ray_cast(origin_map: np.ndarray, direction_map: np.ndarray, grid: FieldGrid,
         d, g = grid.distance((origin_map + t * direction_map)[None])
         d, g = float(d[0]), g[0]
         if d < hit_threshold:
-            # the surface's plane from a point a threshold back (at the surface itself the gradient vanishes)
+            # on towards the surface while the distance falls (a grazing beam converges slowly; one passing a
+            # surface by stops where it is nearest), then onto the surface's plane seen from a threshold back (at
+            # the surface itself the gradient vanishes)
+            for _ in range(_REFINE_STEPS):
+                if d < _REFINE_TO:
+                    break
+                d_next = float(grid.distance((origin_map + (t + d) * direction_map)[None])[0][0])
+                if d_next >= d:
+                    break
+                t, d = t + d, d_next
             t_back = max(t - hit_threshold, 0.0)
             d, g = grid.distance((origin_map + t_back * direction_map)[None])
             d, g = float(d[0]), g[0]
@@ -39,7 +55,7 @@ def ray_cast(origin_map: np.ndarray, direction_map: np.ndarray, grid: FieldGrid,
             if cos > _GRAZING_COS:
                 t = t_back + d / cos
             return min(t, max_range), max(cos, 0.0)
-        t += d
+        t += d if d < grid.truncation else grid.truncation - _SQRT3 * grid.resolution
     return max_range, 0.0
 
 
@@ -51,6 +67,14 @@ def _ray_cast(ox, oy, oz, ux, uy, uz, origin, inv_res, block_index, blocks, trun
         d, gx, gy, gz = kernels.trilinear(ox + t * ux, oy + t * uy, oz + t * uz, origin, inv_res, block_index,
                                           blocks, trunc)
         if d < hit_threshold:
+            for _ in range(_REFINE_STEPS):
+                if d < _REFINE_TO:
+                    break
+                d_next = kernels.trilinear(ox + (t + d) * ux, oy + (t + d) * uy, oz + (t + d) * uz, origin, inv_res,
+                                           block_index, blocks, trunc)[0]
+                if d_next >= d:
+                    break
+                t, d = t + d, d_next
             t_back = max(t - hit_threshold, 0.0)
             d, gx, gy, gz = kernels.trilinear(ox + t_back * ux, oy + t_back * uy, oz + t_back * uz, origin, inv_res,
                                               block_index, blocks, trunc)
@@ -59,7 +83,7 @@ def _ray_cast(ox, oy, oz, ux, uy, uz, origin, inv_res, block_index, blocks, trun
             if cos > _GRAZING_COS:
                 t = t_back + d / cos
             return min(t, max_range), max(cos, 0.0)
-        t += d
+        t += d if d < trunc else trunc - _SQRT3 / inv_res
     return max_range, 0.0
 
 

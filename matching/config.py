@@ -88,7 +88,7 @@ class BeamConfig(_Section):
     sigma_hit: float = Field(0.2, gt=0.0)
     lambda_short: float = Field(0.1, gt=0.0)
     max_range: float = Field(80.0, gt=0.0)
-    hit_threshold: float = Field(0.1, gt=0.0)
+    hit_threshold: float = Field(0.05, gt=0.0)
     by_angle: list[AngleBin] = []
 
     _by_angle = field_validator("by_angle")(_ascending)

@@ -7,6 +7,7 @@ import numpy as np
 from . import kernels
 from .config import MatcherConfig, ModelConfig
 from .field import FieldGrid, LikelihoodField
+from .learn import bin_index, incidence_deg
 
 
 @dataclass
@@ -62,6 +63,8 @@ class ScanMatcher:
         iterations = 0
         for grid in self.field.levels:
             k = self.stride(grid)
+            if self.model.by_angle and grid is self.field.levels[-1]:
+                weights = weights * self.angle_weights(grid, points, T)
             T, cost, inliers, H, converged, its = self._refine(grid, np.ascontiguousarray(points[::k]),
                                                               np.ascontiguousarray(weights[::k]), T)
             iterations += its
@@ -70,6 +73,21 @@ class ScanMatcher:
         return MatchResult(T, converged, iterations, -cost / max(len(points), 1), inliers / max(len(points), 1),
                            len(points), H, np.linalg.pinv(H) * scale, scale, float(eigenvalues[0]),
                            eigenvectors[:, 0])
+
+    def angle_weights(self, grid: FieldGrid, points_lidar: np.ndarray, T_map_lidar: np.ndarray) -> np.ndarray:
+        """The angle-dependent endpoint model (model.by_angle) as weights (N,) on the query points at a level:
+        (sigma_hit / sigma of the point's angle-of-incidence bin)^2, the angle between the beam and the level's
+        gradient at T_map_lidar, taken half a node back along the beam (on the surface the gradient vanishes); 1
+        where it vanishes there too (no surface within the truncation). Weighing a residual d / sigma_hit by
+        (sigma_hit / sigma)^2 gives the hit term's normal equations of d / sigma (its responsibility stays
+        sigma_hit's)."""
+        R, t = T_map_lidar[:3, :3], T_map_lidar[:3, 3]
+        u = points_lidar @ R.T
+        u /= np.maximum(np.linalg.norm(u, axis=1, keepdims=True), 1e-9)
+        _, g = grid.distance(points_lidar @ R.T + t - 0.5 * grid.resolution * u)
+        k = bin_index(incidence_deg(u, g), [0.0] + [b.up_to_deg for b in self.model.by_angle])
+        sigma = np.array([b.sigma_hit for b in self.model.by_angle])
+        return np.where(k >= 0, (grid.sigma_hit / sigma[np.maximum(k, 0)]) ** 2, 1.0)
 
     def covariance_scale(self, grid: FieldGrid, points_lidar: np.ndarray, weights: np.ndarray,
                          T_map_lidar: np.ndarray) -> float:

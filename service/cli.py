@@ -162,6 +162,8 @@ def bench(dataset: Path, hard: bool = typer.Option(False, "--hard", help="4x the
           no_peer_p2: bool = typer.Option(False, "--no-peer-p2", help="Run P2 for fieldloc only."),
           json_out: Optional[Path] = typer.Option(None, "--json", help="Write the results as JSON."),
           threads: int = typer.Option(2, "--threads", min=1, help="Registration threads of every method."),
+          variant: list[str] = typer.Option([], "--variant", metavar="NAME=CONFIG", help="Also run fieldloc with "
+                                            "this config (over the defaults), reported under `variants`; repeatable."),
           config: Optional[Path] = ConfigOption):
     """The standard protocol (P1, P2; --hard) with fieldloc beside the peers.
 
@@ -170,7 +172,14 @@ def bench(dataset: Path, hard: bool = typer.Option(False, "--hard", help="4x the
     from fieldloc.service.bench.matching import format_table, run_bench
 
     names = [p for p in peers.split(",") if p] if peers is not None else None
-    result = run_bench(dataset, load_config(config), hard, limit, seed, names, not no_peer_p2, threads=threads)
+    variants = {}
+    for v in variant:
+        name, sep, path = v.partition("=")
+        if not sep or not name or not path:
+            raise FieldlocError("VARIANT_INVALID", f"--variant {v!r}: expected NAME=CONFIG.yaml")
+        variants[name] = load_config(path)
+    result = run_bench(dataset, load_config(config), hard, limit, seed, names, not no_peer_p2, threads=threads,
+                       variants=variants)
     typer.echo(format_table(result))
     _write_bench_json(json_out, result)
 
@@ -209,6 +218,58 @@ def calibrate_motion(log_dir: Path = typer.Argument(..., metavar="DIR", help="An
     m = fitted.motion
     typer.echo(f"{output}: velocity_scale {np.round(m.velocity_scale, 4).tolist()}, odometry_alpha "
                f"{np.round(m.odometry_alpha, 4).tolist()}, velocity_alpha {np.round(m.velocity_alpha, 5).tolist()}")
+
+
+@calibrate_app.command("sensor")
+def calibrate_sensor(dataset: Path = typer.Argument(..., help="A KITTI-like folder with poses.txt."),
+                     map_file: Path = typer.Option(..., "--map", help="The map (.pcd/.ply/.laz) the scans are scored "
+                                                                     "against; its field is cached."),
+                     output: Path = typer.Option(..., "-o", "--output", help="Config file to write (YAML, only the "
+                                                                            "fitted parameters)."),
+                     by_angle: bool = typer.Option(False, "--by-angle", help="Also fit per angle of incidence "
+                                                                             "(0-15-30-45-60-75-90 deg bins)."),
+                     plot: Optional[Path] = typer.Option(None, "--plot", help="Folder for PNGs: residual histogram "
+                                                                             "against the fitted density, per bin."),
+                     learn: str = typer.Option("1-99", help="Learn on the odd scans of this range."),
+                     evaluate: str = typer.Option("101-199", help="Score on the odd scans of this range."),
+                     beams: int = typer.Option(2000, min=1, help="Beams drawn from each scan."),
+                     min_samples: int = typer.Option(1000, min=1, help="An angle bin with fewer samples is merged "
+                                                                       "with its neighbour."),
+                     json_out: Optional[Path] = typer.Option(None, "--json", help="Write the fits and figures."),
+                     config: Optional[Path] = ConfigOption):
+    """Fit the beam model's six intrinsic parameters (EM, Probabilistic Robotics Table 6.2) and the endpoint model's
+    z_hit, z_rand and finest sigma_hit from scans with known poses; score them on other scans; write a config.
+
+    Example: fieldloc calibrate sensor ../shared/data/kitti00-keyframes --map map.pcd --by-angle -o sensor.yaml
+    """
+    import yaml
+
+    from fieldloc.service.bench.plots import plot_sensor_fit
+    from fieldloc.service.evaluation.calibrate import calibrate_sensor as fit_sensor
+
+    cfg = load_config(config)
+    if not map_file.is_file():
+        raise FieldlocError("MAP_UNREADABLE", f"{map_file}: no such map file")
+    overrides, report, (plots, train) = fit_sensor(dataset, map_file, cfg, by_angle, learn, evaluate, beams,
+                                                   min_samples, say=lambda m: typer.echo(m, err=True))
+    for name in ("beam", "endpoint"):
+        ll = report[name]["log_likelihood"]
+        fit = {k: round(v, 4) for k, v in report[name]["learned"].items() if k not in ("iterations", "log_likelihood")}
+        typer.echo(f"{name} model: learned {fit}; mean log-likelihood per beam on {evaluate}: "
+                   + ", ".join(f"{k} {v:.4f}" for k, v in ll.items()))
+    if plot is not None:
+        plot.mkdir(parents=True, exist_ok=True)
+        g = report["grid"]
+        for kind, label, mask, f in plots:
+            name = f"{kind}_{label.replace(' deg', 'deg').replace(' ', '_')}.png"
+            plot_sensor_fit(plot / name, kind, label, train.r[mask], train.z_star[mask], train.d[mask], f,
+                            g["max_range_m"], g["truncation_m"], g["z_max_m"])
+        typer.echo(f"{plot}: {len(plots)} plots")
+    if json_out is not None:
+        atomic_write_text(json_out, json.dumps(report, indent=1))
+    atomic_write_text(output, "# fitted by: fieldloc " + " ".join(sys.argv[1:]) + "\n"
+                      + yaml.safe_dump(overrides, sort_keys=False))
+    typer.echo(f"{output}: beam, model and the finest field level's sigma_hit")
 
 
 @app.command()

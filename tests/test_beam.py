@@ -61,13 +61,18 @@ def test_grazing_beams(ground):
     a = math.radians(10)
     r, c = _cast(ground, [-5.0, 0.0, 1.0], [math.cos(a), 0, -math.sin(a)])
     assert r == pytest.approx(1 / math.sin(a), abs=0.03) and c == pytest.approx(math.sin(a), abs=0.01)
-    # 2 deg below level from 0.5 m (incidence 88 deg, grazing: no correction onto the plane): sphere tracing on a
-    # plane steps by the height, h_k = 0.5 (1 - sin a)^k, t_k = (0.5 / sin a) (1 - (1 - sin a)^k); the hit is the
-    # first k with h_k below the threshold, short of the plane (0.5 / sin a = 14.33 m) by h_k / sin a
+    # 2 deg below level from 0.5 m (incidence 88 deg, grazing: not moved onto the plane): sphere tracing on a plane
+    # steps by the height, h_k = 0.5 (1 - sin a)^k; past the threshold it goes on to within 1 mm of the plane, so
+    # it stops short of 0.5 / sin a = 14.33 m by less than 1 mm / sin a = 0.029 m
     a = math.radians(2)
-    k = math.ceil(math.log(THRESHOLD / 0.5) / math.log(1 - math.sin(a)))
     r, c = _cast(ground, [-7.0, 0.0, 0.5], [math.cos(a), 0, -math.sin(a)])
-    assert r == pytest.approx(0.5 / math.sin(a) * (1 - (1 - math.sin(a)) ** k), abs=0.02) and c < 0.1
+    assert 0.5 / math.sin(a) - 0.03 < r <= 0.5 / math.sin(a) + 0.005 and c < 0.1
+    # level, 0.05 m above the plane's edge: the distance is sqrt(0.05^2 + (x + 10.4)^2) beyond its last points
+    # (x = -10, discs of 0.4 m), below the threshold from x = -10.487; it falls to 0.05 m at x = -10.4, then stays:
+    # the beam passes the surface by and stops where it first comes nearest, 12 - 10.4 = 1.6 m, then moves by at
+    # most a threshold over the cosine towards the disc's edge as seen from 0.1 m back
+    r, c = _cast(ground, [-12.0, 0.0, 0.05], [1, 0, 0])
+    assert r == pytest.approx(1.6, abs=0.1)
     # level 0.15 m above the plane (over the threshold): no hit
     assert _cast(ground, [-12.0, 0.0, 0.15], [1, 0, 0])[0] == 50.0
 

@@ -45,6 +45,17 @@ def test_a_bench_pair_becomes_one_table_row_with_its_figures_and_commands(tmp_pa
     assert "| kitti | fieldloc | 99.0% | 0.0381 m, 0.134 deg | 10.4 | 96.9% | 0.0626 m | 6.25 |" in block
 
 
+def test_variants_are_rows_of_the_table_beside_the_methods(tmp_path):
+    bench = _bench(False, 0.9898, "fieldloc bench data/kitti --variant learned=l.yaml")
+    bench["variants"] = {"learned": {"p1": dict(bench["methods"]["fieldloc"]["p1"], success_rate=1.0),
+                                     "p2": dict(bench["methods"]["fieldloc"]["p2"], ate_rmse_m=0.0555)}}
+    (tmp_path / "v.json").write_text(json.dumps(bench))
+    document, block = build([tmp_path / "v.json"])
+    assert ("| fieldloc, variant `learned` | 100.0% | 0.0381 m, 0.134 deg | [-1.2, -3.1, +8.4] | 10.4 / 15.8 | - | "
+            "0.0555 m | 0.311 m | 6.25 | 71 |") in document
+    assert "variant" not in block  # the README's table holds the default and the peers only
+
+
 def test_a_simulated_dataset_shows_the_simulate_command_that_made_it(tmp_path):
     sim = {"scans": 100, "spacing": 2.0, "speed": 10.0, "noise": 0.02, "seed": 0, "yaw": 17.0}
     (tmp_path / "s.json").write_text(json.dumps(_bench(False, 1.0, "fieldloc bench sim17", simulated=sim)))

@@ -145,17 +145,40 @@ def bench_map(ds: Dataset, progress: bool) -> tuple[np.ndarray, float, Path]:
     return points, build_s, path
 
 
+def _fieldloc_method(name: str, field_: LikelihoodField, config: Config) -> _Method:
+    """fieldloc's matcher as the bench drives it: the scan voxelised as the config says, then matched."""
+    matcher, mc = ScanMatcher(field_, config.matcher, config.model), config.matcher
+    return _Method(name, lambda p: voxel_points(p, mc.query_voxel, mc.query_point),
+                   lambda q, T: matcher.match(q[0], T, q[1]).T_map_lidar)
+
+
+def _run_p1(m: _Method, ds: Dataset, queries: list[int], cropped: dict, starts: dict, progress: bool) -> dict:
+    """P1 (or --hard: the starts say which) of one method: its figures (`_p1_scores`)."""
+    errors, signed = {}, {}
+    for i in tqdm(queries, desc=f"P1 {m.name}", disable=not progress):
+        T = m.run(cropped[i], ds.poses[i] @ starts[i])
+        if i not in ds.unscored:
+            errors[i] = pose_error(ds.poses[i], T)
+            signed[i] = signed_error(ds.poses[i], T)
+    return _p1_scores(errors, m.ms, m.prep_ms, signed)
+
+
 def run_bench(dataset: str | Path, config: Config, hard: bool = False, limit: int | None = None, seed: int = 0,
               peer_names: list[str] | None = None, peer_p2: bool = True, progress: bool = True,
-              threads: int = 2) -> dict:
+              threads: int = 2, variants: dict[str, Config] | None = None) -> dict:
     """Run P1 (or --hard) and P2 for fieldloc and the peers, every method's registration on `threads` threads
     (fieldloc's matcher.threads, the peers' own setting); returns the benchmark JSON (SPEC shape). Keys beyond
     SPEC's: `threads`; `field.shapes` (map points by local shape: plane, line, point); top-level
     `groundtruth_sigma` {"trans_m", "rot_deg"} (the dataset's groundtruth.yaml, added
     to fieldloc's covariance for P2's NEES) or None for exact poses; in `p1` and `p2`, `mean_error_rpy_deg`
     beside `mean_error_xyz_m` (the rotation vector of R_gt^T R_est in degrees); `p2.scans_over_1m`,
-    `p2.nees_median`; `simulated`, the arguments of the `fieldloc simulate` that wrote the dataset (or None)."""
-    config = config.model_copy(update={"matcher": config.matcher.model_copy(update={"threads": threads})})
+    `p2.nees_median`; `simulated`, the arguments of the `fieldloc simulate` that wrote the dataset (or None).
+    `variants` {name: config} are fieldloc with other models (learned, angle-dependent): run like fieldloc, on a
+    field of their own when their field config differs, into a top-level `variants` object of the methods' shape."""
+    def with_threads(c: Config) -> Config:
+        return c.model_copy(update={"matcher": c.matcher.model_copy(update={"threads": threads})})
+
+    config = with_threads(config)
     ds = open_dataset(dataset)
     if ds.poses is None:
         raise FieldlocError("POSES_MISSING", f"{ds.root}: bench needs poses.txt (ground truth)")
@@ -177,10 +200,7 @@ def run_bench(dataset: str | Path, config: Config, hard: bool = False, limit: in
     field_ = LikelihoodField.load(field_path)
     load_s = time.perf_counter() - t0
 
-    matcher = ScanMatcher(field_, config.matcher, config.model)
-    mc = config.matcher
-    methods = [_Method("fieldloc", lambda p: voxel_points(p, mc.query_voxel, mc.query_point),
-                       lambda q, T: matcher.match(q[0], T, q[1]).T_map_lidar)]
+    methods = [_fieldloc_method("fieldloc", field_, config)]
     peers, skipped = make_peers(peer_names, threads)
     for peer in peers:
         peer.prepare_map(map_points)
@@ -195,16 +215,35 @@ def run_bench(dataset: str | Path, config: Config, hard: bool = False, limit: in
               "groundtruth_sigma": None if gt_sigma is None else {"trans_m": gt_sigma[0], "rot_deg": gt_sigma[1]},
               "simulated": simulated_arguments(ds.root), "methods": {}, "skipped": skipped}
     for m in methods:
-        errors, signed = {}, {}
-        for i in tqdm(queries, desc=f"P1 {m.name}", disable=not progress):
-            T = m.run(cropped[i], ds.poses[i] @ starts[i])
-            if i not in ds.unscored:
-                errors[i] = pose_error(ds.poses[i], T)
-                signed[i] = signed_error(ds.poses[i], T)
-        result["methods"][m.name] = {"p1": _p1_scores(errors, m.ms, m.prep_ms, signed)}
+        result["methods"][m.name] = {"p1": _run_p1(m, ds, queries, cropped, starts, progress)}
     if not hard:
         _run_p2(ds, queries, cropped, field_, config, methods if peer_p2 else methods[:1], result, progress, gt_sigma)
+    if variants:
+        result["variants"] = {}
+    for name, variant in (variants or {}).items():
+        variant = with_threads(variant)
+        vfield = field_ if variant.field == config.field else LikelihoodField.build(map_points, variant.field)
+        entry = {"p1": _run_p1(_fieldloc_method(name, vfield, variant), ds, queries, cropped, starts, progress)}
+        if not hard:
+            entry["p2"] = _p2_fieldloc(ds, queries, cropped, vfield, variant, progress, gt_sigma, name)
+        result["variants"][name] = entry
     return result
+
+
+def _p2_fieldloc(ds, queries, cropped, field_, config, progress, gt_sigma, name="fieldloc") -> dict:
+    """P2 of fieldloc's Localizer (its own KISS-ICP seed) with `config`: its figures (`_p2_scores`)."""
+    errors, signed, ms, step_ms, nees_values = {}, {}, [], [], []
+    localizer = Localizer(field_, config)
+    localizer.reset(ds.poses[queries[0]])
+    for i in tqdm(queries, desc=f"P2 {name}", disable=not progress):
+        est = localizer.step(cropped[i], name=ds.name(i))
+        ms.append(est.match_ms)
+        step_ms.append(est.step_ms)
+        if i not in ds.unscored:
+            errors[i] = pose_error(ds.poses[i], est.T_map_lidar)
+            signed[i] = signed_error(ds.poses[i], est.T_map_lidar)
+            nees_values.append(nees(est.T_map_lidar, ds.poses[i], est.match.covariance, gt_sigma))
+    return _p2_scores(errors, ms, step_ms, signed, nees_values)
 
 
 def _run_p2(ds, queries, cropped, field_, config, methods, result, progress, gt_sigma=None) -> None:
@@ -217,29 +256,20 @@ def _run_p2(ds, queries, cropped, field_, config, methods, result, progress, gt_
         odom.append(odometry.register(cropped[i]))
         odom_ms.append((time.perf_counter() - t0) * 1e3)
     for m in methods:
-        errors, signed, ms, step_ms, nees_values = {}, {}, [], [], []
         if m.name == "fieldloc":
-            localizer = Localizer(field_, config)
-            localizer.reset(ds.poses[queries[0]])
-            for i in tqdm(queries, desc="P2 fieldloc", disable=not progress):
-                est = localizer.step(cropped[i], name=ds.name(i))
-                ms.append(est.match_ms)
-                step_ms.append(est.step_ms)
-                if i not in ds.unscored:
-                    errors[i] = pose_error(ds.poses[i], est.T_map_lidar)
-                    signed[i] = signed_error(ds.poses[i], est.T_map_lidar)
-                    nees_values.append(nees(est.T_map_lidar, ds.poses[i], est.match.covariance, gt_sigma))
-        else:
-            T = ds.poses[queries[0]]
-            for k, i in enumerate(tqdm(queries, desc=f"P2 {m.name}", disable=not progress)):
-                T_pred = T if k == 0 else T @ inverse(odom[k - 1]) @ odom[k]
-                T = m.run(cropped[i], T_pred)
-                ms.append(m.ms[-1])
-                step_ms.append(m.ms[-1] + m.prep_ms[-1] + odom_ms[k])
-                if i not in ds.unscored:
-                    errors[i] = pose_error(ds.poses[i], T)
-                    signed[i] = signed_error(ds.poses[i], T)
-        result["methods"][m.name]["p2"] = _p2_scores(errors, ms, step_ms, signed, nees_values)
+            result["methods"][m.name]["p2"] = _p2_fieldloc(ds, queries, cropped, field_, config, progress, gt_sigma)
+            continue
+        errors, signed, ms, step_ms = {}, {}, [], []
+        T = ds.poses[queries[0]]
+        for k, i in enumerate(tqdm(queries, desc=f"P2 {m.name}", disable=not progress)):
+            T_pred = T if k == 0 else T @ inverse(odom[k - 1]) @ odom[k]
+            T = m.run(cropped[i], T_pred)
+            ms.append(m.ms[-1])
+            step_ms.append(m.ms[-1] + m.prep_ms[-1] + odom_ms[k])
+            if i not in ds.unscored:
+                errors[i] = pose_error(ds.poses[i], T)
+                signed[i] = signed_error(ds.poses[i], T)
+        result["methods"][m.name]["p2"] = _p2_scores(errors, ms, step_ms, signed)
 
 
 def format_table(result: dict) -> str:
@@ -252,7 +282,8 @@ def format_table(result: dict) -> str:
              f"{result['field']['bytes'] / 1e6:.1f} MB, build {result['field']['build_s']:.1f} s, "
              f"load {result['field']['load_s']:.2f} s", head]
     fmt = lambda v, f: "-" if v is None else format(v, f)  # noqa: E731
-    for name, m in result["methods"].items():
+    rows = list(result["methods"].items()) + list(result.get("variants", {}).items())
+    for name, m in rows:
         p1, p2 = m["p1"], m.get("p2", {})
         lines.append(f"{name:<12} {p1['success_rate']:>8.1%} {fmt(p1['median_trans_m'], '7.3f')} "
                      f"{fmt(p1['median_rot_deg'], '8.2f')} {p1['median_ms']:>8.1f} {p1['p95_ms']:>8.1f} "
@@ -260,7 +291,7 @@ def format_table(result: dict) -> str:
                      f"{fmt(p2.get('max_err_m'), '9.3f')} {fmt(p2.get('median_step_ms'), '8.1f')} "
                      f"{fmt(p2.get('nees_mean'), '8.2f')}")
     xyz = lambda v: "-" if v is None else "[" + ", ".join(f"{round(c, 3) + 0.0:+.3f}" for c in v) + "]"  # noqa: E731
-    for name, m in result["methods"].items():
+    for name, m in rows:
         p1, p2 = m["p1"], m.get("p2", {})
         line = f"{name:<12} mean lidar-frame error m: P1 {xyz(p1.get('mean_error_xyz_m'))}"
         if p2:

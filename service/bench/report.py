@@ -107,15 +107,16 @@ class _Matching:
     def first(self) -> dict:
         return self.normal or self.hard
 
-    def rows(self, methods) -> list[dict]:
+    def rows(self, methods, key: str = "methods") -> list[dict]:
+        """One row a method (or, with key "variants", a variant of fieldloc) of the normal and the hard run."""
         out = []
         for name in methods:
-            normal = (self.normal or {}).get("methods", {}).get(name)
-            hard = (self.hard or {}).get("methods", {}).get(name)
+            normal = (self.normal or {}).get(key, {}).get(name)
+            hard = (self.hard or {}).get(key, {}).get(name)
             if normal is None and hard is None:
                 continue
-            out.append({"name": name, "p1": (normal or {}).get("p1"), "p2": (normal or {}).get("p2"),
-                        "hard": (hard or {}).get("p1")})
+            out.append({"name": name if key == "methods" else f"fieldloc, variant `{name}`",
+                        "p1": (normal or {}).get("p1"), "p2": (normal or {}).get("p2"), "hard": (hard or {}).get("p1")})
         return out
 
 
@@ -135,7 +136,8 @@ def _matching_section(group: _Matching) -> list[str]:
               "| method | P1 success | P1 median error | P1 mean error x, y, z (mm) | P1 median / p95 ms | `--hard` "
               "success | P2 ATE RMSE | P2 max | P2 NEES | P2 step ms |",
               "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
-    for row in group.rows(first["methods"]):
+    variants = {**(group.hard or {}).get("variants", {}), **(group.normal or {}).get("variants", {})}
+    for row in group.rows(first["methods"]) + group.rows(variants, "variants"):
         p1, p2, hard = row["p1"], row["p2"], row["hard"]
         if p1 is not None:
             mean = "[" + ", ".join(f"{1000 * c:+.1f}" for c in p1["mean_error_xyz_m"]) + "]" \
