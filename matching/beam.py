@@ -4,13 +4,12 @@ casting through the map, a mixture of p_hit, p_short, p_max and p_rand.
 Ray casting is sphere tracing through the likelihood field's finest level: the distance to the map is a step the
 beam can take without passing a surface. A lookup reads the truncation where a cell has a corner with no surface
 within the truncation (an unstored block, or a node beyond the truncation): such a point is at least the
-truncation less a cell's diagonal from the map, and that is the step (stepping by the truncation passed through
-walls: on KITTI, with a 0.03 m threshold, 36% of the beams' expected ranges lay over 0.5 m beyond their
-readings). The beam hits where the distance falls below `hit_threshold`. From there it goes on while the distance falls, to within 1 mm
-(a beam passing a surface by stops where it is nearest to it), and is then moved onto the local plane seen from a
-threshold back along the beam (the distance over the cosine of the angle of incidence: exact on a plane; not for
-a grazing beam, cosine below 0.1). Without that refinement, ground beams (incidence 75-90 deg) stopped up to
-threshold / cos short: on KITTI the measured ranges had a heavy tail beyond the expected ones (docs/matching.md). A beam that hits nothing within max_range expects max_range.
+truncation less a cell's diagonal from the map, and that is the step (the truncation itself could step through
+a wall). The beam hits where the distance falls below `hit_threshold`. From there it goes on while the distance
+falls, to within 1 mm (a beam passing a surface by stops where it is nearest to it), and is then moved onto the
+local plane seen from a threshold back along the beam (the distance over the cosine of the angle of incidence:
+exact on a plane; not for a grazing beam, cosine below 0.1): stopped at the threshold, a ground beam (incidence
+75-90 deg) lands up to threshold / cos short. A beam that hits nothing within max_range expects max_range.
 """
 
 import math
@@ -164,12 +163,31 @@ def beam_weights(beam: BeamConfig) -> np.ndarray:
     return np.array([beam.z_hit, beam.z_short, beam.z_max, beam.z_rand])
 
 
+def beam_parameters(beam: BeamConfig, z_star: np.ndarray,
+                    cosines: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Each beam's (weights (..., 4), sigma_hit (...), lambda_short (...)) given its expected range and the cosine
+    of its angle of incidence at the ray-cast hit (...): the bin of `beam.by_angle` it falls in, the global
+    parameters for a beam that hits nothing (z_star = max_range) or when there are no bins."""
+    shape = np.shape(cosines)
+    weights = np.broadcast_to(beam_weights(beam), shape + (4,)).copy()
+    sigma, lam = np.full(shape, beam.sigma_hit), np.full(shape, beam.lambda_short)
+    if beam.by_angle:
+        angle = np.degrees(np.arccos(np.clip(cosines, 0.0, 1.0)))
+        k = np.searchsorted([b.up_to_deg for b in beam.by_angle], angle, side="right").clip(0, len(beam.by_angle) - 1)
+        hit = np.asarray(z_star) < beam.max_range
+        table = np.array([[b.z_hit, b.z_short, b.z_max, b.z_rand, b.sigma_hit, b.lambda_short] for b in beam.by_angle])
+        weights[hit], sigma[hit], lam[hit] = table[k[hit], :4], table[k[hit], 4], table[k[hit], 5]
+    return weights, sigma, lam
+
+
 def beam_log_likelihoods(points_lidar: np.ndarray, T_map_lidar: np.ndarray, grid: FieldGrid,
                          beam: BeamConfig) -> np.ndarray:
     """Log-likelihood of one scan (N, 3, lidar frame) at each of K poses T_map_lidar (K, 4, 4) under the beam model
-    of `beam`: (K,). Ray casting compiled, the mixture in numpy."""
+    of `beam`: (K,); per angle of incidence when `beam.by_angle` has bins (`beam_parameters`). Ray casting
+    compiled, the mixture in numpy."""
     points = np.asarray(points_lidar, dtype=np.float64)
     r = np.linalg.norm(points, axis=1)
-    z_star, _ = expected_ranges(points, T_map_lidar, grid, beam.max_range, beam.hit_threshold)
-    p = beam_densities(r[None], z_star, beam.sigma_hit, beam.lambda_short, beam.max_range) @ beam_weights(beam)
+    z_star, cosines = expected_ranges(points, T_map_lidar, grid, beam.max_range, beam.hit_threshold)
+    weights, sigma, lam = beam_parameters(beam, z_star, cosines)
+    p = np.einsum("knj,knj->kn", beam_densities(r[None], z_star, sigma, lam, beam.max_range), weights)
     return np.log(p).sum(axis=1)

@@ -15,7 +15,7 @@ from fieldloc.matching.beam import (
     expected_ranges,
     ray_cast,
 )
-from fieldloc.matching.config import BeamConfig, FieldConfig, FieldLevel
+from fieldloc.matching.config import AngleBin, BeamConfig, FieldConfig, FieldLevel
 from fieldloc.matching.field import LikelihoodField
 from fieldloc.matching.se3 import pose_from_xyzrpy
 
@@ -126,6 +126,29 @@ def test_vectorised_model_equals_box():
     box = [beam_range_finder_model(z, T, grid, *args) for T in poses]
     assert np.allclose(vectorised, box, rtol=1e-9, atol=1e-9)
     assert vectorised[0] > vectorised[1] > vectorised[2]  # the true pose is the likeliest
+
+
+def test_by_angle_scores_each_beam_with_its_bin():
+    grid = LikelihoodField.build(plane_points(), FINEST).levels[0]
+    base = dict(z_hit=0.6, z_short=0.2, z_max=0.05, z_rand=0.15, sigma_hit=0.3, lambda_short=0.4, max_range=30.0)
+    rng = np.random.default_rng(6)
+    T = pose_from_xyzrpy(4.0, 5.0, 1.5, 0.02, -0.03, 0.4)
+    u = rng.normal(size=(80, 3))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    z_star, cos = expected_ranges(u, T, grid, 30.0, 0.05)
+    z = u * np.clip(z_star[0] + rng.normal(0, 0.2, 80), 0.5, 30.0)[:, None]
+    bins = [AngleBin(up_to_deg=40, z_hit=0.8, z_short=0.1, z_max=0.0, z_rand=0.1, sigma_hit=0.1, lambda_short=1.0),
+            AngleBin(up_to_deg=90, z_hit=0.5, z_short=0.3, z_max=0.1, z_rand=0.1, sigma_hit=0.5, lambda_short=0.2)]
+    scored = beam_log_likelihoods(z, T, grid, BeamConfig(**base, by_angle=bins))[0]
+    # by hand: each beam through the box with its bin's parameters (the global ones where it hits nothing)
+    angle = np.degrees(np.arccos(np.clip(cos[0], 0, 1)))
+    by_hand = 0.0
+    for k in range(80):
+        b = base if z_star[0, k] >= 30.0 else bins[0 if angle[k] < 40 else 1].model_dump()
+        by_hand += beam_range_finder_model(z[k:k + 1], T, grid, b["z_hit"], b["z_short"], b["z_max"], b["z_rand"],
+                                           b["sigma_hit"], b["lambda_short"], 30.0, 0.05)
+    assert 0 < np.count_nonzero(angle < 40) < 80 and scored == pytest.approx(by_hand, rel=1e-9)
+    assert scored != pytest.approx(beam_log_likelihoods(z, T, grid, BeamConfig(**base))[0], rel=1e-3)
 
 
 def test_weights_must_sum_to_one():
