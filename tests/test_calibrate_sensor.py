@@ -31,12 +31,13 @@ def test_no_poses_is_one_line_and_writes_nothing(kitti12, kitti12_map, tmp_path)
     assert len(run.stderr.strip().splitlines()) == 1 and not out.exists()
 
 
-def test_missing_map_is_an_error(kitti12, tmp_path):
+def test_missing_map_and_bad_scan_ranges_are_errors(kitti12, kitti12_map, tmp_path):
     out = tmp_path / "out.yaml"
     run = fieldloc("calibrate", "sensor", kitti12, "--map", tmp_path / "nothing.pcd", "-o", out)
     assert run.returncode == 2 and "MAP_UNREADABLE" in run.stderr and not out.exists()
-    run = fieldloc("calibrate", "sensor", kitti12, "--map", tmp_path / "nothing.pcd", "--learn", "1:5", "-o", out)
-    assert run.returncode == 2 and not out.exists()
+    for bad in ("1:5", "13-21"):  # not A-B; beyond the 12 scans
+        run = fieldloc("calibrate", "sensor", kitti12, "--map", kitti12_map, "--learn", bad, "-o", out)
+        assert run.returncode == 2 and "CALIBRATION_SCANS" in run.stderr and not out.exists()
 
 
 def test_small_real_run(kitti12, kitti12_map, tmp_path):
