@@ -39,12 +39,16 @@ def test_relocalised_with_no_prior_and_after_a_kidnap(sim_street):
         poses = {round(p.stamp, 6): p for p in (decode_pose(b, "pose") for key, b in raw.samples
                                                   if key == "fieldloc/r/pose")}
         states = [s["state"] for s in statuses]
-        assert states[0] == "RELOCALISING" and statuses[0]["reason"] == "scan without an initial pose"
-        changes = [(a["state"], b["state"], b["reason"]) for a, b in zip(statuses, statuses[1:])
-                   if a["state"] != b["state"]]
-        assert [c[:2] for c in changes] == [("RELOCALISING", "TRACKING"), ("TRACKING", "LOST"),
-                                            ("LOST", "RELOCALISING"), ("RELOCALISING", "TRACKING")], changes
-        assert changes[0][2] == "candidate confirmed" and changes[2][2] == "2 scans lost in a row"
+        assert states[0] == "RELOCALISING" and statuses[0]["reason"] in ("scan without an initial pose",
+                                                                          "candidate from mcl, to be confirmed")
+        changes = [(t["from"], t["to"], t["reason"]) for s in statuses for t in s["transitions"]]
+        assert [c[:2] for c in changes] == [("WAITING_FOR_POSE", "RELOCALISING"), ("RELOCALISING", "TRACKING"),
+                                            ("TRACKING", "LOST"), ("LOST", "RELOCALISING"),
+                                            ("RELOCALISING", "TRACKING")], changes
+        assert changes[0][2] == "scan without an initial pose" and changes[1][2] == "candidate confirmed"
+        assert changes[2][2].startswith(("inlier fraction", "score")) and changes[3][2] == "2 scans lost in a row"
+        for a, b in zip(statuses, statuses[1:]):  # a change of state between two statuses is in the second's list
+            assert a["state"] == b["state"] or (b["transitions"] and b["transitions"][-1]["to"] == b["state"])
         tracking = [s for s in statuses if s["state"] == "TRACKING"]
         assert statuses[-1]["state"] == "TRACKING" and len(tracking) >= 4
         for s in tracking:  # every TRACKING status has its pose, and none is wrong

@@ -69,6 +69,7 @@ class Robot:
         self.latencies: deque = deque(maxlen=1000)  # (monotonic s, latency ms) of processed scans, for the log
         self.state = "starting"  # the track's state after the robot's last input
         self.reason = ""  # ... and why it is in that state
+        self.transitions: list = []  # the changes of state the last input caused
         self.started = False  # publishers declared, by the first worker that takes this robot
         self.scheduled = False  # in the server's ready queue or being worked on
         self._scan = None  # (payload, receipt time): the newest scan not yet taken
@@ -128,7 +129,7 @@ class Robot:
             outcome.stamp = outcome.stamp if outcome.stamp is not None else peek_stamp(data)  # failed undecoded
         self.state = outcome.state
         self.landmarks_rejected.update(outcome.landmarks_rejected)
-        self.reason = outcome.reason
+        self.reason, self.transitions = outcome.reason, outcome.transitions
         if query is not None:
             if outcome.error is not None:
                 query.reply_err(encode_json(outcome.error))
@@ -156,7 +157,8 @@ class Robot:
         """The status JSON; all but the state and counters describe the input it answers (`input`, `stamp`)."""
         with self.server.lock:
             counts = dict(self.counts)
-        status = {"robot": self.robot, "state": self.state, "reason": self.reason, "input": kind, "stamp": stamp,
+        status = {"robot": self.robot, "state": self.state, "reason": self.reason, "transitions": self.transitions,
+                  "input": kind, "stamp": stamp,
                   "score": _number(score), "inlier_fraction": _number(inlier_fraction),
                   "latency_ms": _number(latency_ms), "step_ms": _number(step_ms), "wait_ms": _number(wait_ms),
                   **counts, "last_error": error}

@@ -49,6 +49,7 @@ class Outcome:
     step_ms: float | None = None
     landmarks_rejected: dict = field(default_factory=dict)
     reply: dict | None = None
+    transitions: list = field(default_factory=list)  # [{"from", "to", "reason"}] this input caused
 
 
 def lidar_to_base(T_map_lidar: np.ndarray, cov_lidar: np.ndarray,
@@ -76,6 +77,7 @@ class Track:
         self.T_base_lidar = base_lidar(config)
         self._last_stamp: float | None = None
         self._last_scan = None  # the last decoded scan, for a relocalise request
+        self._reported = 0  # the tracker's transitions already put in an Outcome
 
     def handle(self, kind: str, payload: bytes) -> Outcome:
         """Process one input ("scan", "initialpose", "landmarks" or "relocalize"); every failure is an Outcome
@@ -83,17 +85,22 @@ class Track:
         name = f"{self.robot}/{kind}"
         try:
             if kind == "scan":
-                return self._scan(payload, name)
-            if kind == "initialpose":
-                return self._initial_pose(payload, name)
-            if kind == "relocalize":
-                return self._relocalize(name)
-            return self._landmarks(payload, name)
+                outcome = self._scan(payload, name)
+            elif kind == "initialpose":
+                outcome = self._initial_pose(payload, name)
+            elif kind == "relocalize":
+                outcome = self._relocalize(name)
+            else:
+                outcome = self._landmarks(payload, name)
         except FieldlocError as e:
-            return self.failed(e)
+            outcome = self.failed(e)
         except Exception as e:  # a bug or a library failure must not kill the robot's worker: report it, go on
             log.exception("%s: internal error", name)
-            return self.failed(FieldlocError("INTERNAL_ERROR", f"{name}: {type(e).__name__}: {e}"))
+            outcome = self.failed(FieldlocError("INTERNAL_ERROR", f"{name}: {type(e).__name__}: {e}"))
+        new = self.tracker.transitions[self._reported:]
+        self._reported = len(self.tracker.transitions)
+        outcome.transitions = [{"from": t.before, "to": t.after, "reason": t.reason} for t in new]
+        return outcome
 
     def failed(self, error: FieldlocError, stamp: float | None = None) -> Outcome:
         return Outcome(self.tracker.state, self.tracker.reason, stamp, {"code": error.code, "message": error.message})
