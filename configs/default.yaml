@@ -51,6 +51,27 @@ localizer:
   search_shift_m: 3.0     #   and moved on an x/y grid of this step, -2..2 steps, around both predictions when
   search_shift_steps: 2   #   they disagree, ranked on the coarsest level (every 8th point),
   search_refine: 3        #   the best 3 matched; the likeliest match wins (search_below 0.0 turns it off)
+ground:                   # the map's ground height and free space (matching/ground.py), a scan's own ground plane
+  cell: 1.0               # m, edge of a ground cell (x, y)
+  percentile: 5.0         # a cell's ground is near this low percentile of its map points' z
+  band: 0.2               # m, the points within this of it carry the cell's ground plane
+  min_points: 4           # ... at least this many, else the cell has no ground
+  min_spread: 0.15        # ... spread over at least this fraction of the cell across their main direction (not a line: a kerb's edge, a wall's foot)
+  max_slope_deg: 15.0     # the plane within this of level, and no neighbour's plane lower than this slope allows
+  step: 0.3               # m, ... by more than this (a car roof, a wall's top is no ground)
+  window: 3               # cells, the neighbourhood of that check (radius)
+  fill: 3                 # cells; a cell without ground between ground cells at most this far on both sides (x, y or diagonal) gets their interpolated height (the road in a lidar's blind disc); 0: none
+  clearance_low: 0.3      # m, a map point between this and clearance_high above the ground blocks its cell (not free)
+  clearance_high: 2.0     # m, ... (higher: overhanging branches, wires, which a vehicle passes under)
+  obstacle_points: 5      # map points in that band that block a cell (fewer: stray points, e.g. the mapping car's own body)
+  scan_min_range: 3.0     # m, a scan's ground plane from its points this far (horizontal) ...
+  scan_max_range: 25.0    # m, ... to this far from the lidar
+  scan_cell: 1.0          # m, the lowest point of each column of this edge is a ground candidate
+  scan_start_band: 0.5    # m, the first plane fits the columns within this of their median z ...
+  scan_band: 0.1          # m, ... the later ones those within a tolerance shrinking to this
+  scan_rounds: 5          # rounds of that plane fit
+  scan_min_columns: 20    # columns on the final plane at least, else SCAN_NO_GROUND
+  scan_max_tilt_deg: 20.0 # the scan's ground tilted more than this from the lidar's x/y plane is SCAN_NO_GROUND
 motion:                   # motion models: noise of odometry between-factors and of dead reckoning
   odometry_alpha: [0.1, 0.01, 0.1, 0.01]   # alpha1..4 of the odometry model (rot from rot, rot from trans, trans from trans, trans from rot); `fieldloc calibrate motion` fits them
   velocity_alpha: [0.01, 0.01, 0.01, 0.01, 0.01, 0.01]   # alpha1..6 of the velocity model (variances per v^2, w^2)

@@ -4,10 +4,12 @@ from .config import Config, load_config
 from .errors import FieldlocError
 from .field import FieldGrid, LikelihoodField
 from .fieldcache import load_field
+from .ground import GroundMap, level_scan, pose_on_ground
 from .localizer import Estimate, Localizer
 from .matcher import MatchResult, ScanMatcher
 from .sensor import endpoint_log_likelihood, endpoint_log_likelihoods, likelihood_field_range_finder_model
 
-__all__ = ["Config", "load_config", "FieldlocError", "FieldGrid", "LikelihoodField", "load_field", "Estimate",
+__all__ = ["Config", "load_config", "FieldlocError", "FieldGrid", "LikelihoodField", "load_field", "GroundMap",
+           "level_scan", "pose_on_ground", "Estimate",
            "Localizer", "MatchResult", "ScanMatcher", "endpoint_log_likelihood", "endpoint_log_likelihoods",
            "likelihood_field_range_finder_model"]

@@ -91,6 +91,29 @@ class LocalizerConfig(_Section):
     search_refine: int = Field(3, ge=1)
 
 
+class GroundConfig(_Section):
+    cell: float = Field(1.0, gt=0.0)
+    percentile: float = Field(5.0, ge=0.0, le=100.0)
+    band: float = Field(0.2, gt=0.0)
+    min_points: int = Field(4, ge=3)
+    min_spread: float = Field(0.15, ge=0.0)
+    max_slope_deg: float = Field(15.0, gt=0.0, lt=90.0)
+    step: float = Field(0.3, gt=0.0)
+    window: int = Field(3, ge=1)
+    fill: int = Field(3, ge=0)
+    obstacle_points: int = Field(5, ge=1)
+    clearance_low: float = Field(0.3, ge=0.0)
+    clearance_high: float = Field(2.0, gt=0.0)
+    scan_min_range: float = Field(3.0, ge=0.0)
+    scan_max_range: float = Field(25.0, gt=0.0)
+    scan_cell: float = Field(1.0, gt=0.0)
+    scan_start_band: float = Field(0.5, gt=0.0)
+    scan_band: float = Field(0.1, gt=0.0)
+    scan_rounds: int = Field(5, ge=1)
+    scan_min_columns: int = Field(20, ge=3)
+    scan_max_tilt_deg: float = Field(20.0, gt=0.0, lt=90.0)
+
+
 def _nonnegative(n: int):
     def check(values: list[float]) -> list[float]:
         if len(values) != n or any(not v >= 0 for v in values):
@@ -191,6 +214,7 @@ class Config(_Section):
     matcher: MatcherConfig = MatcherConfig()
     odometry: OdometryConfig = OdometryConfig()
     localizer: LocalizerConfig = LocalizerConfig()
+    ground: GroundConfig = GroundConfig()
     service: ServiceConfig = ServiceConfig()
     robot: RobotConfig = RobotConfig()
     motion: MotionConfig = MotionConfig()
