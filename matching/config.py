@@ -114,6 +114,25 @@ class GroundConfig(_Section):
     scan_max_tilt_deg: float = Field(20.0, gt=0.0, lt=90.0)
 
 
+class RelocalizeConfig(_Section):
+    level: int = Field(0, ge=0)
+    leaf: float = Field(2.0, gt=0.0)
+    heights: int = Field(4, ge=1)
+    point_voxel: float = Field(2.0, gt=0.0)
+    max_points: int = Field(300, ge=10)
+    above_ground: float = Field(0.3, ge=0.0)
+    yaw_range_percentile: float = Field(90.0, gt=0.0, le=100.0)
+    max_yaw_step_deg: float = Field(5.0, gt=0.0)
+    space: Literal["ground", "free"] = "ground"
+    max_candidates: int = Field(4, ge=1)
+    window: float = Field(0.03, gt=0.0)
+    distinct_m: float = Field(3.0, gt=0.0)
+    distinct_deg: float = Field(10.0, gt=0.0)
+    accept_margin: float = Field(0.1, ge=0.0)
+    min_inlier_fraction: float = Field(0.8, ge=0.0, le=1.0)
+    max_nodes: int = Field(2_000_000, ge=1)
+
+
 def _nonnegative(n: int):
     def check(values: list[float]) -> list[float]:
         if len(values) != n or any(not v >= 0 for v in values):
@@ -215,6 +234,7 @@ class Config(_Section):
     odometry: OdometryConfig = OdometryConfig()
     localizer: LocalizerConfig = LocalizerConfig()
     ground: GroundConfig = GroundConfig()
+    relocalize: RelocalizeConfig = RelocalizeConfig()
     service: ServiceConfig = ServiceConfig()
     robot: RobotConfig = RobotConfig()
     motion: MotionConfig = MotionConfig()

@@ -89,6 +89,14 @@ def pose_from_xyzrpy(x: float, y: float, z: float, roll: float, pitch: float, ya
     return T
 
 
+def xyzrpy(T: np.ndarray) -> tuple[float, float, float, float, float, float]:
+    """(x, y, z, roll, pitch, yaw) of a pose, metres and radians, R = Rz(yaw) Ry(pitch) Rx(roll): the inverse of
+    pose_from_xyzrpy (pitch within +-90 deg)."""
+    R = T[:3, :3]
+    return (float(T[0, 3]), float(T[1, 3]), float(T[2, 3]), float(np.arctan2(R[2, 1], R[2, 2])),
+            float(np.arcsin(np.clip(-R[2, 0], -1.0, 1.0))), float(np.arctan2(R[1, 0], R[0, 0])))
+
+
 def rotation_angle_deg(R: np.ndarray) -> float:
     """Angle of a rotation matrix, degrees."""
     return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))

@@ -57,12 +57,12 @@ def _write_bench_json(path: Path | None, result: dict) -> None:
         atomic_write_text(path, json.dumps(provenance() | result, indent=2) + "\n")
 
 
-def parse_initial_pose(text: str) -> np.ndarray:
+def parse_initial_pose(text: str, option: str = "--initial-pose") -> np.ndarray:
     """T from "x y z roll pitch yaw" (metres, degrees; R = Rz(yaw) Ry(pitch) Rx(roll))."""
     try:
         x, y, z, roll, pitch, yaw = (float(v) for v in text.split())
     except ValueError:
-        raise FieldlocError("INITIAL_POSE_INVALID", f"--initial-pose {text!r}: expected 'x y z roll pitch yaw'") from None
+        raise FieldlocError("INITIAL_POSE_INVALID", f"{option} {text!r}: expected 'x y z roll pitch yaw'") from None
     return pose_from_xyzrpy(x, y, z, *np.radians([roll, pitch, yaw]))
 
 
@@ -152,6 +152,51 @@ def localize(dataset: Path, map_file: Path = typer.Option(..., "--map", help="Pr
         e = np.array(errors)
         msg += f"; against the ground truth: ATE RMSE {np.sqrt(np.mean(e[:, 0] ** 2)):.3f} m, max {e[:, 0].max():.3f} m"
     typer.echo(msg)
+
+
+@app.command()
+def relocalize(dataset: Path, map_file: Path = typer.Option(..., "--map", help="Prior map (.pcd/.ply/.laz)."),
+               scan: int = typer.Option(..., "--scan", help="Index of the scan to localise."),
+               near: Optional[str] = typer.Option(None, "--near", help='"x y z roll pitch yaw" (m, deg): search '
+                                                                       "only within --radius of this pose."),
+               radius: Optional[float] = typer.Option(None, "--radius", help="Metres around --near (needs it)."),
+               config: Optional[Path] = ConfigOption):
+    """Find scan K of DATASET in the map with no prior: branch and bound over x, y and yaw on the map's ground,
+    the best distinct places refined by the matcher; prints the candidates (with their error when the dataset has
+    poses) and whether the best is accepted (exit status 0 either way).
+
+    Example: fieldloc relocalize ../shared/data/kitti00-keyframes --map map.pcd --scan 11
+    """
+    from fieldloc.matching.ground import GroundMap
+    from fieldloc.matching.maps import load_map
+    from fieldloc.matching.matcher import ScanMatcher
+    from fieldloc.matching.se3 import xyzrpy
+    from fieldloc.matching.search import global_search
+
+    cfg = load_config(config)
+    if (near is None) != (radius is None) or (radius is not None and not radius > 0):
+        raise FieldlocError("NEAR_INVALID", "--near and --radius go together, the radius > 0 m")
+    prior = (parse_initial_pose(near, "--near"), radius) if near is not None else None
+    ds = open_dataset(dataset)
+    if not 0 <= scan < len(ds):
+        raise FieldlocError("SCAN_INDEX", f"{ds.root}: --scan {scan} is out of range (0..{len(ds) - 1})")
+    field, _ = load_field(map_file, cfg.field)
+    ground = GroundMap.from_points(load_map(map_file), cfg.ground)
+    result = global_search(field, ground, ds.scan(scan), ScanMatcher(field, cfg.matcher, cfg.model), cfg, prior,
+                           name=ds.name(scan))
+    truth = ds.poses[scan] if ds.poses is not None else None
+    typer.echo("rank         x         y        z    roll   pitch     yaw   score  coarse" +
+               ("   err_m  err_deg" if truth is not None else ""))
+    for rank, k in enumerate(result.candidates, 1):
+        x, y, z, roll, pitch, yaw = xyzrpy(k.T_map_lidar)
+        line = (f"{rank:4d} {x:9.2f} {y:9.2f} {z:8.2f} {np.degrees(roll):7.2f} {np.degrees(pitch):7.2f} "
+                f"{np.degrees(yaw):7.2f} {k.score:7.3f} {k.coarse_score:7.3f}")
+        if truth is not None:
+            meters, degrees = pose_error(truth, k.T_map_lidar)
+            line += f" {meters:7.2f} {degrees:8.2f}"
+        typer.echo(line)
+    typer.echo(f"{'accepted' if result.accepted else 'not accepted'}: {result.reason} ({result.seconds:.2f} s, "
+               f"{result.nodes} nodes)")
 
 
 @app.command()
