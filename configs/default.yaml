@@ -72,6 +72,23 @@ ground:                   # the map's ground height and free space (matching/gro
   scan_rounds: 5          # rounds of that plane fit
   scan_min_columns: 20    # columns on the final plane at least, else SCAN_NO_GROUND
   scan_max_tilt_deg: 20.0 # the scan's ground tilted more than this from the lidar's x/y plane is SCAN_NO_GROUND
+relocalize:               # global localisation with no prior (matching/search.py): branch and bound over x, y, yaw
+  level: 0                # field level searched (0: the coarsest, 2 m); its node scores bound the boxes, its trilinear field scores the leaves
+  leaf: 2.0               # m, translation step of the leaves (a leaf is one pose, at its box's centre)
+  heights: 4              # quadtree heights above the leaves: the top boxes are leaf * 2^heights m (32 m)
+  point_voxel: 2.0        # m, the levelled scan is voxelised to this for the search ...
+  max_points: 150         # ... and thinned to at most this many points (the cost is points x nodes; KITTI: 300 took 5.5 s median, 150 with the yaw below 1.4 s, both 20/20)
+  above_ground: 0.3       # m, only points this far above the scan's ground plane search (the ground tells no place from another)
+  yaw_range_percentile: 50.0   # yaw step = level resolution / this percentile of the points' range (Olson: those points move one node a step; 90: half the step, twice the nodes) ...
+  max_yaw_step_deg: 5.0   # ... and at most this
+  space: ground           # leaves on every ground cell (ground), or only on free ones (free: the mapping car's own points block 20 % of KITTI's path)
+  max_candidates: 4       # distinct places enumerated best first at most (each refined by the matcher)
+  window: 0.03            # nats per point: enumeration stops when every leaf left scores this far below the best (no runner-up within it: the best is unique)
+  distinct_m: 3.0         # m, places closer than this ...
+  distinct_deg: 10.0      # ... and within this yaw are one place
+  accept_margin: 0.1      # nats per point (finest level): the best refined place must beat the runner-up by this to be accepted
+  min_inlier_fraction: 0.8  # ... and have at least this inlier fraction (good matches: 0.94-0.99; localizer.search_below likewise)
+  max_nodes: 2000000      # boxes and leaves computed at most per search (then the best found so far; a budget, not a bound)
 motion:                   # motion models: noise of odometry between-factors and of dead reckoning
   odometry_alpha: [0.1, 0.01, 0.1, 0.01]   # alpha1..4 of the odometry model (rot from rot, rot from trans, trans from trans, trans from rot); `fieldloc calibrate motion` fits them
   velocity_alpha: [0.01, 0.01, 0.01, 0.01, 0.01, 0.01]   # alpha1..6 of the velocity model (variances per v^2, w^2)

@@ -119,9 +119,9 @@ class RelocalizeConfig(_Section):
     leaf: float = Field(2.0, gt=0.0)
     heights: int = Field(4, ge=1)
     point_voxel: float = Field(2.0, gt=0.0)
-    max_points: int = Field(300, ge=10)
+    max_points: int = Field(150, ge=10)
     above_ground: float = Field(0.3, ge=0.0)
-    yaw_range_percentile: float = Field(90.0, gt=0.0, le=100.0)
+    yaw_range_percentile: float = Field(50.0, gt=0.0, le=100.0)
     max_yaw_step_deg: float = Field(5.0, gt=0.0)
     space: Literal["ground", "free"] = "ground"
     max_candidates: int = Field(4, ge=1)

@@ -349,14 +349,16 @@ def _refine(found: list, cleaned: np.ndarray, matcher: ScanMatcher, config: Conf
     if not merged:
         return SearchResult([], False, "no leaf on the ground scored", time.perf_counter() - t0, nodes)
     best = merged[0]
-    if best.match.inlier_fraction < c.min_inlier_fraction:
+    if stop_reason == STOPS[3]:
+        accepted, reason = False, f"the node budget ({c.max_nodes}) ran out before the search finished"
+    elif best.match.inlier_fraction < c.min_inlier_fraction:
         accepted, reason = False, (f"best match has {best.match.inlier_fraction:.2f} inliers "
                                    f"(< {c.min_inlier_fraction:g})")
     elif len(merged) > 1 and best.score - merged[1].score < c.accept_margin:
         accepted, reason = False, (f"ambiguous: the runner-up scores {best.score - merged[1].score:.3f} below the "
                                    f"best per point (margin {c.accept_margin:g})")
     else:
-        gap = (f"runner-up {best.score - merged[1].score:.3f} per point below" if len(merged) > 1
-               else "no other place within the window")
+        gap = (f"runner-up {best.score - merged[1].score:.3f} per point below" if len(merged) > 1 else
+               "no other place within the window" if len(found) == 1 else "the other places converged to it")
         accepted, reason = True, f"{gap}; {best.match.inlier_fraction:.2f} inliers; search: {stop_reason}"
     return SearchResult(merged, accepted, reason, time.perf_counter() - t0, nodes)

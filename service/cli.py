@@ -156,14 +156,15 @@ def localize(dataset: Path, map_file: Path = typer.Option(..., "--map", help="Pr
 
 @app.command()
 def relocalize(dataset: Path, map_file: Path = typer.Option(..., "--map", help="Prior map (.pcd/.ply/.laz)."),
-               scan: int = typer.Option(..., "--scan", help="Index of the scan to localise."),
+               scan: list[int] = typer.Option(..., "--scan", help="Index of a scan to localise (repeatable)."),
                near: Optional[str] = typer.Option(None, "--near", help='"x y z roll pitch yaw" (m, deg): search '
                                                                        "only within --radius of this pose."),
                radius: Optional[float] = typer.Option(None, "--radius", help="Metres around --near (needs it)."),
                config: Optional[Path] = ConfigOption):
     """Find scan K of DATASET in the map with no prior: branch and bound over x, y and yaw on the map's ground,
     the best distinct places refined by the matcher; prints the candidates (with their error when the dataset has
-    poses) and whether the best is accepted (exit status 0 either way).
+    poses) and whether the best is accepted (exit status 0 either way). Several --scan: each, then a summary
+    (success within 0.5 m and 2 deg, median and p95 seconds).
 
     Example: fieldloc relocalize ../shared/data/kitti00-keyframes --map map.pcd --scan 11
     """
@@ -171,32 +172,43 @@ def relocalize(dataset: Path, map_file: Path = typer.Option(..., "--map", help="
     from fieldloc.matching.maps import load_map
     from fieldloc.matching.matcher import ScanMatcher
     from fieldloc.matching.se3 import xyzrpy
-    from fieldloc.matching.search import global_search
+    from fieldloc.matching.search import bound_grids, global_search
 
     cfg = load_config(config)
     if (near is None) != (radius is None) or (radius is not None and not radius > 0):
         raise FieldlocError("NEAR_INVALID", "--near and --radius go together, the radius > 0 m")
     prior = (parse_initial_pose(near, "--near"), radius) if near is not None else None
     ds = open_dataset(dataset)
-    if not 0 <= scan < len(ds):
-        raise FieldlocError("SCAN_INDEX", f"{ds.root}: --scan {scan} is out of range (0..{len(ds) - 1})")
+    for k in scan:
+        if not 0 <= k < len(ds):
+            raise FieldlocError("SCAN_INDEX", f"{ds.root}: --scan {k} is out of range (0..{len(ds) - 1})")
     field, _ = load_field(map_file, cfg.field)
     ground = GroundMap.from_points(load_map(map_file), cfg.ground)
-    result = global_search(field, ground, ds.scan(scan), ScanMatcher(field, cfg.matcher, cfg.model), cfg, prior,
-                           name=ds.name(scan))
-    truth = ds.poses[scan] if ds.poses is not None else None
-    typer.echo("rank         x         y        z    roll   pitch     yaw   score  coarse" +
-               ("   err_m  err_deg" if truth is not None else ""))
-    for rank, k in enumerate(result.candidates, 1):
-        x, y, z, roll, pitch, yaw = xyzrpy(k.T_map_lidar)
-        line = (f"{rank:4d} {x:9.2f} {y:9.2f} {z:8.2f} {np.degrees(roll):7.2f} {np.degrees(pitch):7.2f} "
-                f"{np.degrees(yaw):7.2f} {k.score:7.3f} {k.coarse_score:7.3f}")
-        if truth is not None:
-            meters, degrees = pose_error(truth, k.T_map_lidar)
-            line += f" {meters:7.2f} {degrees:8.2f}"
-        typer.echo(line)
-    typer.echo(f"{'accepted' if result.accepted else 'not accepted'}: {result.reason} ({result.seconds:.2f} s, "
-               f"{result.nodes} nodes)")
+    bounds, matcher = bound_grids(field, ground, cfg), ScanMatcher(field, cfg.matcher, cfg.model)
+    seconds, successes = [], []
+    for k in scan:
+        result = global_search(field, ground, ds.scan(k), matcher, cfg, prior, bounds, name=ds.name(k))
+        truth = ds.poses[k] if ds.poses is not None else None
+        typer.echo(f"scan {k}\nrank         x         y        z    roll   pitch     yaw   score  coarse"
+                   + ("   err_m  err_deg" if truth is not None else ""))
+        for rank, c in enumerate(result.candidates, 1):
+            x, y, z, roll, pitch, yaw = xyzrpy(c.T_map_lidar)
+            line = (f"{rank:4d} {x:9.2f} {y:9.2f} {z:8.2f} {np.degrees(roll):7.2f} {np.degrees(pitch):7.2f} "
+                    f"{np.degrees(yaw):7.2f} {c.score:7.3f} {c.coarse_score:7.3f}")
+            if truth is not None:
+                meters, degrees = pose_error(truth, c.T_map_lidar)
+                line += f" {meters:7.2f} {degrees:8.2f}"
+            typer.echo(line)
+        typer.echo(f"{'accepted' if result.accepted else 'not accepted'}: {result.reason} ({result.seconds:.2f} s, "
+                   f"{result.nodes} nodes)")
+        seconds.append(result.seconds)
+        if truth is not None and result.candidates:
+            meters, degrees = pose_error(truth, result.candidates[0].T_map_lidar)
+            successes.append(result.accepted and meters < 0.5 and degrees < 2.0)
+    if len(scan) > 1:
+        typer.echo(f"{len(scan)} scans: median {np.median(seconds):.2f} s, p95 {np.percentile(seconds, 95):.2f} s"
+                   + (f"; accepted within 0.5 m and 2 deg: {sum(successes)} of {len(scan)}" if ds.poses is not None
+                      else ""))
 
 
 @app.command()

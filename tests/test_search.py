@@ -204,10 +204,13 @@ def test_relocalize_cli_prints_candidates_and_refuses_bad_input(tmp_path, monkey
     code, out, err = _main(monkeypatch, capsys, "relocalize", root, "--map", tmp_path / "map.pcd", "--scan", 0)
     assert code in (0, None), err
     lines = out.splitlines()
-    assert lines[0].split()[:3] == ["rank", "x", "y"] and "err_m" in lines[0]
-    first = lines[1].split()
+    assert lines[0] == "scan 0" and lines[1].split()[:3] == ["rank", "x", "y"] and "err_m" in lines[1]
+    first = lines[2].split()
     assert first[0] == "1" and abs(float(first[1]) - 61.7) < 0.1 and float(first[-2]) < 0.1
     assert lines[-1].startswith("accepted:")
+    code, out, err = _main(monkeypatch, capsys, "relocalize", root, "--map", tmp_path / "map.pcd", "--scan", 0,
+                           "--scan", 0)
+    assert code in (0, None) and out.splitlines()[-1].endswith("accepted within 0.5 m and 2 deg: 2 of 2"), out
 
     wall = np.c_[np.random.default_rng(1).uniform(0, 20, (4000, 1)), np.zeros((4000, 1)),
                  np.random.default_rng(2).uniform(0, 5, (4000, 1))]
