@@ -1,4 +1,5 @@
-"""fieldloc.matching: SE(3), clouds and maps, the likelihood field, sensor and motion models, matcher, Localizer."""
+"""fieldloc.matching: SE(3), clouds and maps, the likelihood field, sensor and motion models, matcher, Localizer,
+the ground map and the global search."""
 
 from .config import Config, load_config
 from .errors import FieldlocError
@@ -7,9 +8,10 @@ from .fieldcache import load_field
 from .ground import GroundMap, level_scan, pose_on_ground
 from .localizer import Estimate, Localizer
 from .matcher import MatchResult, ScanMatcher
+from .search import Candidate, SearchResult, global_search
 from .sensor import endpoint_log_likelihood, endpoint_log_likelihoods, likelihood_field_range_finder_model
 
 __all__ = ["Config", "load_config", "FieldlocError", "FieldGrid", "LikelihoodField", "load_field", "GroundMap",
            "level_scan", "pose_on_ground", "Estimate",
-           "Localizer", "MatchResult", "ScanMatcher", "endpoint_log_likelihood", "endpoint_log_likelihoods",
+           "Localizer", "MatchResult", "ScanMatcher", "Candidate", "SearchResult", "global_search", "endpoint_log_likelihood", "endpoint_log_likelihoods",
            "likelihood_field_range_finder_model"]
