@@ -278,13 +278,14 @@ def global_search(field: LikelihoodField, ground: GroundMap, points_lidar: np.nd
     pre = config.preprocess
     cleaned = clean_and_crop(points_lidar, pre.min_range, pre.max_range, name).points
     R_level, height = level_scan(cleaned, config.ground)
-    grid = field.levels[c.level]
+    bounds = bounds or bound_grids(field, ground, config)
+    grid = bounds.grid
     levelled = voxel_points((cleaned.astype(np.float64) @ R_level.T), c.point_voxel, "nearest")[0]
     levelled = levelled[levelled[:, 2] > c.above_ground - height]  # the ground's points tell no place from another
     if len(levelled) < 10:
-        raise FieldlocError("SCAN_FLAT", f"{name}: {len(levelled)} points stand above the ground; nothing to search with")
+        raise FieldlocError("SCAN_FLAT", f"{name}: {len(levelled)} points stand above the ground; nothing to "
+                                         "search with")
     levelled = np.ascontiguousarray(levelled[::max(1, -(-len(levelled) // c.max_points))], dtype=np.float64)
-    bounds = bounds or bound_grids(field, ground, config)
     tree = Quadtree(ground, c.leaf, c.heights, c.space == "free", near)
     if not tree.valid[-1].any():
         raise FieldlocError("SEARCH_EMPTY", f"{name}: no {c.space} ground to search"
@@ -327,6 +328,9 @@ def global_search(field: LikelihoodField, ground: GroundMap, points_lidar: np.nd
 def bound_grids(field: LikelihoodField, ground: GroundMap, config: Config) -> BoundGrids:
     """The pooled bound grids of the search level for this ground map's leaf size."""
     c = config.relocalize
+    if not c.level < len(field.levels) or field.levels[c.level].surface:
+        raise FieldlocError("CONFIG_INVALID", f"relocalize.level {c.level}: the search needs one of the field's "
+                                              f"distance levels (0..{len(field.levels) - 1}, not the surface one)")
     return BoundGrids(field.levels[c.level], config, c.leaf, c.heights)
 
 

@@ -14,7 +14,8 @@ from fieldloc.matching.field import LikelihoodField
 from fieldloc.matching.ground import GroundMap
 from fieldloc.matching.maps import merge_scans
 from fieldloc.matching.matcher import ScanMatcher
-from fieldloc.matching.search import BoundGrids, Quadtree, box_bounds, global_search
+from fieldloc.matching.errors import FieldlocError
+from fieldloc.matching.search import BoundGrids, Quadtree, bound_grids, box_bounds, global_search
 from fieldloc.matching.se3 import inverse, pose_error, pose_from_xyzrpy, rpy_matrix, transform_points
 from fieldloc.service.datasets.kitti import open_dataset
 
@@ -121,6 +122,14 @@ def test_quadtree_boxes_cover_their_leaves_ground_range(yard):
     near = Quadtree(ground, 2.0, 3, False, (T, 10.0))
     centres = ground.origin + (np.argwhere(np.isfinite(near.z)) + 0.5) * 2.0
     assert len(centres) > 50 and np.linalg.norm(centres - [50, 0], axis=1).max() <= 10.0
+
+
+def test_the_search_level_must_be_a_distance_level(yard):
+    _, field, ground = yard
+    for level in (3, 4):  # the surface level, and none
+        with pytest.raises(FieldlocError) as e:
+            bound_grids(field, ground, Config.model_validate({"relocalize": {"level": level}}))
+        assert e.value.code == "CONFIG_INVALID" and "relocalize.level" in e.value.message
 
 
 def test_yard_found_with_no_prior_and_near_a_pose(yard):
