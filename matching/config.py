@@ -180,8 +180,27 @@ class RecoveryConfig(_Section):
     confirm_scans: int = Field(1, ge=1)  # scans tracked from a candidate, each passing the checks, before TRACKING
     auto: bool = True  # scans without an initial pose start RELOCALISING map-wide (False: NO_INITIAL_POSE)
     near_radius_m: float = Field(30.0, gt=0.0)  # the first relocalisation attempt searches this far from the last pose
+    search: bool = True  # each relocalising scan also goes to the branch-and-bound search (matching/search.py)
     near_scans: int = Field(2, ge=1)  # MCL near the last good pose gives up for the whole map after this many scans
     mcl_max_scans: int = Field(30, ge=1)  # MCL gives up and starts over map-wide after this many scans
+
+
+class RelocalizeConfig(_Section):
+    level: int = Field(0, ge=0)
+    leaf: float = Field(2.0, gt=0.0)
+    heights: int = Field(4, ge=1)
+    point_voxel: float = Field(2.0, gt=0.0)
+    max_points: int = Field(150, ge=10)
+    above_ground: float = Field(0.3, ge=0.0)
+    yaw_range_percentile: float = Field(50.0, gt=0.0, le=100.0)
+    max_yaw_step_deg: float = Field(5.0, gt=0.0)
+    space: Literal["ground", "free"] = "ground"
+    max_candidates: int = Field(4, ge=1)
+    window: float = Field(0.03, gt=0.0)
+    distinct_m: float = Field(3.0, gt=0.0)
+    distinct_deg: float = Field(10.0, gt=0.0)
+    accept_margin: float = Field(0.1, ge=0.0)
+    max_nodes: int = Field(2_000_000, ge=1)
 
 
 def _nonnegative(n: int):
@@ -288,6 +307,7 @@ class Config(_Section):
     ground: GroundConfig = GroundConfig()
     mcl: MclConfig = MclConfig()
     recovery: RecoveryConfig = RecoveryConfig()
+    relocalize: RelocalizeConfig = RelocalizeConfig()
     service: ServiceConfig = ServiceConfig()
     robot: RobotConfig = RobotConfig()
     motion: MotionConfig = MotionConfig()

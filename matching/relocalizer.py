@@ -1,5 +1,6 @@
 """Relocalisation: candidates for a robot's pose with no prior, from Monte Carlo localisation over the scans that
-arrive and from a branch-and-bound search of single scans, each refined by the gradient matcher and checked."""
+arrive and from the branch-and-bound search of each scan (`search.global_search`), each refined by the gradient
+matcher and checked."""
 
 from dataclasses import dataclass
 
@@ -7,16 +8,18 @@ import numpy as np
 
 from .config import Config
 from .field import LikelihoodField
+from .errors import FieldlocError
 from .ground import GroundMap, level_scan, pose_on_ground
 from .matcher import MatchResult, ScanMatcher, match_failure
 from .odometry import KissOdometry
 from .particles import ParticleFilter, ParticleSummary
 from .preprocess import clean_and_crop, voxel_points
+from .search import SearchResult, bound_grids, global_search
 from .se3 import inverse
 
 
 @dataclass
-class Candidate:
+class Found:
     """A refined pose for the scan it was found on, the match that refined it and where it came from."""
 
     T_map_lidar: np.ndarray
@@ -25,15 +28,16 @@ class Candidate:
 
 
 class Relocalizer:
-    """Feeds every scan of a relocalisation to MCL (with KISS-ICP's increments between them) and, when a search is
-    given, to the branch-and-bound search; returns the first candidate that passes the match checks."""
+    """Feeds every scan of a relocalisation to MCL (with KISS-ICP's increments between them) and, with
+    recovery.search, to the branch-and-bound search; returns the first candidate that passes the match checks."""
 
-    def __init__(self, field: LikelihoodField, ground: GroundMap, config: Config, search=None, seed: int = 0):
+    def __init__(self, field: LikelihoodField, ground: GroundMap, config: Config, seed: int = 0):
         self.field, self.ground, self.config = field, ground, config
         self.matcher = ScanMatcher(field, config.matcher, config.model)
         self.filter = ParticleFilter(field, ground, config, seed)
-        self.search = search  # callable(points_lidar, near, radius) -> list[T_map_lidar], best first, or None
+        self.bounds = bound_grids(field, ground, config) if config.recovery.search else None
         self.summary: ParticleSummary | None = None
+        self.last_search: SearchResult | None = None
         self.start()
 
     def start(self, near: np.ndarray | None = None) -> None:
@@ -45,8 +49,7 @@ class Relocalizer:
         self.scans = 0
         self.summary = None
 
-    def step(self, points_lidar: np.ndarray, name: str = "scan", times: np.ndarray | None = None,
-             ) -> Candidate | None:
+    def step(self, points_lidar: np.ndarray, name: str = "scan", times: np.ndarray | None = None) -> Found | None:
         """One scan of the relocalisation; a Candidate for this scan's pose when one passes the checks."""
         c = self.config
         cleaned = clean_and_crop(points_lidar, c.preprocess.min_range, c.preprocess.max_range, name)
@@ -70,18 +73,24 @@ class Relocalizer:
             if candidate is not None:
                 return candidate
             self.filter.reject_mode()  # the matcher, from the mode, finds no fit: another place takes over
-        if self.search is not None:  # near the last good pose first (on the first scan), then map-wide
+        if self.bounds is not None:  # near the last good pose first (on the first scan), then map-wide
             areas = [(self.near, c.recovery.near_radius_m)] if self.near is not None and self.scans == 1 else []
-            for near, radius in areas + [(None, None)]:
-                for T in self.search(cleaned.points, near, radius):
-                    candidate = self._refine(query, counts, T, "bnb")
-                    if candidate is not None:
-                        return candidate
+            for near in areas + [None]:
+                try:
+                    self.last_search = global_search(self.field, self.ground, cleaned.points, self.matcher, c, near,
+                                                     self.bounds, name)
+                except FieldlocError as e:
+                    if e.code not in ("SEARCH_EMPTY", "SCAN_FLAT"):  # no ground near, nothing standing: go on
+                        raise
+                    continue
+                if self.last_search.accepted:
+                    best = self.last_search.candidates[0]
+                    return Found(best.T_map_lidar, best.match, "bnb")
         return None
 
-    def _refine(self, query: np.ndarray, counts: np.ndarray, T: np.ndarray, source: str) -> Candidate | None:
+    def _refine(self, query: np.ndarray, counts: np.ndarray, T: np.ndarray, source: str) -> Found | None:
         match = self.matcher.match(query, T, counts)
         if match_failure(match, self.config.recovery) is not None:
             return None
-        return Candidate(match.T_map_lidar, match, source)
+        return Found(match.T_map_lidar, match, source)
 

@@ -91,13 +91,12 @@ def pose_from_xyzrpy(x: float, y: float, z: float, roll: float, pitch: float, ya
     return T
 
 
-def xyzrpy(T: np.ndarray) -> list[float]:
-    """[x, y, z] in m and [roll, pitch, yaw] in degrees of T, R = Rz(yaw) Ry(pitch) Rx(roll) (pose_from_xyzrpy's
-    inverse, pitch within +-90 deg)."""
+def xyzrpy(T: np.ndarray) -> tuple[float, float, float, float, float, float]:
+    """(x, y, z, roll, pitch, yaw) of a pose, metres and radians, R = Rz(yaw) Ry(pitch) Rx(roll): the inverse of
+    pose_from_xyzrpy (pitch within +-90 deg)."""
     R = T[:3, :3]
-    roll, yaw = math.atan2(R[2, 1], R[2, 2]), math.atan2(R[1, 0], R[0, 0])
-    pitch = math.asin(max(-1.0, min(1.0, -R[2, 0])))
-    return [float(T[0, 3]), float(T[1, 3]), float(T[2, 3]), *(math.degrees(a) for a in (roll, pitch, yaw))]
+    return (float(T[0, 3]), float(T[1, 3]), float(T[2, 3]), float(np.arctan2(R[2, 1], R[2, 2])),
+            float(np.arcsin(np.clip(-R[2, 0], -1.0, 1.0))), float(np.arctan2(R[1, 0], R[0, 0])))
 
 
 def rotation_angle_deg(R: np.ndarray) -> float:

@@ -90,17 +90,23 @@ def test_kidnap_is_lost_relocalised_and_never_tracking_wrong(street):
     assert recovery.state == TRACKING
 
 
-def test_a_rejected_candidate_stays_relocalising(street):
+@pytest.mark.parametrize("search", [False, True])
+def test_a_rejected_candidate_stays_relocalising(street, search):
     ds, field, ground = street
-    recovery = Recovery(Localizer(field, CONFIG), Relocalizer(field, ground, CONFIG), CONFIG)
+    config = Config.model_validate({"recovery": {"search": search}})
+    recovery = Recovery(Localizer(field, config), Relocalizer(field, ground, config), config)
     i = 1
     while recovery._confirm == 0 and i < len(ds):
         recovery.step(ds.scan(i), name=ds.name(i))
         i += 2
     assert recovery.state == RELOCALISING and recovery._confirm  # a candidate, not yet confirmed
-    recovery.step(ds.scan(39), name=ds.name(39))  # the confirming scan is from far away: the checks fail
-    assert recovery.state == RELOCALISING and recovery.reason.startswith("candidate rejected")
-    assert all(t.after != TRACKING for t in recovery.transitions)
+    est = recovery.step(ds.scan(39), name=ds.name(39))  # the confirming scan is from far away: the checks fail
+    assert recovery.state == RELOCALISING and all(t.after != TRACKING for t in recovery.transitions)
+    if search:  # the search, started over on that scan, finds it at once: a new candidate, to be confirmed
+        assert recovery.reason == "candidate from bnb, to be confirmed"
+        assert pose_error(ds.poses[39], est.T_map_lidar)[0] < 0.1
+    else:
+        assert est is None and recovery.reason.startswith("candidate rejected")
 
 
 def test_without_initial_pose_or_ground(street):

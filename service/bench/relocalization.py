@@ -14,9 +14,11 @@ from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.field import LikelihoodField
 from fieldloc.matching.ground import GroundMap
 from fieldloc.matching.localizer import Localizer, TRACKING
+from fieldloc.matching.matcher import ScanMatcher
 from fieldloc.matching.preprocess import clean_and_crop
 from fieldloc.matching.recovery import Recovery
 from fieldloc.matching.relocalizer import Relocalizer
+from fieldloc.matching.search import bound_grids, global_search
 from fieldloc.matching.se3 import pose_error
 from fieldloc.service.bench.matching import CROP, bench_map
 from fieldloc.service.datasets.kitti import open_dataset
@@ -63,8 +65,10 @@ def _wrong(T_gt: np.ndarray, T: np.ndarray) -> bool:
 
 def run_mcl(ds, odd: list[int], scans: dict, field_: LikelihoodField, ground: GroundMap, config: Config,
             starts: list[int], progress: bool) -> dict:
-    """MCL from particles over the whole map at each start, fed the odd scans from there on (wrapping) through the
-    recovery state machine: scans until TRACKING (its candidate confirmed), and whether that pose is right."""
+    """MCL alone (no branch and bound) from particles over the whole map at each start, fed the odd scans from
+    there on (wrapping) through the recovery state machine: scans until TRACKING (its candidate confirmed), and
+    whether that pose is right."""
+    config = config.model_copy(update={"recovery": config.recovery.model_copy(update={"search": False})})
     outcomes, counts, per_start = [], [], []
     for s in tqdm(starts, desc="MCL", disable=not progress):
         recovery = Recovery(Localizer(field_, config), Relocalizer(field_, ground, config), config)
@@ -85,12 +89,12 @@ def run_mcl(ds, odd: list[int], scans: dict, field_: LikelihoodField, ground: Gr
 
 
 def run_kidnap(ds, odd: list[int], scans: dict, field_: LikelihoodField, ground: GroundMap, config: Config,
-               search, progress: bool) -> dict:
+               progress: bool) -> dict:
     """Track the kidnap stream from the ground truth of its first scan: per kidnap the scans and seconds until the
     state is TRACKING again within SUCCESS_M / SUCCESS_DEG, and every TRACKING pose farther off than WRONG_M /
     WRONG_DEG over the whole stream (false tracking)."""
     stream, kidnaps = kidnap_stream(np.array([ds.poses[i][:3, 3] for i in odd]))
-    recovery = Recovery(Localizer(field_, config), Relocalizer(field_, ground, config, search), config)
+    recovery = Recovery(Localizer(field_, config), Relocalizer(field_, ground, config), config)
     recovery.reset(ds.poses[odd[stream[0]]])
     gap = float(np.median(np.diff(ds.times[odd]))) if ds.times is not None else 0.1
     states, right, seconds, false_tracking = [], [], [], 0
@@ -117,10 +121,28 @@ def run_kidnap(ds, odd: list[int], scans: dict, field_: LikelihoodField, ground:
             "transitions": [[t.before, t.after, t.reason] for t in recovery.transitions]}
 
 
-def run_bench_global(dataset, config: Config, search_factory=None, progress: bool = True,
-                     limit: int | None = None) -> dict:
-    """The bench-global JSON (SPEC shape, plus `dataset`, `starts`, `simulated` and the per-kidnap figures);
-    `search_factory(field, ground, config)` makes the branch-and-bound search (None: MCL only, no `bnb` entry)."""
+def run_bnb(ds, scans: dict, field_: LikelihoodField, ground: GroundMap, config: Config, starts: list[int],
+            progress: bool) -> dict:
+    """The branch-and-bound search on each start's scan alone: accepted within SUCCESS_M / SUCCESS_DEG, seconds a
+    search (the bound grids, built once for the map, apart: `bounds_s`)."""
+    matcher = ScanMatcher(field_, config.matcher, config.model)
+    t0 = time.perf_counter()
+    bounds = bound_grids(field_, ground, config)
+    bounds_s = time.perf_counter() - t0
+    ok, secs, per_start = [], [], []
+    for s in tqdm(starts, desc="branch and bound", disable=not progress):
+        result = global_search(field_, ground, scans[s], matcher, config, None, bounds, ds.name(s))
+        secs.append(result.seconds)
+        ok.append(result.accepted and _success(ds.poses[s], result.candidates[0].T_map_lidar))
+        per_start.append({"scan": s, "seconds": result.seconds, "accepted": result.accepted, "success": ok[-1],
+                          "reason": result.reason})
+    return {"success_rate": float(np.mean(ok)), "median_s": float(np.median(secs)),
+            "p95_s": float(np.percentile(secs, 95)), "bounds_s": bounds_s, "per_start": per_start}
+
+
+def run_bench_global(dataset, config: Config, progress: bool = True, limit: int | None = None) -> dict:
+    """The bench-global JSON (SPEC shape, plus `dataset`, `starts`, `simulated`, per-start and per-kidnap
+    figures)."""
     ds = open_dataset(dataset)
     if ds.poses is None:
         raise FieldlocError("POSES_MISSING", f"{ds.root}: bench-global needs poses.txt (ground truth)")
@@ -132,19 +154,10 @@ def run_bench_global(dataset, config: Config, search_factory=None, progress: boo
     ground = GroundMap.from_points(map_points, config.ground)
     scans = {i: clean_and_crop(ds.scan(i), *CROP, name=ds.name(i)).points
              for i in tqdm(odd, desc="reading scans", disable=not progress)}
-    search = None if search_factory is None else search_factory(field_, ground, config)
-    result = {"dataset": str(ds.root), "simulated": simulated_arguments(ds.root), "starts": starts, "global": {}}
-    if search is not None:
-        ok, secs = [], []
-        for s in tqdm(starts, desc="branch and bound", disable=not progress):
-            t0 = time.perf_counter()
-            found = search(scans[s], None, None)
-            secs.append(time.perf_counter() - t0)
-            ok.append(bool(found) and _success(ds.poses[s], found[0]))
-        result["global"]["bnb"] = {"success_rate": float(np.mean(ok)), "median_s": float(np.median(secs)),
-                                   "p95_s": float(np.percentile(secs, 95))}
-    result["global"]["mcl"] = run_mcl(ds, odd, scans, field_, ground, config, starts, progress)
-    result["kidnap"] = run_kidnap(ds, odd, scans, field_, ground, config, search, progress)
+    result = {"dataset": str(ds.root), "simulated": simulated_arguments(ds.root), "starts": starts,
+              "global": {"bnb": run_bnb(ds, scans, field_, ground, config, starts, progress),
+                         "mcl": run_mcl(ds, odd, scans, field_, ground, config, starts, progress)},
+              "kidnap": run_kidnap(ds, odd, scans, field_, ground, config, progress)}
     return result
 
 

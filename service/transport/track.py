@@ -138,7 +138,8 @@ class Track:
         reply = {"robot": self.robot, "state": self.tracker.state, "reason": self.tracker.reason, "candidate": None}
         if est is not None:
             T_map_base = est.T_map_lidar @ inverse(self.T_base_lidar)
-            reply["candidate"] = {"pose": xyzrpy(T_map_base), "score": est.match.score,
+            x, y, z, *rpy = xyzrpy(T_map_base)
+            reply["candidate"] = {"pose": [x, y, z, *np.degrees(rpy).tolist()], "score": est.match.score,
                                   "inlier_fraction": est.match.inlier_fraction}
         return Outcome(self.tracker.state, self.tracker.reason, scan.stamp, reply=reply)
 
