@@ -35,7 +35,7 @@ class Relocalizer:
         self.field, self.ground, self.config = field, ground, config
         self.matcher = ScanMatcher(field, config.matcher, config.model)
         self.filter = ParticleFilter(field, ground, config, seed)
-        self.bounds = bound_grids(field, ground, config) if config.recovery.search else None
+        self._bounds = None  # the search's bound grids, built at its first use (seconds on a large map)
         self.summary: ParticleSummary | None = None
         self.last_search: SearchResult | None = None
         self.start()
@@ -73,12 +73,14 @@ class Relocalizer:
             if candidate is not None:
                 return candidate
             self.filter.reject_mode()  # the matcher, from the mode, finds no fit: another place takes over
-        if self.bounds is not None:  # near the last good pose first (on the first scan), then map-wide
+        if c.recovery.search:  # near the last good pose first (on the first scan), then map-wide
+            if self._bounds is None:
+                self._bounds = bound_grids(self.field, self.ground, c)
             areas = [(self.near, c.recovery.near_radius_m)] if self.near is not None and self.scans == 1 else []
             for near in areas + [None]:
                 try:
                     self.last_search = global_search(self.field, self.ground, cleaned.points, self.matcher, c, near,
-                                                     self.bounds, name)
+                                                     self._bounds, name)
                 except FieldlocError as e:
                     if e.code not in ("SEARCH_EMPTY", "SCAN_FLAT"):  # no ground near, nothing standing: go on
                         raise
