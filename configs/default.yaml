@@ -153,5 +153,9 @@ service:
   inbox: 32               # initial poses and landmark messages queued per robot at most (more are dropped, counted)
   workers: 2              # with processes 0: threads that take ready robots in turn (a slow robot holds one at most)
   processes: 2            # child processes holding the trackers, robots spread over them (4 robots: 66-71% vs 83% dropped)
+  debug: false            # for `fieldloc view`: map/cloud, map/landmarks queryables and <robot>/debug/scan (docs/service.md)
+  debug_rate: 2.0         # Hz per robot at most of <robot>/debug/scan (its downsampled scan in the map frame)
+  debug_points: 5000      # points of one debug scan at most (a stride through the scan)
+  debug_map_points: 200000  # points of the map/cloud reply at most (a stride through the map)
 robot:
   T_base_lidar: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]  # x y z (m) roll pitch yaw (deg) of the lidar in the base frame

@@ -218,6 +218,10 @@ class ServiceConfig(_Section):
     inbox: int = 32
     workers: int = Field(2, ge=1)  # threads taking ready robots in turn (with processes: one per process)
     processes: int = Field(2, ge=0)  # >0: the trackers live in this many child processes, robots spread over them
+    debug: bool = False  # the view's keys: <prefix>/map/cloud, <prefix>/map/landmarks, <prefix>/<robot>/debug/scan
+    debug_rate: float = Field(2.0, gt=0.0)  # Hz per robot at most of debug/scan
+    debug_points: int = Field(5000, ge=1)  # points of a debug scan at most (a stride through the scan)
+    debug_map_points: int = Field(200_000, ge=1)  # points of map/cloud at most
 
 
 class RobotConfig(_Section):

@@ -36,6 +36,9 @@ app.add_typer(calibrate_app, name="calibrate")
 ConfigOption = typer.Option(None, "--config", help="YAML file overriding configs/default.yaml.")
 TopicOption = typer.Option(None, "--topic", help="A bag's PointCloud2 topic (default: its only one).")
 GroundtruthOption = typer.Option(None, "--groundtruth", help="A bag's ground truth: TUM or KITTI poses file.")
+SaveOption = typer.Option(None, "--save", help="Write the view to this Rerun recording (.rrd) instead of serving it.")
+WebPortOption = typer.Option(9090, "--web-port", help="Port of the web viewer on 127.0.0.1.")
+GrpcPortOption = typer.Option(9876, "--grpc-port", help="Port of the recording's gRPC server on 127.0.0.1.")
 
 
 def _version(value: bool) -> None:
@@ -55,6 +58,32 @@ def _write_bench_json(path: Path | None, result: dict) -> None:
         from fieldloc.service.bench.report import provenance
 
         atomic_write_text(path, json.dumps(provenance() | result, indent=2) + "\n")
+
+
+def _open_view(view: bool, save: Path | None, name: str, web_port: int, grpc_port: int):
+    """A Recording (the `view` extra) when --view or --save asks for one, else None."""
+    if not view and save is None:
+        return None
+    from fieldloc.service.view.recording import open_recording
+
+    return open_recording(name, save, web_port, grpc_port, typer.echo)
+
+
+def _hold_view(recording) -> None:
+    """Keep a served view up until Ctrl-C (or SIGTERM); a saved one is closed at once."""
+    if recording is None:
+        return
+    if recording.url is not None:
+        import signal
+        import threading
+
+        stop = threading.Event()
+        for s in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(s, lambda *_: stop.set())
+        typer.echo(f"view: serving {recording.url} until Ctrl-C")
+        while not stop.wait(0.2):
+            pass
+    recording.close()
 
 
 def parse_initial_pose(text: str) -> np.ndarray:
@@ -124,26 +153,49 @@ def localize(dataset: Path, map_file: Path = typer.Option(..., "--map", help="Pr
              landmarks: Optional[Path] = typer.Option(None, help="Landmark sightings (CSV) to fuse; needs "
                                                                  "fusion.enabled and landmarks.map in the config."),
              topic: Optional[str] = TopicOption, groundtruth: Optional[Path] = GroundtruthOption,
+             view: bool = typer.Option(False, "--view", help="Show the run in Rerun's web viewer (the view extra)."),
+             save: Optional[Path] = SaveOption, web_port: int = WebPortOption, grpc_port: int = GrpcPortOption,
              config: Optional[Path] = ConfigOption):
     """Localise the scans of DATASET against a map; writes one KITTI pose line per localised scan. With
-    fusion.enabled in the config the GTSAM smoother tracks (odometry, matches and --landmarks sightings).
+    fusion.enabled in the config the GTSAM smoother tracks (odometry, matches and --landmarks sightings). --view
+    shows the map, the poses, their covariance and the aligned scans in Rerun's web viewer; --save OUT.rrd records
+    them.
 
-    Example: fieldloc localize ../shared/data/kitti00-keyframes --map map.pcd --every 2 --offset 1 -o traj.txt
+    Example: fieldloc localize ../shared/data/kitti00-keyframes --map map.pcd --every 2 --offset 1 -o traj.txt --view
     """
     cfg = load_config(config)
     ds, selected, T0 = _selection(dataset, every, offset, initial_pose, topic, groundtruth)
     messages = load_observations(landmarks) if landmarks is not None else []
+    recording = _open_view(view, save, "localize", web_port, grpc_port)
     field, _ = load_field(map_file, cfg.field)
     localizer = make_localizer(field, cfg)
     if messages and not hasattr(localizer, "add_landmarks"):
         raise FieldlocError("LANDMARKS_UNUSED", f"{landmarks}: sightings need fusion.enabled in the config")
+    if recording is not None:
+        from fieldloc.matching.maps import load_map
+        from fieldloc.service.view.recording import log_estimate
+
+        recording.log_map(load_map(map_file))
+        if cfg.fusion.enabled and cfg.landmarks.map:
+            from fieldloc.landmarks.landmark_map import load_landmark_map
+
+            lm = load_landmark_map(cfg.landmarks.map)
+            recording.log_landmark_map(list(lm.ids), lm.positions)
     localizer.reset(T0)
     poses, errors = [], []
-    for i in tqdm(selected, desc="localising"):
+    for k, i in enumerate(tqdm(selected, desc="localising")):
+        seen = []
         while messages and messages[0].stamp <= ds.stamp(i):
+            seen.append(messages[0])
             localizer.add_landmarks(messages.pop(0))
-        est = localizer.step(ds.scan(i), name=ds.name(i), stamp=ds.stamp(i), times=ds.scan_times(i))
+        points = ds.scan(i)
+        est = localizer.step(points, name=ds.name(i), stamp=ds.stamp(i), times=ds.scan_times(i))
         poses.append(est.T_map_lidar)
+        if recording is not None:
+            stamp = ds.stamp(i) if ds.stamp(i) is not None else float(k)
+            log_estimate(recording, "robot", stamp, est, points)
+            for m in seen:
+                recording.log_sightings("robot", m.stamp, est.T_map_lidar, [o.__dict__ for o in m.observations])
         if ds.poses is not None and i not in ds.unscored:
             errors.append(pose_error(ds.poses[i], est.T_map_lidar))
     write_kitti_poses(output, poses)
@@ -152,6 +204,7 @@ def localize(dataset: Path, map_file: Path = typer.Option(..., "--map", help="Pr
         e = np.array(errors)
         msg += f"; against the ground truth: ATE RMSE {np.sqrt(np.mean(e[:, 0] ** 2)):.3f} m, max {e[:, 0].max():.3f} m"
     typer.echo(msg)
+    _hold_view(recording)
 
 
 @app.command()
@@ -216,15 +269,21 @@ def demo(dataset: Optional[Path] = typer.Option(None, help="A KITTI-like folder 
          scans: int = typer.Option(40, help="Synthetic scans to simulate."),
          robots: int = typer.Option(1, min=1, help="Simulated robots, each its own Zenoh session."),
          rate: float = typer.Option(10.0, min=0.1, help="Scans per second per robot."),
+         view: bool = typer.Option(False, "--view", help="Show it in Rerun's web viewer (the view extra) as "
+                                                         "`fieldloc view` shows a service."),
+         save: Optional[Path] = SaveOption, web_port: int = WebPortOption, grpc_port: int = GrpcPortOption,
          config: Optional[Path] = ConfigOption):
     """Start the service on an embedded Zenoh peer, let simulated robots publish scans to it and print every pose
-    they get back (error, latency, state): synthetic street, or --dataset DIR.
+    they get back (error, latency, state): synthetic street, or --dataset DIR. --view shows it in Rerun's web
+    viewer (until Ctrl-C); --save OUT.rrd records the view instead.
 
-    Example: fieldloc demo    |    fieldloc demo --dataset ../shared/data/kitti00-keyframes --robots 2
+    Example: fieldloc demo    |    fieldloc demo --dataset ../shared/data/kitti00-keyframes --robots 2    |    fieldloc demo --scans 20 --view
     """
     from fieldloc.service.demo import run_demo
 
-    run_demo(load_config(config), dataset, scans, typer.echo, robots, rate)
+    recording = _open_view(view, save, "demo", web_port, grpc_port)
+    run_demo(load_config(config), dataset, scans, typer.echo, robots, rate, recording)
+    _hold_view(recording)
 
 
 @app.command()
@@ -338,6 +397,54 @@ def replay(dataset: Path, connect: list[str] = typer.Option(["tcp/127.0.0.1:7447
         atomic_write_text(json_out, json.dumps(result, indent=2) + "\n")
 
 
+@app.command("view")
+def view_(connect: list[str] = typer.Option(["tcp/127.0.0.1:7447"], "--connect", help="The service's (or site "
+                                                                                     "router's) endpoint."),
+          web: bool = typer.Option(False, "--web", help="Serve Rerun's web viewer on 127.0.0.1 (the default "
+                                                        "without --save) and print its URL."),
+          save: Optional[Path] = SaveOption, web_port: int = WebPortOption, grpc_port: int = GrpcPortOption,
+          wait: float = typer.Option(5.0, "--wait", min=0.1, help="Seconds to wait for the service to answer."),
+          seconds: Optional[float] = typer.Option(None, "--seconds", min=0.1, help="Stop after this long (default: "
+                                                                                   "at Ctrl-C)."),
+          zenoh_config_file: Optional[Path] = ZenohConfigOption, config: Optional[Path] = ConfigOption):
+    """Show a running service in Rerun (the view extra): the map coloured by height, every robot's pose trail,
+    current pose and covariance ellipsoid coloured by its state, its latest aligned scan, its status counters as
+    time series, landmarks and sightings. The map and scans need the service's debug keys (config service.debug).
+
+    Example: fieldloc view --connect tcp/127.0.0.1:7447 --web
+    """
+    import signal
+    import threading
+
+    from fieldloc.service.view.live import ServiceView
+    from fieldloc.service.view.recording import Recording, check_port
+
+    if web and save is not None:
+        raise FieldlocError("VIEW_OPTIONS", "--web serves the view, --save records it: give one of them")
+    cfg = load_config(config)
+    recording = Recording("view")
+    if save is None:  # the ports first: a clash is said before waiting for the service
+        check_port(web_port, "--web-port")
+        check_port(grpc_port, "--grpc-port")
+    live = ServiceView(connect, recording, cfg.service.prefix, wait, zenoh_config_file)  # logs are buffered ...
+    if save is not None:  # ... until the recording has somewhere to go
+        recording.save(save)
+    else:
+        recording.serve(web_port, grpc_port)
+    stop = threading.Event()
+    for s in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(s, lambda *_: stop.set())
+    typer.echo(f"view of {', '.join(connect)}: " + (f"recording to {save}" if save else f"open {recording.url}")
+               + ("" if seconds else "; Ctrl-C stops"))
+    try:
+        live.run(stop, seconds)
+    finally:
+        live.close()
+        recording.close()
+    c = live.counts
+    typer.echo(f"view: {c['poses']} poses, {c['scans']} scans, {c['statuses']} statuses, {c['sightings']} sightings")
+
+
 @app.command("bench-global")
 def bench_global(dataset: Path = typer.Argument(..., metavar="DATASET", help="A KITTI-like folder with poses.txt."),
                  json_out: Optional[Path] = typer.Option(None, "--json", help="Write the results as JSON."),
@@ -405,19 +512,25 @@ def eval_(spec: Path = typer.Argument(..., metavar="SPEC.yaml", help="The runs t
           out: Optional[Path] = typer.Option(None, "--out", help="Results folder (default: eval-results/<spec name>)."),
           workers: int = typer.Option(1, "--workers", min=1, help="Processes of the local pool."),
           scheduler: Optional[str] = typer.Option(None, "--scheduler", metavar="tcp://HOST:8786",
-                                                  help="Run on this Dask scheduler's workers instead.")):
+                                                  help="Run on this Dask scheduler's workers instead."),
+          record: bool = typer.Option(False, "--record", help="Write each run's Rerun recording, OUT/<run>/run.rrd "
+                                                              "(the view extra).")):
     """Execute the runs of SPEC.yaml in a process pool (or on a Dask cluster), score each with evo (APE, RPE per
     100 m) as bench scores P2, write OUT/<run>/ and OUT/report.json, OUT/report.md; finished runs are skipped on a
-    re-run.
+    re-run. --record adds OUT/<run>/run.rrd beside the plots (open it with `rerun run.rrd`).
 
     Example: fieldloc eval configs/eval/kitti00-shared.yaml --out eval-results/kitti00 --workers 2
     """
     from fieldloc.service.evaluation.evaluate import run_eval
     from fieldloc.service.evaluation.spec import load_spec
 
+    if record:
+        from fieldloc.service.view.recording import rerun_sdk
+
+        rerun_sdk()  # VIEW_NOT_INSTALLED now, not in every run
     runs = load_spec(spec)
     out = out or Path("eval-results") / spec.stem
-    report = run_eval(runs, out, workers, scheduler)
+    report = run_eval(runs, out, workers, scheduler, record=record)
     fmt = lambda v, f: "-" if v is None else format(v, f)  # noqa: E731
     for r in report["runs"]:
         typer.echo(f"{r['name']}: {r['status']}" + (f" ({r['error']})" if r["error"] else

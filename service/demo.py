@@ -47,9 +47,13 @@ def _dataset(config: Config, root: Path, echo: Callable):
 
 
 def run_demo(config: Config, dataset: Path | None, n_scans: int, echo: Callable, robots: int = 1,
-             rate: float = 10.0) -> dict:
+             rate: float = 10.0, recording=None) -> dict:
     """Start the service, let `robots` robots replay the odd scans against the map of the even ones (from the
-    first one's ground truth) at `rate` Hz, print every answer and a summary."""
+    first one's ground truth) at `rate` Hz, print every answer and a summary. With a view Recording, the service's
+    debug keys are on (every scan) and a `fieldloc view` subscriber draws the run into it."""
+    if recording is not None:
+        config = config.model_copy(update={"service": config.service.model_copy(
+            update={"debug": True, "debug_rate": max(config.service.debug_rate, 2 * rate)})})
     field, map_points, queries = _synthetic(config, n_scans, echo) if dataset is None else _dataset(config, dataset, echo)
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     names = [f"robot{k}" for k in range(robots)]
@@ -70,13 +74,26 @@ def run_demo(config: Config, dataset: Path | None, n_scans: int, echo: Callable,
             Server(session, field, config, map_info(map_points, field), map_points):
         echo(f"service: embedded peer on {endpoint}; {robots} robot(s) at {rate:g} Hz, each its own Zenoh session")
         clients = [Client(endpoint, robot=name, prefix=config.service.prefix) for name in names]
+        view = None
         try:
+            if recording is not None:
+                from fieldloc.service.view.live import ServiceView
+
+                view = ServiceView(endpoint, recording, config.service.prefix)
+                stop = threading.Event()
+                drawing = threading.Thread(target=view.run, args=(stop,), daemon=True)
+                drawing.start()
             recorders = [Recorder(c, show) for c in clients]
             clients[0].wait_for_service()
             echo(f"{'robot':<8} {'scan':>5} {'err m':>7} {'err deg':>8} {'lat ms':>8} {'step ms':>8} state")
             results = replay_robots(clients, names, [queries] * len(names), rate, recorders, queries[0][3])
             summaries = {n: summarize(*result) for n, result in results.items()}
         finally:
+            if view is not None:
+                time.sleep(0.5)  # the last answers reach the view
+                stop.set()
+                drawing.join()
+                view.close()
             for c in clients:
                 c.close()
     answers = [a for r in recorders for a in r.answers.values() if a.pose is not None]

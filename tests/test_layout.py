@@ -3,8 +3,8 @@ import ast
 from conftest import ROOT
 
 # A module may import only from its own rank or a lower one: matching <- landmarks <- service's parts <- the CLI.
-RANKS = {"matching": 0, "landmarks": 1, "service.transport": 2, "service.datasets": 2, "service.bench": 3,
-         "service.evaluation": 4, "service": 5}
+RANKS = {"matching": 0, "landmarks": 1, "service.transport": 2, "service.datasets": 2, "service.view": 3,
+         "service.bench": 4, "service.evaluation": 5, "service": 6}
 
 
 def _rank(dotted: str) -> tuple[str, int]:
@@ -41,5 +41,5 @@ def test_imports_run_one_way():
 def test_service_parts_are_folders_and_only_the_cli_and_demo_sit_at_the_top():
     top = sorted(p.name for p in (ROOT / "service").glob("*.py"))
     assert top == ["__init__.py", "cli.py", "demo.py"]
-    for part in ("transport", "datasets", "bench", "evaluation"):
+    for part in ("transport", "datasets", "view", "bench", "evaluation"):
         assert (ROOT / "service" / part / "__init__.py").is_file()

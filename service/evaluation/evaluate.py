@@ -132,9 +132,10 @@ def plot_eval_run(folder: Path, name: str, map_points: np.ndarray, truth_xyz: np
 
 
 def execute_run(run: RunSpec, out_dir: str, position: int = 1, threads: int = 0,
-                progress: Callable[[str, int, int], None] | None = None) -> dict:
-    """Run one spec entry and write OUT/<name>/: trajectory.txt (KITTI), config.yaml, the plots and, last,
-    metrics.json. `threads` > 0 caps KISS-ICP's threads where the run's config leaves them at 0 (all cores);
+                progress: Callable[[str, int, int], None] | None = None, record: bool = False) -> dict:
+    """Run one spec entry and write OUT/<name>/: trajectory.txt (KITTI), config.yaml, the plots, with `record`
+    run.rrd (the view's Rerun recording of the run: needs the view extra) and, last, metrics.json. `threads` > 0
+    caps KISS-ICP's threads where the run's config leaves them at 0 (all cores);
     `progress(name, done, total)` replaces the tqdm bar at `position`. Returns the report row; an error is a
     failed row, never an exception."""
     from fieldloc.landmarks.fused import make_localizer
@@ -167,14 +168,22 @@ def execute_run(run: RunSpec, out_dir: str, position: int = 1, threads: int = 0,
         field, _ = load_field(map_path, cfg.field)
         localizer = make_localizer(field, cfg)
         localizer.reset(T0)
+        recording = _recording(folder, run.name, load_map(map_path)) if record else None
         poses, step_ms = [], []
         for k, i in enumerate(tqdm(selected, desc=run.name, position=position, leave=False,
                                    disable=progress is not None)):
-            est = localizer.step(ds.scan(i), name=ds.name(i), stamp=ds.stamp(i), times=ds.scan_times(i))
+            points = ds.scan(i)
+            est = localizer.step(points, name=ds.name(i), stamp=ds.stamp(i), times=ds.scan_times(i))
             poses.append(est.T_map_lidar)
             step_ms.append(est.step_ms)
+            if recording is not None:
+                from fieldloc.service.view.recording import log_estimate
+
+                log_estimate(recording, run.name, ds.stamp(i) if ds.stamp(i) is not None else float(k), est, points)
             if progress is not None:
                 progress(run.name, k + 1, len(selected))
+        if recording is not None:
+            recording.close()
         write_kitti_poses(folder / "trajectory.txt", poses)
         scored = [k for k, i in enumerate(selected) if i not in ds.unscored]
         if not scored:
@@ -195,6 +204,18 @@ def execute_run(run: RunSpec, out_dir: str, position: int = 1, threads: int = 0,
         return _failed(run.name, error)
 
 
+def _recording(folder: Path, name: str, map_points: np.ndarray):
+    """The view's recording of a run, written to folder/run.rrd (rerun writes it as it goes: a run that fails
+    leaves a partial file, which Rerun reads up to its end)."""
+    from fieldloc.service.view.recording import Recording
+
+    folder.mkdir(parents=True, exist_ok=True)
+    recording = Recording(f"eval {name}")
+    recording.save(folder / "run.rrd")
+    recording.log_map(map_points)
+    return recording
+
+
 def _failed(name: str, error: str) -> dict:
     return {"name": name, "status": "failed", "error": error, **{k: None for k in TABLE_KEYS}}
 
@@ -211,7 +232,7 @@ def finished_row(out: Path, name: str) -> dict | None:
     return {"name": name, "status": "ok", "error": None, **{k: data.get(k) for k in TABLE_KEYS}}
 
 
-def _pool_rows(todo: list[RunSpec], out: Path, workers: int) -> Iterator[tuple[RunSpec, dict]]:
+def _pool_rows(todo: list[RunSpec], out: Path, workers: int, record: bool = False) -> Iterator[tuple[RunSpec, dict]]:
     """(run, row) as the runs finish in a local pool; a run whose worker process dies is retried once in a fresh
     pool, then reported failed."""
     ctx = multiprocessing.get_context("spawn")  # open3d / numba threads do not survive fork
@@ -220,8 +241,8 @@ def _pool_rows(todo: list[RunSpec], out: Path, workers: int) -> Iterator[tuple[R
             return
         broken = []
         with ProcessPoolExecutor(max_workers=max(1, min(workers, len(todo))), mp_context=ctx) as pool:
-            futures = {pool.submit(execute_run, r, str(out), 1 + k % workers, threads_per_worker(workers)): r
-                       for k, r in enumerate(todo)}
+            futures = {pool.submit(execute_run, r, str(out), 1 + k % workers, threads_per_worker(workers), None,
+                                   record): r for k, r in enumerate(todo)}
             for f in as_completed(futures):
                 r = futures[f]
                 try:
@@ -251,10 +272,10 @@ def _restore_malloc() -> None:
         pass
 
 
-def _dask_execute(run: RunSpec, out_dir: str, threads: int, progress: bool) -> dict:
+def _dask_execute(run: RunSpec, out_dir: str, threads: int, progress: bool, record: bool = False) -> dict:
     """execute_run as a Dask task."""
     _restore_malloc()
-    return execute_run(run, out_dir, 0, threads, _report_progress if progress else None)
+    return execute_run(run, out_dir, 0, threads, _report_progress if progress else None, record)
 
 
 def _report_progress(name: str, done: int, total: int) -> None:
@@ -286,7 +307,8 @@ def _dask_run_threads(client) -> int:
     return min((max(1, c // max(n, 1)) for c, n in per_host.values()), default=1)
 
 
-def _dask_rows(todo: list[RunSpec], out: Path, client, progress: bool) -> Iterator[tuple[RunSpec, dict]]:
+def _dask_rows(todo: list[RunSpec], out: Path, client, progress: bool,
+               record: bool = False) -> Iterator[tuple[RunSpec, dict]]:
     """(run, row) as the runs finish on the Dask cluster of `client` (closed at the end): one task a run, the
     machine's cores shared by the cluster's threads; a run whose worker dies is rescheduled by Dask (its
     `allowed-failures`), then failed. The workers must see the spec's paths and OUT where this process does."""
@@ -306,7 +328,7 @@ def _dask_rows(todo: list[RunSpec], out: Path, client, progress: bool) -> Iterat
         if progress:
             client.subscribe_topic(PROGRESS_TOPIC, on_event)
         per_task = _dask_run_threads(client)
-        futures = {client.submit(_dask_execute, r, str(out.resolve()), per_task, progress,
+        futures = {client.submit(_dask_execute, r, str(out.resolve()), per_task, progress, record,
                                  key=f"fieldloc-eval-{r.name}-{uuid4().hex}", pure=False): r for r in todo}
         for f in dask_completed(futures):
             r = futures[f]
@@ -322,17 +344,17 @@ def _dask_rows(todo: list[RunSpec], out: Path, client, progress: bool) -> Iterat
 
 
 def run_eval(runs: list[RunSpec], out: str | Path, workers: int = 1, scheduler: str | None = None,
-             progress: bool = True) -> dict:
+             progress: bool = True, record: bool = False) -> dict:
     """Execute the runs not finished yet (in a pool of `workers` processes, or on the Dask cluster at
-    `scheduler`), write OUT/report.json and OUT/report.md; returns the report's rows with success_rate and
+    `scheduler`; with `record` each writes OUT/<run>/run.rrd), write OUT/report.json and OUT/report.md; returns the report's rows with success_rate and
     scans_over_1m besides report.json's keys."""
     out = Path(out)
     rows = {r.name: finished_row(out, r.name) for r in runs}
     todo = [r for r in runs if rows[r.name] is None]
     if todo and scheduler:
-        executed = _dask_rows(todo, out, dask_client(scheduler), progress)
+        executed = _dask_rows(todo, out, dask_client(scheduler), progress, record)
     else:
-        executed = _pool_rows(todo, out, workers)
+        executed = _pool_rows(todo, out, workers, record)
     out.mkdir(parents=True, exist_ok=True)
     with tqdm(total=len(runs), initial=len(runs) - len(todo), desc="eval runs", position=0,
               disable=not progress) as overall:

@@ -15,6 +15,7 @@ from fieldloc.service.transport.codecs import (
     check_robot_id,
     decode_json,
     decode_pose,
+    decode_scan,
     encode_landmarks,
     encode_pose,
     encode_scan,
@@ -167,6 +168,20 @@ class Client:
     def map_info(self, timeout: float = 2.0) -> dict | None:
         """The service's map (points, bounds, voxel size, frame id), or None when no service answers."""
         replies = self._get(f"{self.prefix}/map/info", timeout)
+        return replies[0] if replies else None
+
+    def map_cloud(self, timeout: float = 10.0) -> np.ndarray | None:
+        """The service's map points (N, 3) float32 in the map frame, downsampled (the debug key map/cloud), or None
+        when the service does not offer it (service.debug off)."""
+        selector = f"{self.prefix}/map/cloud"
+        for reply in self.session.get(selector, timeout=timeout):
+            if reply.ok is not None:
+                return decode_scan(reply.ok.payload.to_bytes(), selector, max_points=1 << 31).points
+        return None
+
+    def map_landmarks(self, timeout: float = 2.0) -> dict | None:
+        """The landmark map {"ids", "positions" (K, 3) m, map frame} (the debug key map/landmarks), or None."""
+        replies = self._get(f"{self.prefix}/map/landmarks", timeout)
         return replies[0] if replies else None
 
     def state(self, robot: str | None = None, timeout: float = 2.0) -> dict | None:

@@ -21,7 +21,8 @@ from fieldloc.matching.field import LikelihoodField
 from fieldloc.matching.fieldcache import load_field
 from fieldloc.matching.ground import GroundMap
 from fieldloc.matching.maps import load_map
-from fieldloc.service.transport.codecs import check_robot_id, encode_json, key, peek_stamp
+from fieldloc.landmarks.landmark_map import load_landmark_map
+from fieldloc.service.transport.codecs import check_robot_id, encode_json, encode_scan, key, peek_stamp
 from fieldloc.service.transport.session import endpoints, open_session
 from fieldloc.service.transport.track import Outcome, warm_up, warm_up_scan
 from fieldloc.service.transport.trackers import LocalTracks, TrackerProcess
@@ -32,6 +33,7 @@ log = logging.getLogger("fieldloc")
 # stays DROP: a worker must never block on one robot's congested link while other robots wait for it.
 POSE_QOS = dict(priority=zenoh.Priority.INTERACTIVE_HIGH, express=True, congestion_control=zenoh.CongestionControl.DROP)
 STATUS_QOS = dict(priority=zenoh.Priority.INTERACTIVE_LOW, express=True, congestion_control=zenoh.CongestionControl.DROP)
+DEBUG_QOS = dict(priority=zenoh.Priority.BACKGROUND, congestion_control=zenoh.CongestionControl.DROP)  # for the view
 
 
 def map_info(points_map: np.ndarray, field: LikelihoodField) -> dict:
@@ -40,6 +42,20 @@ def map_info(points_map: np.ndarray, field: LikelihoodField) -> dict:
             "bounds": {"min": points_map.min(axis=0).tolist(), "max": points_map.max(axis=0).tolist()},
             "voxel_size": field.levels[-1].resolution, "field_resolutions": [g.resolution for g in field.levels],
             "field_bytes": int(field.nbytes)}
+
+
+def debug_replies(points_map: np.ndarray | None, config: Config) -> dict[str, bytes]:
+    """With service.debug, the view's map replies: `cloud`, the map's points (a stride to service.debug_map_points at
+    most) as PointCloud2 CDR in the map frame, and `landmarks`, JSON {"ids", "positions"} of the landmark map when
+    fusion has one."""
+    replies = {}
+    if points_map is not None:
+        stride = -(-len(points_map) // config.service.debug_map_points)
+        replies["cloud"] = encode_scan(points_map[::stride], 0.0, frame_id="map")
+    if config.fusion.enabled and config.landmarks.map:
+        lm = load_landmark_map(config.landmarks.map)
+        replies["landmarks"] = encode_json({"ids": list(lm.ids), "positions": lm.positions.tolist()})
+    return replies
 
 
 def ground_map(points: np.ndarray, config: Config) -> GroundMap | None:
@@ -104,12 +120,16 @@ class Robot:
         session, prefix = self.server.session, self.server.prefix
         self._pose_pub = session.declare_publisher(key(prefix, self.robot, "pose"), **POSE_QOS)
         self._status_pub = session.declare_publisher(key(prefix, self.robot, "status"), **STATUS_QOS)
+        self._debug_pub = (session.declare_publisher(key(prefix, self.robot, "debug/scan"), **DEBUG_QOS)
+                           if self.server.config.service.debug else None)
         self.started = True
 
     def close(self) -> None:
         if self.started:
             self._pose_pub.undeclare()
             self._status_pub.undeclare()
+            if self._debug_pub is not None:
+                self._debug_pub.undeclare()
 
     def handle(self, kind: str, payload: zenoh.ZBytes | zenoh.Query, t_received: float) -> None:
         """Process one input in the robot's lane and publish its answer: a processed scan gets a status (and a
@@ -143,6 +163,8 @@ class Robot:
             latency_ms = (time.monotonic() - t_received) * 1e3
             if outcome.pose is not None:
                 self._pose_pub.put(outcome.pose)
+            if outcome.debug_scan is not None:
+                self._debug_pub.put(outcome.debug_scan)
             with self.server.lock:
                 self.counts["scans_processed"] += 1
             self.latencies.append((time.monotonic(), latency_ms))
@@ -173,7 +195,8 @@ class Server:
     `service.workers` threads; else one tracker process per lane, each worked by one thread, and a new robot joins
     the lane with the fewest robots. A lane's workers take its ready robots in turn (round robin), one input at a
     time, so a robot never waits behind another robot's backlog and a slow robot holds at most one worker.
-    `warm_up_points` (the map's points) warms every lane up before the first input."""
+    `warm_up_points` (the map's points) warms every lane up before the first input; with service.debug they are
+    also the map/cloud reply."""
 
     TOPICS = ("scan", "initialpose", "landmarks")
 
@@ -216,6 +239,12 @@ class Server:
                            session.declare_queryable(f"{self.prefix}/*/state", self._reply_state),
                            session.declare_queryable(f"{self.prefix}/robots", self._reply_robots),
                            session.declare_queryable(f"{self.prefix}/*/relocalize", self._relocalize)]
+        if config.service.debug:  # the view's keys (docs/service.md); off by default
+            for name, reply in debug_replies(warm_up_points, config).items():
+                self._declared.append(session.declare_queryable(
+                    f"{self.prefix}/map/{name}", lambda q, r=reply: q.reply(q.key_expr, r)))
+            log.info("debug keys on (service.debug): %s/map/{cloud,landmarks}, %s/<robot>/debug/scan at %g Hz",
+                     self.prefix, self.prefix, config.service.debug_rate)
 
     def __enter__(self) -> "Server":
         return self

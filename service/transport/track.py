@@ -49,6 +49,7 @@ class Outcome:
     step_ms: float | None = None
     landmarks_rejected: dict = field(default_factory=dict)
     reply: dict | None = None
+    debug_scan: bytes | None = None  # with service.debug, rate-limited: the scan downsampled, in the map frame (CDR)
 
 
 def lidar_to_base(T_map_lidar: np.ndarray, cov_lidar: np.ndarray,
@@ -76,6 +77,8 @@ class Track:
         self.T_base_lidar = base_lidar(config)
         self._last_stamp: float | None = None
         self._last_scan = None  # the last decoded scan, for a relocalise request
+        self._debug_period = 1.0 / config.service.debug_rate if config.service.debug else None
+        self._debug_due = 0.0  # monotonic s when the next debug scan may go
 
     def handle(self, kind: str, payload: bytes) -> Outcome:
         """Process one input ("scan", "initialpose", "landmarks" or "relocalize"); every failure is an Outcome
@@ -117,8 +120,20 @@ class Track:
             return Outcome(self.tracker.state, self.tracker.reason, stamp)
         T_map_base, cov_base = lidar_to_base(est.T_map_lidar, est.covariance, self.T_base_lidar)
         pose = encode_pose(T_map_base, covariance_to_ros(T_map_base[:3, :3], cov_base), (scan.sec, scan.nanosec))
+        debug = self._debug_scan(scan, est.T_map_lidar) if self._debug_period is not None else None
         return Outcome(self.tracker.state, self.tracker.reason, stamp, pose=pose, score=est.match.score,
-                       inlier_fraction=est.match.inlier_fraction, step_ms=est.step_ms)
+                       inlier_fraction=est.match.inlier_fraction, step_ms=est.step_ms, debug_scan=debug)
+
+    def _debug_scan(self, scan, T_map_lidar: np.ndarray) -> bytes | None:
+        """The scan's points (a stride to service.debug_points at most) in the map frame as PointCloud2 CDR with the
+        scan's stamp, at most service.debug_rate times a second; None in between."""
+        now = time.monotonic()
+        if now < self._debug_due:
+            return None
+        self._debug_due = now + self._debug_period
+        points = scan.points[:: -(-len(scan.points) // self.config.service.debug_points)]
+        points_map = points @ T_map_lidar[:3, :3].T.astype(np.float32) + T_map_lidar[:3, 3].astype(np.float32)
+        return encode_scan(points_map, (scan.sec, scan.nanosec), frame_id="map")
 
     def _relocalize(self, name: str) -> Outcome:
         """Relocalise on the last scan (map-wide); the reply says the state after it and, when a candidate was
