@@ -4,6 +4,7 @@ evaluation) and the demo; errors become one line and exit status 2."""
 import json
 import logging
 import sys
+from dataclasses import asdict
 from importlib.metadata import version
 from pathlib import Path
 from typing import Optional
@@ -195,7 +196,7 @@ def localize(dataset: Path, map_file: Path = typer.Option(..., "--map", help="Pr
             stamp = ds.stamp(i) if ds.stamp(i) is not None else float(k)
             log_estimate(recording, "robot", stamp, est, points)
             for m in seen:
-                recording.log_sightings("robot", m.stamp, est.T_map_lidar, [o.__dict__ for o in m.observations])
+                recording.log_sightings("robot", m.stamp, est.T_map_lidar, [asdict(o) for o in m.observations])
         if ds.poses is not None and i not in ds.unscored:
             errors.append(pose_error(ds.poses[i], est.T_map_lidar))
     write_kitti_poses(output, poses)
@@ -471,16 +472,20 @@ def bench_service(dataset: Optional[Path] = typer.Option(None, help="Default: $F
                                                           "every scan once, 20 s for the keyframes; longer runs "
                                                           "drive back)."),
                   json_out: Optional[Path] = typer.Option(None, "--json", help="Write the results as JSON."),
+                  viewer: Optional[Path] = typer.Option(None, "--viewer", metavar="OUT.rrd", help="Attach `fieldloc "
+                                                        "view --save OUT.rrd` throughout (the service's debug keys "
+                                                        "on): the view's cost to the service."),
                   config: Optional[Path] = ConfigOption):
     """The service benchmark: `fieldloc serve` in its own process; one robot replaying the odd scans at 10 Hz
-    (answers, overhead, accuracy), then 4 robots at 10 Hz over all scans (drops, latency).
+    (answers, overhead, accuracy), then 4 robots at 10 Hz over all scans (drops, latency). --viewer OUT.rrd runs
+    it with a viewer attached.
 
     Example: fieldloc bench-service --json bench-service.json
     """
     from fieldloc.service.bench.service import default_dataset, format_table, run_bench_service
 
     result = run_bench_service(dataset or default_dataset(), load_config(config), config, robots, rate, seconds,
-                               echo=typer.echo)
+                               echo=typer.echo, viewer=viewer)
     typer.echo(format_table(result))
     _write_bench_json(json_out, result)
 

@@ -2,6 +2,7 @@
 read back with Rerun's own reader, `eval --record`, the bad inputs, and Rerun's web viewer in a real headless
 Chromium during a demo (screenshot kept as an artifact)."""
 
+import json
 import os
 import shutil
 import signal
@@ -23,7 +24,7 @@ from fieldloc.matching.maps import merge_scans
 from fieldloc.service.datasets.synthetic import simulate_dataset
 from fieldloc.service.transport.client import Client
 from fieldloc.service.transport.codecs import decode_scan, encode_pose, encode_scan
-from fieldloc.service.transport.server import Server, map_info
+from fieldloc.service.transport.server import Server, debug_replies, map_info
 from fieldloc.service.transport.session import free_port, open_session, zenoh_config
 from fieldloc.service.transport.track import Track
 
@@ -83,6 +84,19 @@ def test_debug_scan_is_off_by_default_and_rate_limited_in_the_map_frame(street):
     assert np.abs(scan.points - expected).max() < 0.5  # the matched pose is within centimetres of the truth
 
 
+def test_debug_map_replies(street, tmp_path):
+    (tmp_path / "lm.csv").write_text("id,x,y,z\n7,1.0,2.0,0.5\n9,-3.0,4.0,1.0\n")
+    assert debug_replies(street.map_points, Config()).keys() == {"cloud"}  # fusion off: no landmarks
+    config = Config.model_validate({"service": {"debug": True, "debug_map_points": 1000},
+                                    "fusion": {"enabled": True}, "landmarks": {"map": str(tmp_path / "lm.csv")}})
+    replies = debug_replies(street.map_points, config)
+    cloud = decode_scan(replies["cloud"], max_points=1 << 31)
+    stride = -(-len(street.map_points) // 1000)
+    assert cloud.frame_id == "map" and 500 < len(cloud.points) <= 1000
+    assert np.array_equal(cloud.points, street.map_points[::stride].astype(np.float32))
+    assert json.loads(replies["landmarks"]) == {"ids": ["7", "9"], "positions": [[1.0, 2.0, 0.5], [-3.0, 4.0, 1.0]]}
+
+
 def test_view_of_a_service_records_map_poses_scans_and_counters(street, tmp_path):
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     out = tmp_path / "service.rrd"
@@ -100,15 +114,19 @@ def test_view_of_a_service_records_map_poses_scans_and_counters(street, tmp_path
             for i in (1, 3, 5, 7):
                 client.publish_scan(street.scans[i], 0.1 * i)
                 time.sleep(0.3)
+            client.publish_landmarks(0.75, [{"id": "7", "range": 4.2, "bearing": 0.3, "sigma_range": 0.1,
+                                             "sigma_bearing": 0.02}])  # refused (fusion off), drawn all the same
+            time.sleep(0.3)
         stdout, stderr = view.communicate(timeout=30)
     assert view.returncode == 0, stderr
-    assert "4 poses, 4 scans" in stdout
+    assert "4 poses, 4 scans" in stdout and "1 sightings" in stdout
     counts = rows(out)
     for entity in ("pose", "heading", "trail", "covariance", "scan"):
         assert counts[f"/robots/r1/{entity}"] == 4, (entity, counts)
     assert counts["/map"] == 1 and map_point_count(out) == len(street.map_points)  # under debug_map_points
-    assert counts["/status/r1/scans_processed"] == 5  # the initial pose's status and the four scans'
+    assert counts["/status/r1/scans_processed"] == 6  # the statuses of the initial pose, 4 scans, the landmarks'
     assert counts["/robots/r1/state"] == 1  # TRACKING throughout: one state change
+    assert counts["/robots/r1/sightings"] == 1
 
 
 def test_demo_recording_has_every_answer(tmp_path):
@@ -119,6 +137,16 @@ def test_demo_recording_has_every_answer(tmp_path):
     counts = rows(out)
     assert len(answered) == 4 and counts["/robots/robot0/pose"] == 4 and counts["/robots/robot0/scan"] == 4
     assert counts["/status/robot0/latency_ms"] == 4 and map_point_count(out) > 10_000
+
+
+def test_localize_save_records_the_offline_run(kitti12, tmp_path):
+    assert fieldloc("map", "build", kitti12, "--every", "2", "-o", tmp_path / "map.pcd").returncode == 0
+    r = fieldloc("localize", kitti12, "--map", tmp_path / "map.pcd", "--every", "2", "--offset", "1", "-o",
+                 tmp_path / "traj.txt", "--save", tmp_path / "run.rrd")
+    assert r.returncode == 0, r.stderr
+    counts = rows(tmp_path / "run.rrd")
+    assert counts["/robots/robot/pose"] == counts["/robots/robot/covariance"] == counts["/robots/robot/scan"] == 6
+    assert counts["/map"] == 1 and counts["/status/robot/score"] == 6
 
 
 def test_eval_record_writes_a_recording_per_run(kitti12, tmp_path):

@@ -15,7 +15,7 @@ from typing import Callable
 import numpy as np
 from tqdm import tqdm
 
-from fieldloc.matching.config import Config
+from fieldloc.matching.config import Config, config_to_yaml
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.fieldcache import load_field
 from fieldloc.service.datasets.kitti import even_scans_map, open_dataset
@@ -85,10 +85,48 @@ def back_and_forth(n: int, count: int) -> list[int]:
     return [k % period if k % period < n else period - k % period for k in range(count)]
 
 
+class ViewerProcess:
+    """`fieldloc view --connect ENDPOINT --save OUT.rrd` attached to the service for the benchmark's runs."""
+
+    def __init__(self, endpoint: str, out: Path, prefix_config: Path | None):
+        args = ["view", "--connect", endpoint, "--save", str(out)]
+        if prefix_config is not None:
+            args += ["--config", str(prefix_config)]
+        self.out = out
+        self.proc = subprocess.Popen([sys.executable, "-c", "from fieldloc.service.cli import main; main()", *args],
+                                     stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        line = self.proc.stdout.readline()
+        if "recording to" not in line:
+            self.proc.kill()
+            raise FieldlocError("VIEWER_FAILED", f"fieldloc view did not start: {line}{self.proc.stderr.read()}")
+
+    def stop(self) -> dict:
+        """Stop it; what it drew ({"poses", "scans", "statuses", "sightings"}), its CPU seconds and the recording's
+        size."""
+        import psutil
+
+        cpu = psutil.Process(self.proc.pid).cpu_times()
+        self.proc.send_signal(signal.SIGINT)
+        out, err = self.proc.communicate(timeout=60)
+        if self.proc.returncode != 0:
+            raise FieldlocError("VIEWER_FAILED", f"fieldloc view exited with {self.proc.returncode}: {err}")
+        words = out.strip().splitlines()[-1].removeprefix("view: ").split(", ")
+        drawn = {w.split()[1]: int(w.split()[0]) for w in words}
+        return {**drawn, "cpu_s": cpu.user + cpu.system, "recording": str(self.out),
+                "recording_bytes": self.out.stat().st_size}
+
+
 def run_bench_service(dataset: Path, config: Config, config_file: Path | None = None, robots: int = 4,
                       rate: float = 10.0, seconds: float | None = None, progress: bool = True,
-                      echo: Callable = print) -> dict:
-    """Both runs; returns the benchmark JSON (SPEC shape, plus a few extra keys)."""
+                      echo: Callable = print, viewer: Path | None = None) -> dict:
+    """Both runs; returns the benchmark JSON (SPEC shape, plus a few extra keys). With `viewer` (an .rrd path) a
+    `fieldloc view` records the service throughout (its debug keys on) and the JSON gains `viewer`."""
+    if viewer is not None and not config.service.debug:  # the view's keys on, everything else as configured
+        config = config.model_copy(update={"service": config.service.model_copy(update={"debug": True})})
+        debug = tempfile.NamedTemporaryFile("w", prefix="fieldloc-view-", suffix=".yaml", delete=False)
+        debug.write(config_to_yaml(config))
+        debug.close()
+        config_file = Path(debug.name)
     ds = open_dataset(dataset)
     if ds.poses is None:
         raise FieldlocError("POSES_MISSING", f"{ds.root}: bench-service needs poses.txt (ground truth)")
@@ -98,7 +136,11 @@ def run_bench_service(dataset: Path, config: Config, config_file: Path | None = 
     prefix = config.service.prefix
     service = ServiceProcess(map_file, config_file, prefix)
     echo(f"service: fieldloc serve (pid {service.proc.pid}) on {service.endpoint}, log {service.log.name}")
+    view = None
     try:
+        if viewer is not None:
+            view = ViewerProcess(service.endpoint, viewer, config_file)
+            echo(f"viewer: fieldloc view (pid {view.proc.pid}) recording to {viewer}")
         factory = lambda name: Client(service.endpoint, robot=name, prefix=prefix)  # noqa: E731
         odd = [(i, points[i], ds.stamp(i), ds.poses[i]) for i in range(1, len(ds), 2)]
         echo(f"single: {len(odd)} odd scans, one robot at {rate:g} Hz")
@@ -126,12 +168,14 @@ def run_bench_service(dataset: Path, config: Config, config_file: Path | None = 
                  "step_median_ms": float(np.median([p["step_median_ms"] for p in parts if p["step_median_ms"]])),
                  "per_robot_dropped": [p["dropped"] for p in parts]}
     finally:
+        drawn = view.stop() if view is not None else None
         code = service.stop()
     if code != 0:
         echo(f"warning: fieldloc serve exited with {code}; its log: {service.log.name}")
     else:
         os.unlink(service.log.name)
-    return {"single": single, "multi": multi, "service_exit_code": code}
+    result = {"single": single, "multi": multi, "service_exit_code": code}
+    return result if drawn is None else result | {"viewer": drawn}
 
 
 def format_table(result: dict) -> str:

@@ -44,9 +44,10 @@ class ServiceView:
         self.info = info
         self.counts = {"poses": 0, "scans": 0, "statuses": 0, "sightings": 0}
         self._queue: queue.Queue = queue.Queue()
-        self._poses: dict[str, PoseUpdate] = {}  # per robot: its latest pose, and the one waiting for its status
-        self._pending: dict[str, PoseUpdate] = {}
-        self._states: dict[str, tuple[float, str]] = {}  # per robot: (stamp, state) of its last scan's status
+        self._poses: dict[str, PoseUpdate] = {}  # per robot: its latest pose (for sightings)
+        # per robot, by stamp: the poses whose status has not come yet, and the states whose pose has not
+        self._pending: dict[str, dict[int, PoseUpdate]] = {}
+        self._states: dict[str, dict[int, str]] = {}
         self.client.on_pose(lambda p: self._queue.put(("pose", p)))
         self.client.on_status(lambda s: self._queue.put(("status", s)))
         session = self.client.session
@@ -60,10 +61,8 @@ class ServiceView:
         if cloud is not None:
             self.recording.log_map(cloud)
         else:  # service.debug off: only the map's box
-            lo, hi = (np.array(self.info["bounds"][k]) for k in ("min", "max"))
-            corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
-            self.recording.log_map(corners)
-            log.info("the service offers no map/cloud (service.debug off): the map is drawn as its 8 corners")
+            self.recording.log_bounds(self.info["bounds"]["min"], self.info["bounds"]["max"])
+            log.info("the service offers no map/cloud (service.debug off): the map is drawn as its bounding box")
         landmarks = self.client.map_landmarks()
         if landmarks is not None:
             self.recording.log_landmark_map(landmarks["ids"], np.array(landmarks["positions"]))
@@ -87,19 +86,20 @@ class ServiceView:
     def _draw(self, kind: str, item) -> None:
         if kind == "pose":  # pose and status come on different subscribers, in either order: drawn once both are in
             self._poses[item.robot] = item
-            stamp, state = self._states.get(item.robot, (None, None))
-            if stamp is not None and abs(item.stamp - stamp) < 1e-6:
+            state = self._states.setdefault(item.robot, {}).pop(_key(item.stamp), None)
+            if state is not None:
                 self._draw_pose(item, state)
             else:
-                self._pending[item.robot] = item
+                _keep(self._pending.setdefault(item.robot, {}), _key(item.stamp), item)
         elif kind == "status":
             self.counts["statuses"] += 1
             robot, stamp = item["robot"], item.get("stamp")
             if item.get("input") == "scan" and stamp is not None:
-                self._states[robot] = (stamp, item["state"])
-                pose = self._pending.pop(robot, None)
-                if pose is not None and abs(pose.stamp - stamp) < 1e-6:
+                pose = self._pending.setdefault(robot, {}).pop(_key(stamp), None)
+                if pose is not None:
                     self._draw_pose(pose, item["state"])
+                else:
+                    _keep(self._states.setdefault(robot, {}), _key(stamp), item["state"])
             self.recording.log_status(robot, stamp if stamp is not None else 0.0, item)
         elif kind == "scan":
             key, payload = item
@@ -123,6 +123,17 @@ class ServiceView:
         for s in self._subscribers:
             s.undeclare()
         self.client.close()
+
+
+def _key(stamp: float) -> int:
+    return round(stamp * 1e6)  # µs: a pose's (sec, nanosec) and its status's float stamp agree to far better
+
+
+def _keep(waiting: dict, key: int, value, at_most: int = 32) -> None:
+    """Keep `value` under `key` in `waiting`, the oldest dropped beyond `at_most` (its partner was lost)."""
+    waiting[key] = value
+    while len(waiting) > at_most:
+        del waiting[next(iter(waiting))]
 
 
 def _sample(sample: zenoh.Sample) -> tuple[str, bytes]:

@@ -111,6 +111,11 @@ class Recording:
         points = stride(np.asarray(points_map, dtype=np.float32), MAP_POINTS)
         self.stream.log("map", self.rr.Points3D(points, colors=height_colors(points[:, 2]), radii=0.05), static=True)
 
+    def log_bounds(self, lo: np.ndarray, hi: np.ndarray) -> None:
+        """The map's bounding box (min, max corners, m) where its points are not at hand; static."""
+        self.stream.log("map", self.rr.Boxes3D(mins=[lo], sizes=[np.asarray(hi) - np.asarray(lo)],
+                                               colors=(120, 120, 120)), static=True)
+
     def log_landmark_map(self, ids: list[str], positions: np.ndarray) -> None:
         """The landmarks (K, 3) with their ids as labels; static."""
         self.stream.log("landmarks", self.rr.Points3D(np.asarray(positions, dtype=np.float32), labels=list(ids),
