@@ -9,6 +9,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from collections import Counter
 from pathlib import Path
@@ -211,6 +212,8 @@ def test_web_viewer_in_a_real_browser_shows_the_demo(tmp_path):
     demo = subprocess.Popen([sys.executable, "-c", CLI, "demo", "--scans", "12", "--view", "--web-port", str(web),
                              "--grpc-port", str(grpc)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                             cwd=ROOT)
+    deadline = threading.Timer(400, demo.kill)  # a hung demo fails the test (its output ends) instead of hanging it
+    deadline.start()
     try:
         lines = []
         while not any("serving" in line for line in lines):  # the demo is done, the viewer stays up
@@ -245,4 +248,5 @@ def test_web_viewer_in_a_real_browser_shows_the_demo(tmp_path):
     finally:
         demo.send_signal(signal.SIGINT)
         out, _ = demo.communicate(timeout=30)
+        deadline.cancel()
     assert demo.returncode == 0, out
