@@ -4,6 +4,7 @@
     TRACKING --a match fails the checks--> LOST --recovery.lost_scans in a row--> RELOCALISING
     LOST --a match passes--> TRACKING
     RELOCALISING --a candidate, then recovery.confirm_scans tracked from it passing the checks--> TRACKING
+    RELOCALISING (after a lost track) --the tracker's own match, which goes on, passes again--> TRACKING
 
 A relocalisation searches near the last good pose first (MCL's particles within recovery.near_radius_m and the
 first branch-and-bound search limited to it), then map-wide. A pose tracked from a candidate is RELOCALISING until
@@ -44,6 +45,7 @@ class Recovery:
         self._lost = 0  # LOST scans in a row
         self._confirm = 0  # scans still to confirm a candidate with; 0: none pending
         self._last_good: np.ndarray | None = None
+        self._own_track = False  # while relocalising, the tracker also goes on from its own estimate
 
     @property
     def relocalises(self) -> bool:
@@ -73,6 +75,7 @@ class Recovery:
             raise FieldlocError("RELOCALISE_UNAVAILABLE", "relocalisation needs a ground map, and this map has none")
         self.relocalizer.start(near)
         self._confirm = 0
+        self._own_track = False  # asked for: the search alone
         self._go(RELOCALISING, reason)
 
     def step(self, points_lidar: np.ndarray, name: str = "scan", stamp: float | None = None,
@@ -96,11 +99,22 @@ class Recovery:
             if self._lost >= self.config.recovery.lost_scans and self.relocalizer is not None:
                 # this scan is the relocalisation's first: near the last good pose
                 self.relocalize(self._last_good, f"{self._lost} scans lost in a row")
-                return self._relocalising(points_lidar, name, stamp, times)
+                self._own_track = True  # the tracker goes on too: a track lost to a gap often comes back
+                return self._relocalising(points_lidar, name, stamp, times, tracked=True)
         est.state = self.state
         return est
 
-    def _relocalising(self, points_lidar, name, stamp, times) -> Estimate | None:
+    def _relocalising(self, points_lidar, name, stamp, times, tracked: bool = False) -> Estimate | None:
+        """A relocalising scan: the candidate's confirmation, or the tracker's own match (after a lost track, and
+        unless this scan already had it), then the relocaliser."""
+        if self._own_track and not tracked and not self._confirm:
+            est = self.tracker.step(points_lidar, name=name, stamp=stamp, times=times)
+            if match_failure(est.match, self.config.recovery) is None:
+                self._lost = 0
+                self._last_good = est.T_map_lidar
+                self._go(TRACKING, "the track's own match passes the checks again", stamp)
+                est.state = self.state
+                return est
         if self._confirm:  # tracking from a candidate that is not yet confirmed
             est = self.tracker.step(points_lidar, name=name, stamp=stamp, times=times)
             failure = match_failure(est.match, self.config.recovery)
@@ -114,6 +128,7 @@ class Recovery:
                 return est
             self.relocalizer.start(None)
             self._confirm = 0
+            self._own_track = False  # the tracker now follows the rejected candidate
             self._go(RELOCALISING, f"candidate rejected: {failure}", stamp)
         candidate = self.relocalizer.step(points_lidar, name, times)
         if candidate is None:

@@ -150,6 +150,8 @@ class Robot:
         self.state = outcome.state
         self.landmarks_rejected.update(outcome.landmarks_rejected)
         self.reason, self.transitions = outcome.reason, outcome.transitions
+        for t in outcome.transitions:
+            log.info("robot %s: %s -> %s (%s)", self.robot, t["from"], t["to"], t["reason"])
         if query is not None:
             if outcome.error is not None:
                 query.reply_err(encode_json(outcome.error))
