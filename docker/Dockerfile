@@ -41,9 +41,11 @@ RUN if [ -f /run/host-ca.crt ]; then export PIP_CERT=/run/host-ca.crt; fi \
 ENV NUMBA_CACHE_DIR=/opt/fieldloc/numba-cache
 RUN python -c "from fieldloc.matching.config import Config; from fieldloc.matching.field import LikelihoodField; \
 from fieldloc.matching.maps import merge_scans; from fieldloc.service.datasets.synthetic import simulate_dataset; \
+from fieldloc.matching.ground import GroundMap; \
 from fieldloc.service.transport.track import warm_up, warm_up_scan; c = Config(); s, p = simulate_dataset(4, seed=0); \
 m = merge_scans(zip(s, p), c.map.voxel, c.preprocess.min_range, c.preprocess.max_range); \
-print('numba kernels compiled in %.0f s' % warm_up(LikelihoodField.build(m, c.field), c, *warm_up_scan(m, c)))" \
+print('numba kernels compiled in %.0f s' % warm_up(LikelihoodField.build(m, c.field), c, *warm_up_scan(m, c), \
+GroundMap.from_points(m, c.ground)))" \
  && chmod -R a+rwX /opt/fieldloc/numba-cache
 
 # the image test's eval spec and the Zenoh client config of docker/compose.yaml

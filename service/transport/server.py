@@ -214,7 +214,7 @@ class Server:
         if n:
             t0 = time.perf_counter()
             if warm is not None:  # compiles (or loads) the kernels once, here, before the children load them
-                log.info("warmed up in %.1f s", warm_up(field, config, *warm))
+                log.info("warmed up in %.1f s", warm_up(field, config, *warm, ground))
             self.lanes = [TrackerProcess(k, field, config, warm, ground) for k in range(n)]
             for lane in self.lanes:
                 lane.ready()

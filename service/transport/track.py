@@ -16,8 +16,11 @@ from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.field import LikelihoodField
 from fieldloc.matching.ground import GroundMap
 from fieldloc.matching.localizer import WAITING_FOR_POSE
+from fieldloc.matching.matcher import ScanMatcher
+from fieldloc.matching.particles import ParticleFilter
 from fieldloc.matching.recovery import Recovery
 from fieldloc.matching.relocalizer import Relocalizer
+from fieldloc.matching.search import global_search
 from fieldloc.matching.se3 import inverse, pose_from_xyzrpy, xyzrpy
 from fieldloc.service.transport.codecs import (
     covariance_from_ros,
@@ -184,14 +187,16 @@ def warm_up_scan(points_map: np.ndarray, config: Config) -> tuple[np.ndarray, np
     return T, (near[:: max(1, len(near) // 20_000)] - T[:3, 3]).astype(np.float32)
 
 
-def warm_up(field: LikelihoodField, config: Config, T: np.ndarray, scan: np.ndarray) -> float:
-    """Run a throwaway tracker on `scan` at T (from warm_up_scan) and one scan/pose encode and decode, so a robot's
-    first scans do not pay for loading compiled kernels and rosbags' serialisers; returns the seconds it took.
-    If it takes longer than a cached load would, it says on the log that numba is compiling, and that this is once."""
+def warm_up(field: LikelihoodField, config: Config, T: np.ndarray, scan: np.ndarray,
+            ground: GroundMap | None = None) -> float:
+    """Run a throwaway tracker on `scan` at T (from warm_up_scan), with a ground map also a particle update and a
+    global search near T, and one scan/pose encode and decode, so a robot's first scans (or first relocalisation)
+    do not pay for loading compiled kernels and rosbags' serialisers; returns the seconds it took. If it takes
+    longer than a cached load would, it says on the log that numba is compiling, and that this is once."""
     t0 = time.perf_counter()
     notice = threading.Timer(COMPILE_NOTICE_S, log.info, (
         "compiling fieldloc's numba kernels (the field lookup, the matcher's normal equations, the scan "
-        "voxelisation) for this machine: about half a minute, once; they are cached for every later run",))
+        "voxelisation, the global search) for this machine: about half a minute, once; they are cached for every later run",))
     notice.start()
     decode_scan(encode_scan(scan, 0.0))
     decode_pose(encode_pose(T, np.eye(6), 0.0))
@@ -203,5 +208,13 @@ def warm_up(field: LikelihoodField, config: Config, T: np.ndarray, scan: np.ndar
         except FieldlocError as e:  # a map too small to make a scan of: nothing to warm up
             log.info("warm-up skipped: %s", e)
             break
+    if ground is not None:
+        try:
+            particles = ParticleFilter(field, ground, config)
+            particles.start(T, 5.0)
+            particles.weigh(scan[::100].astype(np.float64), np.eye(3), 1.5)
+            global_search(field, ground, scan, ScanMatcher(field, config.matcher, config.model), config, (T, 5.0))
+        except FieldlocError as e:  # no ground or nothing to search near T: the search compiles at its first use
+            log.info("warm-up of the global search skipped: %s", e)
     notice.cancel()
     return time.perf_counter() - t0

@@ -34,7 +34,7 @@ class LocalTracks:
         return track.handle(kind, payload)
 
     def warm_up(self, T: np.ndarray, scan: np.ndarray) -> float:
-        return warm_up(self.field, self.config, T, scan)
+        return warm_up(self.field, self.config, T, scan, self.ground)
 
     def close(self) -> None:
         self._tracks.clear()
