@@ -1,7 +1,5 @@
 """SE(3) helpers: 4x4 float64 poses T_a_b (p_a = T_a_b @ p_b), tangent (rx, ry, rz, x, y, z), T * Exp(xi)."""
 
-import math
-
 import numba as nb
 import numpy as np
 

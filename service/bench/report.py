@@ -219,7 +219,7 @@ def _global_section(results: list[dict]) -> list[str]:
         lines.append(f"| {_label(r)} | {bnb} | {_pct(m['success_rate'])}, {_num(m['median_scans'], '.0f')} | "
                      f"{k['recovered']} of {k['kidnaps']}, {_num(k['median_scans_to_recover'], '.0f')} "
                      f"({_num(k['median_s_to_recover'], '.1f', unit=' s')}) | {k['false_tracking']} |")
-    return lines + ["", f"Starts: every 5th odd scan with no prior; success within 0.5 m and 2 deg. Kidnaps: at a "
+    return lines + ["", "Starts: every 5th odd scan with no prior; success within 0.5 m and 2 deg. Kidnaps: at a "
                     "quarter, a half and three quarters of the odd scans the stream continues about 100 m away "
                     "([matching.md](matching.md), \"Lost and found\").", ""]
 
