@@ -476,6 +476,49 @@ def router(listen: list[str] = ListenOption, connect: list[str] = ConnectOption,
 
 
 @app.command()
+def certs(directory: Path = typer.Argument(..., metavar="DIR", help="Folder to create (new, or empty)."),
+          robots: str = typer.Option(..., "--robots", help="Robot ids, comma-separated: r1,r2."),
+          host: list[str] = typer.Option(["localhost", "127.0.0.1"], "--host",
+                                         help="A name or address clients dial the service by (repeatable)."),
+          days: int = typer.Option(365, "--days", min=1, help="Days the certificates are valid.")):
+    """Make a development CA and a certificate for the service, each robot and a viewer (common names `service`,
+    the robot ids, `viewer`): DIR/ca.pem, DIR/ca.key (keep it off the robots) and DIR/<name>/{ca.pem, cert.pem,
+    key.pem}, each folder to copy to its machine as certs/ (configs/zenoh/*-tls.json5, *-mtls.json5 read it there).
+    Needs the `cryptography` package (the security extra).
+
+    Example: fieldloc certs site-certs --robots r1,r2
+    """
+    from fieldloc.service.transport.certs import make_certs, robot_ids
+
+    names = make_certs(directory, robot_ids(robots), host, days)
+    typer.echo(f"{directory}: CA ca.pem, ca.key; certificates for {', '.join(names)} (valid {days} days)")
+
+
+@app.command()
+def acl(robots: str = typer.Option(..., "--robots", help="Robot ids, comma-separated: r1,r2."),
+        output: Optional[Path] = typer.Option(None, "-o", "--output", help="File to write (default: print it)."),
+        zenoh_config_file: Optional[Path] = typer.Option(None, "--zenoh-config", help="The router config to add it "
+                                                         "to (default: configs/zenoh/router-mtls.json5)."),
+        config: Optional[Path] = ConfigOption):
+    """Write a router's Zenoh config with the access control (default deny) for these robots: robot r may put only
+    its scan, landmarks and initialpose, receive only its pose and status, query map/info, its state and
+    relocalize; `service` may do anything under the prefix; `viewer` may receive every robot's pose, status,
+    debug/scan and landmarks and query map/*. Subjects are certificate common names or usernames.
+
+    Example: fieldloc acl --robots r1,r2 -o acl.json5 && fieldloc router --zenoh-config acl.json5
+    """
+    from fieldloc.service.transport.acl import acl_config
+    from fieldloc.service.transport.certs import robot_ids
+
+    text = acl_config(robot_ids(robots), zenoh_config_file, load_config(config).service.prefix)
+    if output:
+        atomic_write_text(output, text)
+        typer.echo(f"{output}: access control for {robots} and service, viewer")
+    else:
+        typer.echo(text, nl=False)
+
+
+@app.command()
 def replay(dataset: Path, connect: list[str] = typer.Option(["tcp/127.0.0.1:7447"], "--connect",
                                                            help="The service's (or site router's) endpoint."),
            robot: str = typer.Option("robot0", help="Robot id to publish as."),

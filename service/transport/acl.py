@@ -1,0 +1,75 @@
+"""`fieldloc acl`: the Zenoh access-control config (default deny) that lets each robot use only its own keys, the
+service do what it needs and a viewer read; merged into a router config (configs/zenoh/router-mtls.json5 by
+default) and written as one file for `fieldloc serve --mode router` or `fieldloc router`."""
+
+import json
+from importlib.resources import files
+from pathlib import Path
+from typing import Sequence
+
+import zenoh
+
+from fieldloc.matching.errors import FieldlocError
+from fieldloc.service.transport.certs import SERVICE, VIEWER
+
+ALL_MESSAGES = ["put", "delete", "declare_subscriber", "declare_queryable", "query", "reply",
+                "liveliness_token", "liveliness_query", "declare_liveliness_subscriber"]
+
+
+def _rule(rule_id: str, messages: list[str], flow: str, keys: list[str]) -> dict:
+    return {"id": rule_id, "permission": "allow", "messages": messages, "flows": [flow], "key_exprs": keys}
+
+
+def _receive(rule_id: str, keys: list[str]) -> list[dict]:
+    """Subscribe to `keys` (the declaration comes in) and be sent their samples (they go out), nothing else."""
+    return [_rule(f"{rule_id}:subscribe", ["declare_subscriber"], "ingress", keys),
+            _rule(f"{rule_id}:deliver", ["put", "delete"], "egress", keys)]
+
+
+def _query(rule_id: str, keys: list[str]) -> list[dict]:
+    """Query `keys` (the query comes in) and be sent the replies (they go out)."""
+    return [_rule(f"{rule_id}:query", ["query"], "ingress", keys), _rule(f"{rule_id}:reply", ["reply"], "egress", keys)]
+
+
+def access_control(robots: Sequence[str], prefix: str = "fieldloc") -> dict:
+    """The `access_control` section: subjects by certificate common name or username (`service`, each robot,
+    `viewer`; ids joined with ":", which no robot id holds); one policy each, anything not allowed denied."""
+    rules, policies = [], []
+    for r in robots:
+        inputs = [f"{prefix}/{r}/{t}" for t in ("scan", "landmarks", "initialpose")]
+        own = [_rule(f"{r}:put", ["put"], "ingress", inputs),
+               *_receive(r, [f"{prefix}/{r}/pose", f"{prefix}/{r}/status"]),
+               *_query(r, [f"{prefix}/map/info", f"{prefix}/{r}/state", f"{prefix}/{r}/relocalize"])]
+        rules += own
+        policies.append((r, own))
+    service = [_rule(f"{SERVICE}:{flow}", ALL_MESSAGES, flow, [f"{prefix}/**"]) for flow in ("ingress", "egress")]
+    viewer = [*_receive(VIEWER, [f"{prefix}/*/{t}" for t in ("pose", "status", "debug/scan", "landmarks")]),
+              *_query(VIEWER, [f"{prefix}/map/*"])]
+    rules += service + viewer
+    policies += [(SERVICE, service), (VIEWER, viewer)]
+    subjects = [s for name, _ in policies for s in ({"id": f"{name}:cn", "cert_common_names": [name]},
+                                                     {"id": f"{name}:user", "usernames": [name]})]
+    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
+            "policies": [{"id": name, "rules": [rule["id"] for rule in own], "subjects": [f"{name}:cn", f"{name}:user"]}
+                         for name, own in policies]}
+
+
+def _pruned(value):
+    """A config section without its unset (null) leaves and the sections left empty."""
+    if isinstance(value, dict):
+        kept = {k: _pruned(v) for k, v in value.items() if v is not None}
+        return {k: v for k, v in kept.items() if v != {}}
+    return value
+
+
+def acl_config(robots: Sequence[str], base: str | Path | None = None, prefix: str = "fieldloc") -> str:
+    """The JSON of the router config `base` (default configs/zenoh/router-mtls.json5; what it sets, nothing of
+    zenoh's defaults) with the access-control section of `robots`."""
+    path = Path(base) if base else files("fieldloc.configs") / "zenoh" / "router-mtls.json5"
+    try:
+        config = zenoh.Config.from_file(str(path))
+        config.insert_json5("access_control", json.dumps(access_control(robots, prefix)))
+    except zenoh.ZError as e:
+        raise FieldlocError("ZENOH_CONFIG", f"{path}: {e}") from None
+    full, default = json.loads(str(config)), json.loads(str(zenoh.Config()))
+    return json.dumps(_pruned({k: v for k, v in full.items() if v != default.get(k)}), indent=2) + "\n"
