@@ -10,6 +10,7 @@ import sys
 import time
 from contextlib import ExitStack, contextmanager
 
+import numpy as np
 import pytest
 import zenoh
 from conftest import ROOT
@@ -18,6 +19,8 @@ from fieldloc.matching.errors import FieldlocError
 from fieldloc.service.cli import main
 from fieldloc.service.transport.acl import access_control, acl_config
 from fieldloc.service.transport.certs import SERVICE, VIEWER, make_certs
+from fieldloc.service.transport.client import Client
+from fieldloc.service.transport.codecs import encode_pose
 from fieldloc.service.transport.session import free_port, open_session, zenoh_config
 
 CONFIGS = ROOT / "configs" / "zenoh"
@@ -45,17 +48,24 @@ def site(tmp_path_factory):
 
 
 @contextmanager
-def opened(site, name, config, mode=None, listen=(), connect=(), usrpwd=None):
-    """A Zenoh session of identity `name` (its home folder as the working directory while it opens)."""
+def at_home(site, name):
+    """Identity `name`'s home folder (its certs/) as the working directory, as while its session opens."""
     cwd = os.getcwd()
     os.chdir(site / name)
     try:
+        yield
+    finally:
+        os.chdir(cwd)
+
+
+@contextmanager
+def opened(site, name, config, mode=None, listen=(), connect=(), usrpwd=None):
+    """A Zenoh session of identity `name`."""
+    with at_home(site, name):
         zconfig = zenoh_config(mode, listen, connect, config)
         if usrpwd:
             zconfig.insert_json5("transport/auth/usrpwd", json.dumps({"user": usrpwd[0], "password": usrpwd[1]}))
         session = open_session(zconfig)
-    finally:
-        os.chdir(cwd)
     with session:
         yield session
 
@@ -183,6 +193,36 @@ def test_access_control_by_certificate_every_rule_both_ways(site):
                    for q, replies in pending.items()}
         assert answers == {(who, k): [SERVICE] if allowed else [] for (_, who), keys in asks.items()
                            for k, allowed in keys.items()}
+
+
+def test_the_client_library_under_access_control_uses_only_its_robots_keys(site):
+    """Client(robot="r1") with client-mtls.json5 finds the service, and its scans reach it; a Client without
+    robot= (subscribed to fieldloc/*/pose) as r2 gets no pose, while the same as the viewer gets r2's poses."""
+    e = endpoint("tls")
+    config = CONFIGS / "client-mtls.json5"
+    with ExitStack() as stack:
+        stack.enter_context(opened(site, SERVICE, site / SERVICE / "acl-mtls.json5", listen=[e]))
+        svc = stack.enter_context(opened(site, SERVICE, config, connect=[e]))
+        svc.declare_queryable("fieldloc/map/info", lambda q: q.reply(q.key_expr, json.dumps({"points": 1})))
+        scans = []
+        svc.declare_subscriber("fieldloc/*/scan", lambda s: scans.append(str(s.key_expr)))
+        with at_home(site, "r1"):
+            r1 = stack.enter_context(Client([e], robot="r1", zenoh_config_file=str(config)))
+        wide = {}
+        for name in ("r2", VIEWER):
+            with at_home(site, name):
+                wide[name] = stack.enter_context(Client([e], zenoh_config_file=str(config)))
+        assert r1.wait_for_service(5.0) == {"points": 1}
+        poses = {name: [] for name in wide}
+        for name, client in wide.items():
+            client.on_pose(lambda p, n=name: poses[n].append(p.robot))
+        end = time.monotonic() + 10
+        while not (scans and poses[VIEWER]) and time.monotonic() < end:
+            r1.publish_scan(np.zeros((4, 3), np.float32), 1.0)
+            svc.put("fieldloc/r2/pose", encode_pose(np.eye(4), np.eye(6), 1.0))
+            time.sleep(0.2)
+        time.sleep(0.5)
+        assert set(scans) == {"fieldloc/r1/scan"} and set(poses[VIEWER]) == {"r2"} and poses["r2"] == []
 
 
 def test_access_control_by_username_with_the_service_as_the_router(site):
