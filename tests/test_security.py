@@ -279,6 +279,11 @@ def test_certs_and_acl_commands_write_their_files_and_refuse_bad_input_in_one_li
     expected.insert_json5("access_control", json.dumps(access_control(ROBOTS)))
     assert loaded.get_json("access_control") == expected.get_json("access_control")
     assert json.loads(loaded.get_json("transport/link/tls/enable_mtls")) is True  # router-mtls.json5 underneath
+    written = json.loads((tmp_path / "acl.json5").read_text())  # what the base sets, none of zenoh's defaults
+    assert set(written) == {"mode", "listen", "scouting", "transport", "access_control"}
+    assert written["transport"] == {"link": {"protocols": ["tls"], "tls": {
+        "root_ca_certificate": "certs/ca.pem", "listen_certificate": "certs/cert.pem",
+        "listen_private_key": "certs/key.pem", "enable_mtls": True}}}
     for args, code in [(("certs", tmp_path / "c", "--robots", "r1"), "CERTS_DIR_NOT_EMPTY"),
                        (("certs", tmp_path / "acl.json5", "--robots", "r1"), "CERTS_DIR_NOT_EMPTY"),
                        (("certs", tmp_path / "d", "--robots", "r1,map"), "ROBOT_ID_INVALID"),

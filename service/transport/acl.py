@@ -54,11 +54,10 @@ def access_control(robots: Sequence[str], prefix: str = "fieldloc") -> dict:
                          for name, own in policies]}
 
 
-def _pruned(value):
-    """A config section without its unset (null) leaves and the sections left empty."""
-    if isinstance(value, dict):
-        kept = {k: _pruned(v) for k, v in value.items() if v is not None}
-        return {k: v for k, v in kept.items() if v != {}}
+def _changed(value, default):
+    """What of a config (section) differs from zenoh's default: the leaves it sets, no section of defaults."""
+    if isinstance(value, dict) and isinstance(default, dict):
+        return {k: _changed(v, default.get(k)) for k, v in value.items() if v != default.get(k)}
     return value
 
 
@@ -66,10 +65,11 @@ def acl_config(robots: Sequence[str], base: str | Path | None = None, prefix: st
     """The JSON of the router config `base` (default configs/zenoh/router-mtls.json5; what it sets, nothing of
     zenoh's defaults) with the access-control section of `robots`."""
     path = Path(base) if base else files("fieldloc.configs") / "zenoh" / "router-mtls.json5"
+    section = access_control(robots, prefix)
     try:
         config = zenoh.Config.from_file(str(path))
-        config.insert_json5("access_control", json.dumps(access_control(robots, prefix)))
+        config.insert_json5("access_control", json.dumps(section))  # zenoh checks it
     except zenoh.ZError as e:
         raise FieldlocError("ZENOH_CONFIG", f"{path}: {e}") from None
-    full, default = json.loads(str(config)), json.loads(str(zenoh.Config()))
-    return json.dumps(_pruned({k: v for k, v in full.items() if v != default.get(k)}), indent=2) + "\n"
+    return json.dumps({**_changed(json.loads(str(config)), json.loads(str(zenoh.Config()))), "access_control": section},
+                      indent=2) + "\n"
