@@ -13,6 +13,7 @@ import json
 import math
 import os
 from concurrent.futures import ThreadPoolExecutor
+from contextlib import nullcontext
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -24,6 +25,7 @@ from .kernels import FAR, pack
 from .atomic import atomic_write
 from .config import FieldConfig
 from .errors import FieldlocError
+from .npzmap import map_npz
 from .surface import LINE, PLANE, surface_shapes
 
 _FORMAT = 2
@@ -245,10 +247,11 @@ class LikelihoodField:
             f.write(buffer.getbuffer())
 
     @classmethod
-    def load(cls, path: str | Path) -> "LikelihoodField":
-        """Read a field written by `save`; anything unreadable or inconsistent is FIELD_CACHE_INVALID."""
+    def load(cls, path: str | Path, mmap: bool = False) -> "LikelihoodField":
+        """Read a field written by `save`; anything unreadable or inconsistent is FIELD_CACHE_INVALID. With `mmap`
+        its arrays are read-only views of the file's pages (`map_npz`), shared by every process that maps it."""
         try:
-            with np.load(path) as z:
+            with nullcontext(map_npz(path)) if mmap else np.load(path) as z:
                 meta = json.loads(bytes(z["meta"]).decode())
                 if meta.get("format") != _FORMAT:
                     raise ValueError(f"format {meta.get('format')}, expected {_FORMAT}")

@@ -340,6 +340,9 @@ def test_bench_service_smoke(kitti12, tmp_path):
     assert single["scans_sent"] == 6 and single["unanswered"] == 0 and single["answered"] + single["dropped"] == 6
     assert single["ate_rmse_m"] < 0.3
     assert multi["scans_sent"] == 12 and multi["seconds"] == 3 and multi["unanswered"] == 0
+    # one resident and one proportional figure per tracker process (2 by default), MB
+    assert len(result["memory_mb"]) == len(result["memory_pss_mb"]) == 2
+    assert all(50 < pss < rss for rss, pss in zip(result["memory_mb"], result["memory_pss_mb"]))
     assert result["service_exit_code"] == 0
 
 

@@ -4,6 +4,7 @@ each replaying all scans in order (SPEC.md; `seconds` longer drives them back ag
 received, on this machine's monotonic clock."""
 
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -64,6 +65,20 @@ class ServiceProcess:
         except subprocess.TimeoutExpired:
             self.proc.kill()
             return self.proc.wait()
+
+
+def tracker_memory(pid: int) -> tuple[list[float], list[float]]:
+    """Resident (Rss) and proportional (Pss: a shared page divided among the processes mapping it) memory, MB, of
+    each tracker process of the service with this pid (its spawned children other than multiprocessing's resource
+    tracker), from /proc."""
+    rss, pss = [], []
+    for child in Path(f"/proc/{pid}/task/{pid}/children").read_text().split():
+        if b"spawn_main" not in Path(f"/proc/{child}/cmdline").read_bytes():
+            continue
+        kb = dict(re.findall(r"^(Rss|Pss):\s+(\d+) kB", Path(f"/proc/{child}/smaps_rollup").read_text(), re.M))
+        rss.append(int(kb["Rss"]) * 1024 / 1e6)
+        pss.append(int(kb["Pss"]) * 1024 / 1e6)
+    return rss, pss
 
 
 def _run_robots(client_factory: Callable[[str], Client], names: list[str], streams: list[list], rate: float,
@@ -167,6 +182,7 @@ def run_bench_service(dataset: Path, config: Config, config_file: Path | None = 
                  "lost_in_transport": sum(p["lost_in_transport"] for p in parts),
                  "step_median_ms": float(np.median([p["step_median_ms"] for p in parts if p["step_median_ms"]])),
                  "per_robot_dropped": [p["dropped"] for p in parts]}
+        rss, pss = tracker_memory(service.proc.pid)  # after both runs: every process's field pages touched
     finally:
         drawn = view.stop() if view is not None else None
         code = service.stop()
@@ -174,7 +190,7 @@ def run_bench_service(dataset: Path, config: Config, config_file: Path | None = 
         echo(f"warning: fieldloc serve exited with {code}; its log: {service.log.name}")
     else:
         os.unlink(service.log.name)
-    result = {"single": single, "multi": multi, "service_exit_code": code}
+    result = {"single": single, "multi": multi, "memory_mb": rss, "memory_pss_mb": pss, "service_exit_code": code}
     return result if drawn is None else result | {"viewer": drawn}
 
 
@@ -193,4 +209,6 @@ def format_table(result: dict) -> str:
         f"{m['dropped']:>8} {f(m['latency_p50_ms'], '7.1f')} {f(m['latency_p99_ms'], '7.1f')} {'-':>8} "
         f"{f(m['step_median_ms'], '7.1f')} {'-':>6}",
         f"multi drop rate {m['drop_rate']:.1%}; single overhead = latency - service step (median); without the wait "
-        f"in the robot's slot: {f(s['overhead_unqueued_median_ms'], '.1f')} ms"])
+        f"in the robot's slot: {f(s['overhead_unqueued_median_ms'], '.1f')} ms",
+        f"tracker processes resident (Rss) {', '.join(f'{v:.0f}' for v in result['memory_mb'])} MB, proportional "
+        f"(Pss) {', '.join(f'{v:.0f}' for v in result['memory_pss_mb'])} MB"])

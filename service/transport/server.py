@@ -25,7 +25,7 @@ from fieldloc.landmarks.landmark_map import load_landmark_map
 from fieldloc.service.transport.codecs import check_robot_id, encode_json, encode_scan, key, peek_stamp
 from fieldloc.service.transport.session import endpoints, open_session
 from fieldloc.service.transport.track import Outcome, warm_up, warm_up_scan
-from fieldloc.service.transport.trackers import LocalTracks, TrackerProcess
+from fieldloc.service.transport.trackers import LocalTracks, SharedField, TrackerProcess
 
 log = logging.getLogger("fieldloc")
 
@@ -211,13 +211,26 @@ class Server:
         warm = warm_up_scan(warm_up_points, config) if warm_up_points is not None else None
         ground = ground_map(warm_up_points, config) if warm_up_points is not None else None
         n = config.service.processes
+        self.shared: SharedField | None = None
         if n:
             t0 = time.perf_counter()
-            if warm is not None:  # compiles (or loads) the kernels once, here, before the children load them
-                log.info("warmed up in %.1f s", warm_up(field, config, *warm, ground))
-            self.lanes = [TrackerProcess(k, field, config, warm, ground) for k in range(n)]
-            for lane in self.lanes:
-                lane.ready()
+            self.shared = SharedField(field)
+            self.lanes = []
+            try:
+                if warm is not None:  # compiles (or loads) the kernels once, here, before the children load them,
+                    # on the read-only mapped arrays they get
+                    log.info("warmed up in %.1f s", warm_up(self.shared.field, config, *warm, ground))
+                for k in range(n):
+                    self.lanes.append(TrackerProcess(k, self.shared.path, config, warm, ground))
+                for lane in self.lanes:
+                    lane.ready()
+            except BaseException:
+                for lane in self.lanes:
+                    lane.close()
+                self.shared.close()
+                raise
+            log.info("field shared with the tracker processes: %s (%.1f MB, mapped read-only)", self.shared.path,
+                     field.nbytes / 1e6)
             workers = list(range(n))
             log.info("%d tracker processes (pids %s) ready in %.1f s", n, ", ".join(str(p.pid) for p in self.lanes),
                      time.perf_counter() - t0)
@@ -271,6 +284,8 @@ class Server:
             robot.close()
         for lane in self.lanes:
             lane.close()
+        if self.shared is not None:
+            self.shared.close()
 
     # ---- the workers ----
 

@@ -1,18 +1,23 @@
 """Where the robots' trackers live. `LocalTracks`: in the service's own process, so its worker threads share one GIL.
 `TrackerProcess`: a spawned child process that holds the tracks of the robots assigned to it and answers one input
 at a time over a pipe; the service's Zenoh callbacks then never wait for a tracker's GIL, and the trackers of
-different processes run on different cores. Both answer `handle(robot, kind, payload)` with a track.Outcome."""
+different processes run on different cores. Both answer `handle(robot, kind, payload)` with a track.Outcome.
+`SharedField`: the field in one file that every tracker process maps read-only, so N processes hold one copy."""
 
 import logging
 import multiprocessing
+import os
 import signal
+import tempfile
 from multiprocessing.shared_memory import SharedMemory
+from pathlib import Path
 
 import numpy as np
 
 from fieldloc.matching.config import Config
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.field import LikelihoodField
+from fieldloc.matching.fieldcache import cache_dir
 from fieldloc.matching.ground import GroundMap
 from fieldloc.matching.localizer import WAITING_FOR_POSE
 from fieldloc.service.transport.track import Outcome, Track, warm_up
@@ -40,12 +45,39 @@ class LocalTracks:
         self._tracks.clear()
 
 
+class SharedField:
+    """The field written once, uncompressed, to a file of this process's in cache_dir(), which the tracker processes
+    map read-only (`LikelihoodField.load(mmap=True)`): the pages are the page cache's, one copy for all of them.
+    `field` is this process's own mapping of it; `close` removes the file."""
+
+    def __init__(self, field: LikelihoodField):
+        cache_dir().mkdir(parents=True, exist_ok=True)
+        fd, name = tempfile.mkstemp(prefix="fieldloc-shared-", suffix=".field.npz", dir=cache_dir())
+        os.close(fd)
+        self.path = Path(name)
+        try:
+            field.save(self.path)
+            self.field = LikelihoodField.load(self.path, mmap=True)
+        except BaseException:
+            self.close()
+            raise
+
+    def close(self) -> None:
+        self.path.unlink(missing_ok=True)
+
+
 def _child(conn, config: dict) -> None:
-    """A tracker process: receive the field, the ground map and the warm-up scan, then answer (robot, kind, shared memory block,
-    payload size) until None."""
+    """A tracker process: receive the shared field's file, the ground map and the warm-up scan, map the field (a
+    FIELD_CACHE_INVALID error goes back instead of the warm-up seconds), then answer (robot, kind, shared memory
+    block, payload size) until None."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the service stops its children itself, after its last inputs
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(processName)s %(message)s")
-    field, ground, T, scan = conn.recv()
+    field_file, ground, T, scan = conn.recv()
+    try:
+        field = LikelihoodField.load(field_file, mmap=True)
+    except FieldlocError as e:
+        conn.send((e.code, e.message))
+        return
     tracks = LocalTracks(field, Config.model_validate(config), ground)
     conn.send(tracks.warm_up(T, scan) if scan is not None else 0.0)
     shm = None
@@ -67,16 +99,17 @@ def _child(conn, config: dict) -> None:
 
 
 class TrackerProcess:
-    """One child process, its pipe and a shared memory block that carries the payloads (a pipe and pickle cost
-    about 1.8 ms per 1.4 MB scan in a one-off timing; the block is one copy each way). If the child dies, the
+    """One child process mapping the field file `field_file` (`SharedField`), its pipe and a shared memory block
+    that carries the payloads (a pipe and pickle cost about 1.8 ms per 1.4 MB scan in a one-off timing; the block
+    is one copy each way). If the child dies, the
     input in hand is answered TRACKER_DIED and a fresh child starts: its robots' tracks are gone, so they wait
     for an initial pose again."""
 
     _context = multiprocessing.get_context("spawn")  # numba's, open3d's and zenoh's threads do not survive fork
 
-    def __init__(self, index: int, field: LikelihoodField, config: Config,
+    def __init__(self, index: int, field_file: Path, config: Config,
                  warm: tuple[np.ndarray, np.ndarray] | None, ground: GroundMap | None = None):
-        self.index, self.field, self.config, self.warm, self.ground = index, field, config, warm, ground
+        self.index, self.field_file, self.config, self.warm, self.ground = index, field_file, config, warm, ground
         self._shm: SharedMemory | None = None
         self._start()
 
@@ -87,13 +120,18 @@ class TrackerProcess:
         self._proc.start()
         child.close()
         T, scan = self.warm if self.warm is not None else (None, None)
-        self._conn.send((self.field, self.ground, T, scan))
+        self._conn.send((self.field_file, self.ground, T, scan))
 
     def ready(self, timeout: float = 600.0) -> float:
-        """Wait until the child has the field and has warmed up; returns its warm-up seconds."""
+        """Wait until the child has mapped the field and has warmed up; returns its warm-up seconds. A field file
+        the child cannot map is FIELD_CACHE_INVALID."""
         try:
             if self._conn.poll(timeout):
-                return self._conn.recv()
+                answer = self._conn.recv()
+                if isinstance(answer, tuple):
+                    self._proc.join(5.0)
+                    raise FieldlocError(answer[0], f"tracker process {self.index}: {answer[1]}")
+                return answer
         except (EOFError, OSError):
             pass
         raise FieldlocError("TRACKER_DIED", f"tracker process {self.index} (pid {self._proc.pid}) did not start "
