@@ -1,7 +1,7 @@
 """One field for all tracker processes: the field file mapped read-only gives the loaded field's arrays and
 distances; a corrupt or missing file is FIELD_CACHE_INVALID, in the loader and at a tracker process's start; the
 service's two tracker processes share the field's pages (read from their /proc/PID/smaps), and the service removes
-the file it wrote, also when its start fails."""
+the file it wrote, also when its start fails; a cache folder it cannot write to is CACHE_UNWRITABLE."""
 
 import re
 from pathlib import Path
@@ -15,7 +15,7 @@ from fieldloc.matching.config import Config
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.field import LikelihoodField
 from fieldloc.service.transport import trackers
-from fieldloc.service.transport.trackers import TrackerProcess
+from fieldloc.service.transport.trackers import SharedField, TrackerProcess
 
 
 @pytest.fixture(scope="module")
@@ -117,3 +117,11 @@ def test_a_failed_start_stops_the_processes_and_removes_the_file(street, tmp_pat
             pass
     assert [lane.index for lane in started] == [0, 1] and not any(lane._proc.is_alive() for lane in started)
     assert list(tmp_path.iterdir()) == []
+
+
+def test_a_cache_folder_that_cannot_be_made_is_cache_unwritable(saved, tmp_path, monkeypatch):
+    (tmp_path / "file").write_text("")
+    monkeypatch.setenv("FIELDLOC_CACHE", str(tmp_path / "file" / "cache"))  # under a file: no folder can be made
+    with pytest.raises(FieldlocError) as e:
+        SharedField(saved[0])
+    assert e.value.code == "CACHE_UNWRITABLE" and "FIELDLOC_CACHE" in e.value.message

@@ -46,13 +46,17 @@ class LocalTracks:
 
 
 class SharedField:
-    """The field written once, uncompressed, to a file of this process's in cache_dir(), which the tracker processes
+    """The field written once, uncompressed, to a file of this process in cache_dir(), which the tracker processes
     map read-only (`LikelihoodField.load(mmap=True)`): the pages are the page cache's, one copy for all of them.
-    `field` is this process's own mapping of it; `close` removes the file."""
+    `field` is this process's own mapping of it; `close` removes the file. CACHE_UNWRITABLE if it cannot be made."""
 
     def __init__(self, field: LikelihoodField):
-        cache_dir().mkdir(parents=True, exist_ok=True)
-        fd, name = tempfile.mkstemp(prefix="fieldloc-shared-", suffix=".field.npz", dir=cache_dir())
+        try:
+            cache_dir().mkdir(parents=True, exist_ok=True)
+            fd, name = tempfile.mkstemp(prefix="fieldloc-shared-", suffix=".field.npz", dir=cache_dir())
+        except OSError as e:
+            raise FieldlocError("CACHE_UNWRITABLE", f"{cache_dir()}: no file for the tracker processes' shared "
+                                                    f"field ({e.strerror}); set FIELDLOC_CACHE to a writable folder")
         os.close(fd)
         self.path = Path(name)
         try:
