@@ -156,6 +156,8 @@ class GroundConfig(_Section):
     scan_rounds: int = Field(5, ge=1)
     scan_min_columns: int = Field(20, ge=3)
     scan_max_tilt_deg: float = Field(20.0, gt=0.0, lt=90.0)
+
+
 class MclConfig(_Section):
     particles_global: int = Field(20000, ge=1)  # drawn over every free cell at a map-wide start
     particles_local: int = Field(3000, ge=1)  # drawn within recovery.near_radius_m of a pose

@@ -355,8 +355,8 @@ def _refine(found: list, cleaned: np.ndarray, matcher: ScanMatcher, config: Conf
     best = merged[0]
     if stop_reason == STOPS[3]:
         accepted, reason = False, f"the node budget ({c.max_nodes}) ran out before the search finished"
-    elif match_failure(best.match, config.recovery) is not None:
-        accepted, reason = False, f"best match fails the checks: {match_failure(best.match, config.recovery)}"
+    elif (failure := match_failure(best.match, config.recovery)) is not None:
+        accepted, reason = False, f"best match fails the checks: {failure}"
     elif len(merged) > 1 and best.score - merged[1].score < c.accept_margin:
         accepted, reason = False, (f"ambiguous: the runner-up scores {best.score - merged[1].score:.3f} below the "
                                    f"best per point (margin {c.accept_margin:g})")

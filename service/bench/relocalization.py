@@ -89,11 +89,10 @@ def run_mcl(ds, odd: list[int], scans: dict, field_: LikelihoodField, ground: Gr
 
 
 def run_kidnap(ds, odd: list[int], scans: dict, field_: LikelihoodField, ground: GroundMap, config: Config,
-               progress: bool) -> dict:
+               stream: list[int], kidnaps: list[int], progress: bool) -> dict:
     """Track the kidnap stream from the ground truth of its first scan: per kidnap the scans and seconds until the
     state is TRACKING again within SUCCESS_M / SUCCESS_DEG, and every TRACKING pose farther off than WRONG_M /
-    WRONG_DEG over the whole stream (false tracking)."""
-    stream, kidnaps = kidnap_stream(np.array([ds.poses[i][:3, 3] for i in odd]))
+    WRONG_DEG over the whole stream (false tracking); `stream` and `kidnaps` from `kidnap_stream`."""
     recovery = Recovery(Localizer(field_, config), Relocalizer(field_, ground, config), config)
     recovery.reset(ds.poses[odd[stream[0]]])
     gap = float(np.median(np.diff(ds.times[odd]))) if ds.times is not None else 0.1
@@ -147,7 +146,7 @@ def run_bench_global(dataset, config: Config, progress: bool = True, limit: int 
     if ds.poses is None:
         raise FieldlocError("POSES_MISSING", f"{ds.root}: bench-global needs poses.txt (ground truth)")
     odd = list(range(1, len(ds), 2))
-    kidnap_stream(np.array([ds.poses[i][:3, 3] for i in odd]))  # a dataset too small for it fails before the work
+    stream, kidnaps = kidnap_stream(np.array([ds.poses[i][:3, 3] for i in odd]))  # too small: fails before the work
     starts = odd[::5][:limit] if limit else odd[::5]
     map_points, _, _ = bench_map(ds, progress)
     field_ = LikelihoodField.build(map_points, config.field)
@@ -157,7 +156,7 @@ def run_bench_global(dataset, config: Config, progress: bool = True, limit: int 
     result = {"dataset": str(ds.root), "simulated": simulated_arguments(ds.root), "starts": starts,
               "global": {"bnb": run_bnb(ds, scans, field_, ground, config, starts, progress),
                          "mcl": run_mcl(ds, odd, scans, field_, ground, config, starts, progress)},
-              "kidnap": run_kidnap(ds, odd, scans, field_, ground, config, progress)}
+              "kidnap": run_kidnap(ds, odd, scans, field_, ground, config, stream, kidnaps, progress)}
     return result
 
 

@@ -104,7 +104,7 @@ def _child(conn, config: dict) -> None:
 
 class TrackerProcess:
     """One child process mapping the field file `field_file` (`SharedField`), its pipe and a shared memory block
-    that carries the payloads (a pipe and pickle cost about 1.8 ms per 1.4 MB scan in a one-off timing; the block
+    that carries the payloads (a pipe and pickle cost about 1.8 ms per 1.4 MB scan in a single timing; the block
     is one copy each way). If the child dies, the
     input in hand is answered TRACKER_DIED and a fresh child starts: its robots' tracks are gone, so they wait
     for an initial pose again."""
