@@ -61,12 +61,14 @@ class Recovery:
             self.transitions.append(Transition(self.state, state, reason, stamp))
         self.state, self.reason = state, reason
 
-    def reset(self, T_map_lidar: np.ndarray, covariance: np.ndarray | None = None) -> None:
-        """An initial pose: TRACKING from it (a relocalisation under way is abandoned)."""
+    def reset(self, T_map_lidar: np.ndarray, covariance: np.ndarray | None = None,
+              reason: str = "initial pose") -> None:
+        """An initial pose (or a resumed one, `reason` says which): TRACKING from it (a relocalisation under way is
+        abandoned)."""
         self.tracker.reset(T_map_lidar, covariance)
         self._lost = self._confirm = 0
         self._last_good = np.asarray(T_map_lidar, dtype=np.float64).copy()
-        self._go(TRACKING, "initial pose")
+        self._go(TRACKING, reason)
 
     def relocalize(self, near: np.ndarray | None = None, reason: str = "asked") -> None:
         """Start a relocalisation (near the pose `near` first when given, else map-wide); RELOCALISE_UNAVAILABLE when

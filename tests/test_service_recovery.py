@@ -4,12 +4,14 @@ stream and no wrong pose published as TRACKING; the relocalize queryable and its
 
 from contextlib import contextmanager
 
+import numpy as np
+
 from test_service import Raw, wait_for
 
 from fieldloc.matching.config import Config
 from fieldloc.matching.se3 import pose_error
 from fieldloc.service.transport.client import Client
-from fieldloc.service.transport.codecs import decode_pose
+from fieldloc.service.transport.codecs import decode_pose, encode_pose
 from fieldloc.service.transport.server import Server, map_info
 from fieldloc.service.transport.session import free_port, open_session, zenoh_config
 
@@ -63,3 +65,28 @@ def test_relocalised_with_no_prior_and_after_a_kidnap(sim_street):
         client.set_initial_pose(ds.poses[1], robot="q")
         wait_for(lambda: client.robots() == ["q", "r"])
         assert client.relocalize("q")["code"] == "NO_SCAN"
+
+
+def test_a_robot_resumes_from_a_kept_pose(sim_street):
+    """Server.resume takes the pose the service last published for a robot (a checkpoint's, or another instance's)
+    as the robot's initial pose: status input "resume", reason "resumed", then TRACKING on its next scan."""
+    ds, points, field, _ = sim_street
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    kept = encode_pose(ds.poses[1], np.diag([0.01] * 6), 1.0)
+    with open_session(zenoh_config("peer", listen=[endpoint])) as session, \
+            Server(session, field, Config(), map_info(points, field), points) as server, \
+            Client(endpoint, robot="r") as client:
+        client.wait_for_service()
+        statuses = []
+        client.on_status(statuses.append)
+        assert not server.resume("map", kept)  # a reserved id is refused
+        assert server.resume("r", kept)
+        wait_for(lambda: statuses)
+        assert statuses[0]["input"] == "resume" and statuses[0]["state"] == "TRACKING"
+        assert statuses[0]["reason"] == "resumed"
+        poses = []
+        client.on_pose(poses.append)
+        client.publish_scan(ds.scan(2), 1.1)
+        wait_for(lambda: poses)
+        meters, degrees = pose_error(ds.poses[2], poses[0].T_map_base)
+        assert meters < 0.5 and degrees < 2.0 and statuses[-1]["state"] == "TRACKING"

@@ -93,7 +93,7 @@ class Robot:
 
     # ---- under the server's lock ----
 
-    def offer(self, kind: str, payload: zenoh.ZBytes, t_received: float) -> None:
+    def offer(self, kind: str, payload: zenoh.ZBytes | bytes, t_received: float) -> None:
         """Put a scan into the slot (replacing a stale one, counted as dropped) or a message into the inbox."""
         if kind == "scan":
             self.counts["scans_received"] += 1
@@ -138,7 +138,7 @@ class Robot:
         is always answered; a relocalise request (its Zenoh query) gets its reply and a status."""
         wait_ms = (time.monotonic() - t_received) * 1e3  # in the slot, while this robot's previous input ran
         query = payload if kind == "relocalize" else None
-        data = b"" if query is not None else payload.to_bytes()
+        data = b"" if query is not None else payload if isinstance(payload, bytes) else payload.to_bytes()
         try:
             outcome = self.server.lanes[self.lane].handle(self.robot, kind, data)
         except Exception as e:  # a bug must not kill the robot's worker: report it, go on
@@ -173,7 +173,7 @@ class Robot:
             self.latencies.append((time.monotonic(), latency_ms))
             self._publish_status(kind, outcome.stamp, None, outcome.score, outcome.inlier_fraction, latency_ms,
                                  outcome.step_ms, wait_ms)
-        elif kind in ("initialpose", "relocalize"):
+        elif kind in ("initialpose", "resume", "relocalize"):
             self._publish_status(kind, outcome.stamp)
 
     def _publish_status(self, kind: str, stamp: float | None, error: dict | None = None, score=None,
@@ -339,11 +339,27 @@ class Server:
                 if robot is None:
                     return
                 robot.offer(topic, sample.payload, t_received)
-                if not robot.scheduled:
-                    robot.scheduled = True
-                    self._ready[robot.lane].append(robot)
-                    self._ready_cond[robot.lane].notify()
+                self._schedule(robot)
         return on_sample
+
+    def resume(self, robot_id: str, pose: bytes) -> bool:
+        """Start (or restart) a robot's track from a pose the service kept for it (the PoseWithCovarianceStamped it
+        last published, from a checkpoint or another instance): queued like an initial pose, answered with a status
+        whose `input` is "resume" and reason "resumed". False when the robot id is refused."""
+        with self.lock:
+            robot = self._robot(robot_id)
+            if robot is None:
+                return False
+            robot.offer("resume", pose, time.monotonic())
+            self._schedule(robot)
+        return True
+
+    def _schedule(self, robot: Robot) -> None:
+        """Put a robot with input into its lane's ready queue, unless it is there or being worked on. Under the lock."""
+        if not robot.scheduled:
+            robot.scheduled = True
+            self._ready[robot.lane].append(robot)
+            self._ready_cond[robot.lane].notify()
 
     def _reply_map_info(self, query: zenoh.Query) -> None:
         query.reply(query.key_expr, encode_json(self.info))
@@ -367,10 +383,7 @@ class Server:
             robot = self.robots.get(robot_id)
             if robot is not None:
                 robot.offer("relocalize", query, time.monotonic())
-                if not robot.scheduled:
-                    robot.scheduled = True
-                    self._ready[robot.lane].append(robot)
-                    self._ready_cond[robot.lane].notify()
+                self._schedule(robot)
         if robot is None:
             query.reply_err(encode_json({"code": "ROBOT_UNKNOWN", "message": f"{query.key_expr}: no such robot"}))
 

@@ -86,14 +86,15 @@ class Track:
         self._debug_due = 0.0  # monotonic s when the next debug scan may go
 
     def handle(self, kind: str, payload: bytes) -> Outcome:
-        """Process one input ("scan", "initialpose", "landmarks" or "relocalize"); every failure is an Outcome
-        with an error."""
+        """Process one input ("scan", "initialpose", "resume", "landmarks" or "relocalize"); every failure is an
+        Outcome with an error. "resume" is a pose the service itself kept for this robot (a PoseWithCovarianceStamped
+        it published, from a checkpoint or another instance), taken as an initial pose with that reason."""
         name = f"{self.robot}/{kind}"
         try:
             if kind == "scan":
                 outcome = self._scan(payload, name)
-            elif kind == "initialpose":
-                outcome = self._initial_pose(payload, name)
+            elif kind in ("initialpose", "resume"):
+                outcome = self._initial_pose(payload, name, "initial pose" if kind == "initialpose" else "resumed")
             elif kind == "relocalize":
                 outcome = self._relocalize(name)
             else:
@@ -161,13 +162,13 @@ class Track:
                                   "inlier_fraction": est.match.inlier_fraction}
         return Outcome(self.tracker.state, self.tracker.reason, scan.stamp, reply=reply)
 
-    def _initial_pose(self, payload: bytes, name: str) -> Outcome:
+    def _initial_pose(self, payload: bytes, name: str, reason: str) -> Outcome:
         pose = decode_pose(payload, name)
         if pose.frame_id not in ("map", ""):
             raise FieldlocError("POSE_FRAME", f"{name}: frame_id {pose.frame_id!r}, expected 'map'")
         cov_base = covariance_from_ros(pose.T[:3, :3], pose.covariance)
         T_map_lidar, cov_lidar = lidar_to_base(pose.T, cov_base, inverse(self.T_base_lidar))
-        self.tracker.reset(T_map_lidar, cov_lidar)
+        self.tracker.reset(T_map_lidar, cov_lidar, reason)
         self._last_stamp = None  # a new run may replay earlier stamps
         return Outcome(self.tracker.state, self.tracker.reason, pose.stamp)
 
