@@ -206,8 +206,9 @@ def decode_pose(payload: bytes, name: str = "pose") -> Pose:
     covariance = np.asarray(msg.pose.covariance, dtype=np.float64).reshape(6, 6)
     if not (np.isfinite(xyz).all() and np.isfinite(quat).all() and np.isfinite(covariance).all()):
         raise FieldlocError("POSE_INVALID", f"{name}: NaN/Inf in the pose or covariance")
-    if abs(np.linalg.norm(quat) - 1.0) > 1e-3:
-        raise FieldlocError("POSE_INVALID", f"{name}: quaternion norm {np.linalg.norm(quat):.6g}, expected 1")
+    norm = math.hypot(*quat)  # no overflow for a huge component
+    if abs(norm - 1.0) > 1e-3:
+        raise FieldlocError("POSE_INVALID", f"{name}: quaternion norm {norm:.6g}, expected 1")
     T = np.eye(4)
     T[:3, :3] = Rotation.from_quat(quat).as_matrix()
     T[:3, 3] = xyz
@@ -222,11 +223,14 @@ def encode_json(value) -> bytes:
 
 
 def decode_json(payload: bytes, code: str, name: str):
-    """Parse UTF-8 JSON; malformed input raises FieldlocError(code)."""
+    """Parse UTF-8 JSON; malformed input (nesting deeper than the parser's recursion limit too) raises
+    FieldlocError(code)."""
     try:
         return json.loads(bytes(payload).decode("utf-8"))
     except (UnicodeDecodeError, json.JSONDecodeError) as e:
         raise FieldlocError(code, f"{name}: malformed JSON ({e})") from None
+    except RecursionError:
+        raise FieldlocError(code, f"{name}: JSON nested too deeply") from None
 
 
 def encode_landmarks(stamp: float, observations: list[dict]) -> bytes:
