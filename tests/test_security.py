@@ -223,6 +223,12 @@ def test_the_client_library_under_access_control_uses_only_its_robots_keys(site)
             time.sleep(0.2)
         time.sleep(0.5)
         assert set(scans) == {"fieldloc/r1/scan"} and set(poses[VIEWER]) == {"r2"} and poses["r2"] == []
+        n = len(scans)  # the publisher knows of the service's subscriber (r1:routes): every put arrives
+        for k in range(5):
+            r1.publish_scan(np.zeros((4, 3), np.float32), 2.0 + k)
+            time.sleep(0.1)
+        time.sleep(0.5)
+        assert len(scans) == n + 5
 
 
 def test_access_control_by_username_with_the_service_as_the_router(site):
@@ -249,8 +255,11 @@ def test_acl_config_is_default_deny_and_names_every_identity():
     assert section["enabled"] and section["default_permission"] == "deny"
     assert {p["id"] for p in section["policies"]} == {SERVICE, *ROBOTS, VIEWER}
     assert all(rule["permission"] == "allow" for rule in section["rules"])
-    r2_keys = {k for rule in section["rules"] if rule["id"].startswith("r1:") for k in rule["key_exprs"]}
-    assert not any("/r2/" in k or "*" in k for k in r2_keys)
+    r1_keys = {k for rule in section["rules"] if rule["id"].startswith("r1:") and rule["id"] != "r1:routes"
+               for k in rule["key_exprs"]}
+    assert not any("/r2/" in k or "*" in k for k in r1_keys)
+    routes = next(rule for rule in section["rules"] if rule["id"] == "r1:routes")  # only learns what the service
+    assert routes["messages"] == ["declare_subscriber"] and routes["flows"] == ["egress"]  # subscribes to
 
 
 def cli(capsys, *args) -> tuple[int, str, str]:

@@ -35,20 +35,29 @@ def default_dataset() -> Path:
 
 
 class ServiceProcess:
-    """`fieldloc serve` as a child process on a free local port; stopped with SIGTERM, its log kept in a file."""
+    """`fieldloc serve` as a child process on a free local port (or `endpoint`), run in `cwd` with `extra` arguments;
+    up when a Client (`probe()`, default a plain Zenoh client) finds it; stopped with SIGTERM (or `kill()`ed), its
+    log kept in a file."""
 
-    def __init__(self, map_file: Path, config_file: Path | None, prefix: str):
-        self.endpoint = f"tcp/127.0.0.1:{free_port()}"
+    def __init__(self, map_file: Path, config_file: Path | None, prefix: str, endpoint: str | None = None,
+                 cwd: Path | None = None, extra: list[str] = (), probe: Callable[[], Client] | None = None):
+        self.endpoint = endpoint or f"tcp/127.0.0.1:{free_port()}"
+        self.map_file, self.config_file, self.prefix, self.cwd, self.extra = map_file, config_file, prefix, cwd, extra
+        self.probe = probe or (lambda: Client(self.endpoint, prefix=prefix))
+        self.start()
+
+    def start(self) -> None:
+        """Start it (again, after a kill, on the same endpoint) and wait until it answers."""
         self.log = tempfile.NamedTemporaryFile("w+", prefix="fieldloc-serve-", suffix=".log", delete=False)
-        args = ["serve", "--map", str(map_file), "--listen", self.endpoint]
-        if config_file is not None:
-            args += ["--config", str(config_file)]
+        args = ["serve", "--map", str(self.map_file), "--listen", self.endpoint, *self.extra]
+        if self.config_file is not None:
+            args += ["--config", str(self.config_file)]
         self.proc = subprocess.Popen([sys.executable, "-c", "from fieldloc.service.cli import main; main()", *args],
-                                     stdout=self.log, stderr=subprocess.STDOUT)
+                                     stdout=self.log, stderr=subprocess.STDOUT, cwd=self.cwd)
         end = time.monotonic() + 120.0
         while True:  # a Zenoh client cannot open before the service listens
             try:
-                with Client(self.endpoint, prefix=prefix) as client:
+                with self.probe() as client:
                     client.wait_for_service(timeout=10.0)
                 return
             except FieldlocError:
@@ -57,6 +66,11 @@ class ServiceProcess:
                     raise FieldlocError("SERVICE_UNREACHABLE", f"fieldloc serve did not come up on {self.endpoint}; "
                                                                f"its log: {self.log.name}") from None
                 time.sleep(0.5)
+
+    def kill(self) -> None:
+        """SIGKILL: no chance to finish or flush anything."""
+        self.proc.kill()
+        self.proc.wait()
 
     def stop(self) -> int:
         self.proc.send_signal(signal.SIGTERM)

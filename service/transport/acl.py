@@ -12,6 +12,7 @@ import zenoh
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.service.transport.certs import SERVICE, VIEWER
 
+INPUTS = ("scan", "landmarks", "initialpose")
 ALL_MESSAGES = ["put", "delete", "declare_subscriber", "declare_queryable", "query", "reply",
                 "liveliness_token", "liveliness_query", "declare_liveliness_subscriber"]
 
@@ -36,8 +37,12 @@ def access_control(robots: Sequence[str], prefix: str = "fieldloc") -> dict:
     `viewer`; ids joined with ":", which no robot id holds); one policy each, anything not allowed denied."""
     rules, policies = [], []
     for r in robots:
-        inputs = [f"{prefix}/{r}/{t}" for t in ("scan", "landmarks", "initialpose")]
+        inputs = [f"{prefix}/{r}/{t}" for t in INPUTS]
+        # a client's publisher sends only while it knows of a matching subscriber (write-side filtering): the
+        # service's subscriptions to every robot's inputs (<prefix>/*/scan, ...) must be declared to it, or every
+        # put of a declared publisher after the first is dropped at the robot
         own = [_rule(f"{r}:put", ["put"], "ingress", inputs),
+               _rule(f"{r}:routes", ["declare_subscriber"], "egress", [f"{prefix}/*/{t}" for t in INPUTS]),
                *_receive(r, [f"{prefix}/{r}/pose", f"{prefix}/{r}/status"]),
                *_query(r, [f"{prefix}/map/info", f"{prefix}/{r}/state", f"{prefix}/{r}/relocalize"])]
         rules += own

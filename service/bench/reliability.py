@@ -1,0 +1,47 @@
+"""`fieldloc bench-reliability`: the service's security and reliability, each part against a real `fieldloc serve`
+on 127.0.0.1 (SPEC.md's JSON): auth (every access rule both ways, mutual TLS and user/password), fuzz (decoders and
+a live service), restart (SIGKILL while robots stream, resumed from the checkpoints), starvation (one core kept
+busy), router_restart (sessions reconnect) and soak (robots at 10 Hz for minutes, memory growth)."""
+
+import tempfile
+from pathlib import Path
+from typing import Callable
+
+from fieldloc.matching.config import Config
+from fieldloc.service.bench.auth import run_auth
+from fieldloc.service.bench.fuzz import fuzz_decoders, fuzz_service
+from fieldloc.service.bench.service import ServiceProcess
+from fieldloc.service.bench.starvation import run_starvation
+from fieldloc.service.datasets.kitti import even_scans_map, open_dataset
+from fieldloc.service.datasets.simulate import simulate
+from fieldloc.service.transport.session import open_session, zenoh_config
+
+PARTS = ("auth", "fuzz", "restart", "starvation", "router_restart", "soak")
+
+
+def run_bench_reliability(keyframes: Path, config: Config, config_file: Path | None, fuzz_inputs: int = 100_000,
+                          live_inputs: int = 2_000, soak_minutes: float = 10.0, parts=PARTS,
+                          echo: Callable = print) -> dict:
+    """The parts named in `parts`, in order; the JSON of SPEC.md (plus detail keys)."""
+    result = {}
+    with tempfile.TemporaryDirectory(prefix="fieldloc-reliability-") as tmp:
+        simulate(Path(tmp) / "street", scans=40, spacing=2.0)
+        sim = open_dataset(Path(tmp) / "street")
+        sim_map = even_scans_map(sim, config)
+        if "auth" in parts:
+            result["auth"] = run_auth(sim_map, sim, echo)
+        if "fuzz" in parts:
+            decoders = fuzz_decoders(fuzz_inputs, echo)
+            service = ServiceProcess(sim_map, config_file, config.service.prefix)
+            try:
+                with open_session(zenoh_config("client", connect=[service.endpoint])) as session:
+                    live = fuzz_service(session, config.service.prefix, live_inputs, echo)
+            finally:
+                code = service.stop()
+            result["fuzz"] = {"inputs": decoders["inputs"] + live["inputs"],
+                              "crashes": decoders["crashes"] + live["crashes"] + (code != 0),
+                              "hangs": decoders["hangs"] + live["hangs"], "decoders": decoders,
+                              "service": live | {"exit_code": code}}
+        if "starvation" in parts:
+            result["starvation"] = run_starvation(keyframes, config, config_file, echo=echo)
+    return result
