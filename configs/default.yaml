@@ -179,7 +179,7 @@ fusion:
 service:
   prefix: fieldloc        # Zenoh key prefix: <prefix>/<robot>/scan, <prefix>/map/info, ...
   log_interval: 5.0       # s between the service's per-robot log lines (rate, latency, state)
-  max_robots: 64          # messages naming further robots are logged and ignored
+  max_robots: 64          # messages naming further robots are rejected (TOO_MANY_ROBOTS status on their status key, logged)
   inbox: 32               # initial poses and landmark messages queued per robot at most (more are dropped, counted)
   workers: 2              # with processes 0: threads that take ready robots in turn (a slow robot holds one at most)
   processes: 2            # child processes holding the trackers, robots spread over them (4 robots: 66-71% vs 83% dropped)
@@ -187,5 +187,11 @@ service:
   debug_rate: 2.0         # Hz per robot at most of <robot>/debug/scan (its downsampled scan in the map frame)
   debug_points: 5000      # points of one debug scan at most (a stride through the scan)
   debug_map_points: 200000  # points of the map/cloud reply at most (a stride through the map)
+  max_scan_rate: 50.0     # Hz: a robot's scans beyond this many within 1 s are rejected (RATE_LIMITED), never queued; 0 off
+  max_payload_bytes: 33554432  # a message larger than this (32 MiB) is rejected (PAYLOAD_TOO_LARGE) before it is copied
+  stale_after: 60.0       # s without input from a robot: it is stale, its track, slot, counters and publishers freed; 0 never
+  state_dir: null         # folder for each robot's trajectory log (<robot>.tum) and checkpoint (<robot>.checkpoint.json); null off
+  state_sync: 0.5         # s between fsyncs of the trajectory logs and rewrites of the checkpoints (each line is flushed first)
+  resume_max_age: 60.0    # s: at start-up (or when a stale robot comes back) a checkpoint at most this old resumes its track
 robot:
   T_base_lidar: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]  # x y z (m) roll pitch yaw (deg) of the lidar in the base frame

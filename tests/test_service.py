@@ -238,7 +238,8 @@ def test_robots_at_once_and_latest_only(street, processes):
 
 def test_tracker_processes_and_one_dying(street):
     """service.processes 2: two robots tracked in two child processes; killing one child answers that robot's
-    next scan TRACKER_DIED, restarts the child (the robot needs an initial pose again) and leaves the other alone."""
+    next scan TRACKER_DIED, restarts the child, resumes the robot there from its last published pose and leaves
+    the other alone."""
     config = Config.model_validate({"service": {"processes": 2}})
     with service(street, config) as (endpoint, server), ExitStack() as stack:
         clients = {n: stack.enter_context(Client(endpoint, robot=n)) for n in ("a", "b")}
@@ -267,13 +268,14 @@ def test_tracker_processes_and_one_dying(street):
         os.kill(old_pid, signal.SIGKILL)
         died = send("a", 5, 10.0, "TRACKER_DIED")
         assert died["state"] == "WAITING_FOR_POSE" and lane.pid != old_pid
-        send("a", 7, 11.0, "NO_INITIAL_POSE")
+        wait_for(lambda: statuses["a"][-1]["input"] == "resume")
+        assert statuses["a"][-1]["state"] == "TRACKING" and statuses["a"][-1]["reason"] == "resumed"
+        back = send("a", 11, 11.0, None)  # where it was last published: tracked on in the new child
+        assert back["state"] == "TRACKING" and back["inlier_fraction"] > 0.8
         send("b", 10, 10.0, None)  # the other process kept its track
-        clients["a"].set_initial_pose(street.poses[9])
-        wait_for(lambda: statuses["a"][-1]["state"] == "TRACKING")
-        send("a", 9, 12.0, None)
+        assert not [s for s in statuses["b"] if s["input"] == "resume"]
         s = statuses["a"][-1]
-        assert s["scans_rejected"] == 2 and s["scans_processed"] == 7
+        assert s["scans_rejected"] == 1 and s["scans_processed"] == 7
     assert not [t for t in threading.enumerate() if t.name.startswith("fieldloc-")]
 
 

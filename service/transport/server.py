@@ -1,7 +1,8 @@
 """The localisation service: one Zenoh session, one shared likelihood field, per robot a latest-only scan slot,
 an inbox, counters and a track (track.py) in one of the server's lanes (trackers.py: this process or a tracker
-process), and worker threads that take the robots in turn. Zenoh callbacks only hand payloads over;
-decoding and tracking run in the lanes."""
+process), and worker threads that take the robots in turn. Zenoh callbacks only hand payloads over (or reject them
+at the limits: size, rate, robot count); decoding and tracking run in the lanes. With service.state_dir each
+published pose is logged and the last TRACKING pose checkpointed first (journal.py)."""
 
 import json
 import logging
@@ -20,9 +21,11 @@ from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.field import LikelihoodField
 from fieldloc.matching.fieldcache import load_field
 from fieldloc.matching.ground import GroundMap
+from fieldloc.matching.localizer import TRACKING
 from fieldloc.matching.maps import load_map
 from fieldloc.landmarks.landmark_map import load_landmark_map
 from fieldloc.service.transport.codecs import check_robot_id, encode_json, encode_scan, key, peek_stamp
+from fieldloc.service.transport.journal import Journal
 from fieldloc.service.transport.session import endpoints, open_session
 from fieldloc.service.transport.track import Outcome, warm_up, warm_up_scan
 from fieldloc.service.transport.trackers import LocalTracks, SharedField, TrackerProcess
@@ -72,15 +75,21 @@ def _number(value) -> float | None:
 
 
 class Robot:
-    """One robot: a latest-only slot for scans, a bounded inbox for initial poses and landmarks, its counters and
-    publishers. Its track lives in one of the server's lanes (`lane`); the server's workers take its inputs one at
-    a time (never two workers on one robot)."""
+    """One robot: a latest-only slot for scans, a bounded inbox for initial poses and landmarks, a bounded queue of
+    the rejections still to answer, its counters and publishers. Its track lives in one of the server's lanes
+    (`lane`); the server's workers take its inputs one at a time (never two workers on one robot)."""
 
     def __init__(self, robot: str, server: "Server", lane: int):
         self.robot, self.server, self.lane = robot, server, lane
         self.counts = Counter(scans_received=0, scans_processed=0, scans_dropped=0, scans_rejected=0,
-                              messages_rejected=0, messages_dropped=0)
+                              messages_rejected=0, messages_dropped=0, state_log_failures=0)
+        self.rejected: Counter = Counter()  # rejections at the limits, by code
         self.landmarks_rejected: Counter = Counter()
+        self.last_input = time.monotonic()  # when its last message arrived (for service.stale_after)
+        self.freeing = False  # a "forget" (stale) is queued
+        self.good_pose: bytes | None = None  # the last pose published as TRACKING (a dead tracker's resume)
+        self.state_log: dict | None = None  # the trajectory log's error while it fails, else None
+        self._accepted: deque = deque()  # receipt times of the scans accepted within the last second
         self.last_status: dict | None = None
         self.latencies: deque = deque(maxlen=1000)  # (monotonic s, latency ms) of processed scans, for the log
         self.state = "starting"  # the track's state after the robot's last input
@@ -90,13 +99,28 @@ class Robot:
         self.scheduled = False  # in the server's ready queue or being worked on
         self._scan = None  # (payload, receipt time): the newest scan not yet taken
         self._inbox: deque = deque()
+        self._rejections: deque = deque(maxlen=server.config.service.inbox)  # (kind, error) to answer
 
     # ---- under the server's lock ----
 
     def offer(self, kind: str, payload: zenoh.ZBytes | bytes, t_received: float) -> None:
-        """Put a scan into the slot (replacing a stale one, counted as dropped) or a message into the inbox."""
+        """Put a scan into the slot (replacing a stale one, counted as dropped) or a message into the inbox; a
+        message over service.max_payload_bytes, or a scan beyond service.max_scan_rate, is rejected instead."""
+        limits = self.server.config.service
+        if kind in (*Server.TOPICS, "relocalize"):
+            self.last_input = t_received
         if kind == "scan":
             self.counts["scans_received"] += 1
+        if not isinstance(payload, zenoh.Query) and len(payload) > limits.max_payload_bytes:
+            return self.reject(kind, "PAYLOAD_TOO_LARGE", f"{self.robot}/{kind}: {len(payload)} bytes, limit "
+                                                          f"{limits.max_payload_bytes} (config service.max_payload_bytes)")
+        if kind == "scan":
+            while self._accepted and self._accepted[0] <= t_received - 1.0:
+                self._accepted.popleft()
+            if limits.max_scan_rate and len(self._accepted) >= limits.max_scan_rate:
+                return self.reject(kind, "RATE_LIMITED", f"{self.robot}/scan: more than {limits.max_scan_rate:g} "
+                                                         "scans within 1 s (config service.max_scan_rate)")
+            self._accepted.append(t_received)
             if self._scan is not None:
                 self.counts["scans_dropped"] += 1
             self._scan = (payload, t_received)
@@ -105,11 +129,21 @@ class Robot:
         else:
             self._inbox.append((kind, payload, t_received))
 
+    def reject(self, kind: str, code: str, message: str) -> None:
+        """Count a rejection at a limit and queue its error status (the payload is not kept). A rejection beyond
+        service.inbox unanswered ones is counted only."""
+        self.counts["scans_rejected" if kind == "scan" else "messages_rejected"] += 1
+        self.rejected[code] += 1
+        self._rejections.append((kind, {"code": code, "message": message}))
+
     def pending(self) -> bool:
-        return self._scan is not None or bool(self._inbox)
+        return self._scan is not None or bool(self._inbox) or bool(self._rejections)
 
     def take(self) -> tuple[str, zenoh.ZBytes, float]:
-        """The next input: queued initial poses and landmarks go before the scan in the slot."""
+        """The next input: rejections to answer first, then queued initial poses and landmarks, then the scan in
+        the slot."""
+        if self._rejections:
+            return "rejected", self._rejections.popleft(), time.monotonic()
         if self._inbox:
             return self._inbox.popleft()
         (payload, t_received), self._scan = self._scan, None
@@ -131,11 +165,30 @@ class Robot:
             self._status_pub.undeclare()
             if self._debug_pub is not None:
                 self._debug_pub.undeclare()
+            self.started = False
+
+    def _free(self) -> None:
+        """A stale robot: its last status says STALE, then its track, log file, publishers and counters go (its
+        checkpoint stays)."""
+        silent = time.monotonic() - self.last_input
+        log.info("robot %s: stale (no input for %.0f s, config service.stale_after): state freed", self.robot, silent)
+        self.server.lanes[self.lane].handle(self.robot, "forget", b"")
+        if self.server.journal is not None:
+            self.server.journal.close_robot(self.robot)
+        self.state, self.reason, self.transitions = "STALE", f"no input for {silent:.0f} s", []
+        self._publish_status("stale", None)
+        self.close()
+        self.server.forget(self)
 
     def handle(self, kind: str, payload: zenoh.ZBytes | zenoh.Query, t_received: float) -> None:
         """Process one input in the robot's lane and publish its answer: a processed scan gets a status (and a
         pose, unless it is relocalising without a candidate), every failure one error status, so an accepted scan
         is always answered; a relocalise request (its Zenoh query) gets its reply and a status."""
+        if kind == "rejected":  # at a limit, in the callback: its answer only
+            rejected_kind, error = payload
+            return self._publish_status(rejected_kind, None, error)
+        if kind == "forget":
+            return self._free()
         wait_ms = (time.monotonic() - t_received) * 1e3  # in the slot, while this robot's previous input ran
         query = payload if kind == "relocalize" else None
         data = b"" if query is not None else payload if isinstance(payload, bytes) else payload.to_bytes()
@@ -147,6 +200,8 @@ class Robot:
                                                  "message": f"{self.robot}/{kind}: {type(e).__name__}: {e}"})
         if kind == "scan" and outcome.error is not None and outcome.error["code"] in ("TRACKER_DIED", "INTERNAL_ERROR"):
             outcome.stamp = outcome.stamp if outcome.stamp is not None else peek_stamp(data)  # failed undecoded
+        if outcome.error is not None and outcome.error["code"] == "TRACKER_DIED":
+            self.server.resume_lane(self.lane)  # before this robot's state changes: it was tracked there too
         self.state = outcome.state
         self.landmarks_rejected.update(outcome.landmarks_rejected)
         self.reason, self.transitions = outcome.reason, outcome.transitions
@@ -165,7 +220,10 @@ class Robot:
         elif kind == "scan":
             latency_ms = (time.monotonic() - t_received) * 1e3
             if outcome.pose is not None:
+                self._journal(outcome.pose, outcome.state)  # on disk (the OS's) before it is on the wire
                 self._pose_pub.put(outcome.pose)
+                if outcome.state == TRACKING:
+                    self.good_pose = outcome.pose
             if outcome.debug_scan is not None:
                 self._debug_pub.put(outcome.debug_scan)
             with self.server.lock:
@@ -176,16 +234,36 @@ class Robot:
         elif kind in ("initialpose", "resume", "relocalize"):
             self._publish_status(kind, outcome.stamp)
 
+    def _journal(self, pose: bytes, state: str) -> None:
+        """Log the pose; a failing disk is reported in the status (`state_log`) and on the log, never in the way."""
+        journal = self.server.journal
+        if journal is None:
+            return
+        try:
+            journal.record(self.robot, pose, state)
+        except FieldlocError as e:
+            if self.state_log is None:
+                log.error("robot %s: %s (localisation goes on)", self.robot, e)
+            self.state_log = {"code": e.code, "message": e.message}
+            with self.server.lock:
+                self.counts["state_log_failures"] += 1
+            return
+        if self.state_log is not None:
+            log.info("robot %s: trajectory log writes again", self.robot)
+        self.state_log = None
+
     def _publish_status(self, kind: str, stamp: float | None, error: dict | None = None, score=None,
                         inlier_fraction=None, latency_ms=None, step_ms=None, wait_ms=None) -> None:
         """The status JSON; all but the state and counters describe the input it answers (`input`, `stamp`)."""
         with self.server.lock:
-            counts = dict(self.counts)
+            counts, rejected = dict(self.counts), dict(self.rejected)
         status = {"robot": self.robot, "state": self.state, "reason": self.reason, "transitions": self.transitions,
                   "input": kind, "stamp": stamp,
                   "score": _number(score), "inlier_fraction": _number(inlier_fraction),
                   "latency_ms": _number(latency_ms), "step_ms": _number(step_ms), "wait_ms": _number(wait_ms),
-                  **counts, "last_error": error}
+                  **counts, "last_error": error, "state_log": self.state_log}
+        if rejected:
+            status["rejected"] = rejected
         if self.landmarks_rejected:
             status["landmarks_rejected"] = dict(self.landmarks_rejected)
         self.last_status = status
@@ -241,13 +319,14 @@ class Server:
                 log.info("warmed up in %.1f s", self.lanes[0].warm_up(*warm))
         self.robots: dict[str, Robot] = {}
         self.invalid_ids: Counter = Counter()
+        self.journal = Journal(config.service.state_dir, config.service.state_sync) if config.service.state_dir else None
         self.lock = threading.Lock()  # guards robots, their slots, inboxes and counters, and the ready queues
         self._ready = [deque() for _ in self.lanes]  # per lane, the robots with input waiting
         self._ready_cond = [threading.Condition(self.lock) for _ in self.lanes]
         self._stopped = threading.Event()
         self._threads = [threading.Thread(target=self._work, args=(lane,), name=f"fieldloc-worker-{k}", daemon=True)
                          for k, lane in enumerate(workers)]
-        self._threads.append(threading.Thread(target=self._log_loop, name="fieldloc-log", daemon=True))
+        self._threads.append(threading.Thread(target=self._housekeeping, name="fieldloc-log", daemon=True))
         for t in self._threads:
             t.start()
         self._declared = [session.declare_subscriber(f"{self.prefix}/*/{topic}", self._callback(topic))
@@ -262,6 +341,14 @@ class Server:
                     f"{self.prefix}/map/{name}", lambda q, r=reply: q.reply(q.key_expr, r)))
             log.info("debug keys on (service.debug): %s/map/{cloud,landmarks}, %s/<robot>/debug/scan at %g Hz",
                      self.prefix, self.prefix, config.service.debug_rate)
+        if self.journal is not None:  # eagerly: each track is ready before its robot's first scan arrives
+            for robot_id in sorted(self.journal.checkpoints()):
+                if self.journal.checkpoint(robot_id, config.service.resume_max_age) is None:
+                    continue  # too old to resume: the robot starts as any new one when it speaks
+                with self.lock:
+                    robot = self._robot(robot_id)
+                    if robot is not None:
+                        self._schedule(robot)
 
     def __enter__(self) -> "Server":
         return self
@@ -286,6 +373,8 @@ class Server:
             lane.close()
         if self.shared is not None:
             self.shared.close()
+        if self.journal is not None:
+            self.journal.close()
 
     # ---- the workers ----
 
@@ -311,7 +400,9 @@ class Server:
     # ---- Zenoh callbacks: hand over, never work ----
 
     def _robot(self, robot_id: str) -> Robot | None:
-        """The robot, created on its first message; None (logged) for an id the contract refuses. Under the lock."""
+        """The robot, created on its first message (its track resumed from its checkpoint when that is at most
+        service.resume_max_age old); None for an id the contract refuses (logged; beyond service.max_robots also
+        a TOO_MANY_ROBOTS status on the robot's status key). Under the lock."""
         robot = self.robots.get(robot_id)
         if robot is not None or self._stopped.is_set():
             return robot
@@ -324,16 +415,27 @@ class Server:
             self.invalid_ids[robot_id] += 1
             if self.invalid_ids[robot_id] in (1, 10, 100) or self.invalid_ids[robot_id] % 1000 == 0:
                 log.warning("%s (%d messages so far, ignored)", e, self.invalid_ids[robot_id])
+            if e.code == "TOO_MANY_ROBOTS":  # a valid id: the robot can be told (no robot, so no worker: put here)
+                self.session.put(key(self.prefix, robot_id, "status"), encode_json(
+                    {"robot": robot_id, "state": "REFUSED", "reason": e.message, "stamp": None,
+                     "messages_refused": self.invalid_ids[robot_id],
+                     "last_error": {"code": e.code, "message": e.message}}), **STATUS_QOS)
             return None
         members = Counter(r.lane for r in self.robots.values())
         lane = min(range(len(self.lanes)), key=lambda k: members[k])
         robot = self.robots[robot_id] = Robot(robot_id, self, lane)
-        log.info("robot %s: first message%s", robot_id, f"; tracker process {lane}" if len(self.lanes) > 1 else "")
+        where = f"; tracker process {lane}" if len(self.lanes) > 1 else ""
+        kept = self.journal.checkpoint(robot_id, self.config.service.resume_max_age) if self.journal else None
+        if kept is not None:
+            robot.offer("resume", kept, time.monotonic())
+            log.info("robot %s: resuming from its checkpoint%s", robot_id, where)
+        else:
+            log.info("robot %s: first message%s", robot_id, where)
         return robot
 
     def _callback(self, topic: str):
         def on_sample(sample: zenoh.Sample) -> None:
-            t_received = time.monotonic()
+            t_received = time.monotonic()  # the size check (in offer) reads len(), never the bytes
             with self.lock:
                 robot = self._robot(str(sample.key_expr).split("/")[-2])
                 if robot is None:
@@ -353,6 +455,32 @@ class Server:
             robot.offer("resume", pose, time.monotonic())
             self._schedule(robot)
         return True
+
+    def resume_lane(self, lane: int) -> None:
+        """After the lane's tracker process died: each of its TRACKING robots resumes from its last published pose
+        in the new child (queued before its next scan)."""
+        now = time.monotonic()
+        with self.lock:
+            for robot in self.robots.values():
+                if robot.lane == lane and robot.state == TRACKING and robot.good_pose is not None:
+                    robot.offer("resume", robot.good_pose, now)
+                    self._schedule(robot)
+
+    def forget(self, robot: Robot) -> None:
+        """After a stale robot's state was freed: it goes, unless input came meanwhile (then it starts over, from
+        its checkpoint when recent)."""
+        with self.lock:
+            robot.freeing = False
+            robot.counts = Counter({k: 0 for k in robot.counts})
+            robot.rejected.clear()
+            robot.good_pose = None
+            if not robot.pending():
+                if self.robots.get(robot.robot) is robot:
+                    del self.robots[robot.robot]
+                return
+            kept = self.journal.checkpoint(robot.robot, self.config.service.resume_max_age) if self.journal else None
+            if kept is not None:
+                robot._inbox.appendleft(("resume", kept, time.monotonic()))
 
     def _schedule(self, robot: Robot) -> None:
         """Put a robot with input into its lane's ready queue, unless it is there or being worked on. Under the lock."""
@@ -392,14 +520,25 @@ class Server:
             robots = sorted(self.robots)
         query.reply(query.key_expr, encode_json(robots))
 
-    # ---- the log: one line per robot every service.log_interval seconds ----
+    # ---- housekeeping: stale robots; the log, one line per robot every service.log_interval seconds ----
 
-    def _log_loop(self) -> None:
-        interval = self.config.service.log_interval
-        while not self._stopped.wait(interval):
+    def _housekeeping(self) -> None:
+        interval, stale_after = self.config.service.log_interval, self.config.service.stale_after
+        tick = min(interval, stale_after / 4) if stale_after else interval
+        logged = time.monotonic()
+        while not self._stopped.wait(tick):
             now = time.monotonic()
             with self.lock:
+                if stale_after:
+                    for robot in self.robots.values():
+                        if not robot.freeing and not robot.scheduled and now - robot.last_input > stale_after:
+                            robot.freeing = True
+                            robot._inbox.append(("forget", b"", now))
+                            self._schedule(robot)
                 robots = sorted(self.robots.items())
+            if now - logged < interval:
+                continue
+            logged = now
             for robot_id, robot in robots:
                 recent = [ms for t, ms in list(robot.latencies) if t > now - interval]
                 lat = (f"latency p50 {np.percentile(recent, 50):.0f} ms, p99 {np.percentile(recent, 99):.0f} ms"

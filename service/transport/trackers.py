@@ -26,13 +26,16 @@ log = logging.getLogger("fieldloc")
 
 
 class LocalTracks:
-    """The tracks of this process, one per robot, made on the robot's first input."""
+    """The tracks of this process, one per robot, made on the robot's first input; the input "forget" frees one."""
 
     def __init__(self, field: LikelihoodField, config: Config, ground: GroundMap | None = None):
         self.field, self.config, self.ground = field, config, ground
         self._tracks: dict[str, Track] = {}
 
     def handle(self, robot: str, kind: str, payload: bytes) -> Outcome:
+        if kind == "forget":  # a stale robot
+            self._tracks.pop(robot, None)
+            return Outcome(WAITING_FOR_POSE, "freed")
         track = self._tracks.get(robot)
         if track is None:
             track = self._tracks[robot] = Track(robot, self.field, self.config, self.ground)
@@ -106,8 +109,8 @@ class TrackerProcess:
     """One child process mapping the field file `field_file` (`SharedField`), its pipe and a shared memory block
     that carries the payloads (a pipe and pickle cost about 1.8 ms per 1.4 MB scan in a single timing; the block
     is one copy each way). If the child dies, the
-    input in hand is answered TRACKER_DIED and a fresh child starts: its robots' tracks are gone, so they wait
-    for an initial pose again."""
+    input in hand is answered TRACKER_DIED and a fresh child starts: its robots' tracks are gone, and the server
+    resumes them there from their last TRACKING poses (Server.resume_lane)."""
 
     _context = multiprocessing.get_context("spawn")  # numba's, open3d's and zenoh's threads do not survive fork
 
@@ -163,7 +166,7 @@ class TrackerProcess:
         except (EOFError, OSError):
             self._proc.join(5.0)
             message = (f"{robot}/{kind}: tracker process {self.index} (pid {self._proc.pid}) died "
-                       f"(exit code {self._proc.exitcode}); restarted, its robots need an initial pose again")
+                       f"(exit code {self._proc.exitcode}); restarted")
             log.error(message)
             self._conn.close()
             self._start()
