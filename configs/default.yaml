@@ -189,7 +189,7 @@ service:
   debug_map_points: 200000  # points of the map/cloud reply at most (a stride through the map)
   max_scan_rate: 50.0     # Hz: a robot's scans beyond this many within 1 s are rejected (RATE_LIMITED), never queued; 0 off
   max_payload_bytes: 33554432  # a message larger than this (32 MiB) is rejected (PAYLOAD_TOO_LARGE) before it is copied
-  stale_after: 60.0       # s without input from a robot: it is stale, its track, slot, counters and publishers freed; 0 never
+  stale_after: 30.0       # s without input from a robot: it is stale, its track, slot, counters and publishers freed; 0 never
   state_dir: null         # folder for each robot's trajectory log (<robot>.tum) and checkpoint (<robot>.checkpoint.json); null off
   state_sync: 0.5         # s between fsyncs of the trajectory logs and rewrites of the checkpoints (each line is flushed first)
   resume_max_age: 60.0    # s: at start-up (or when a stale robot comes back) a checkpoint at most this old resumes its track

@@ -290,7 +290,7 @@ class ServiceConfig(_Section):
     debug_map_points: int = Field(200_000, ge=1)  # points of map/cloud at most
     max_scan_rate: float = Field(50.0, ge=0.0)  # Hz: a robot's scans beyond this many in 1 s are RATE_LIMITED; 0 off
     max_payload_bytes: int = Field(32 << 20, ge=1)  # a larger message is PAYLOAD_TOO_LARGE, never copied
-    stale_after: float = Field(60.0, ge=0.0)  # s without input: the robot is stale, its state freed; 0 never
+    stale_after: float = Field(30.0, ge=0.0)  # s without input: the robot is stale, its state freed; 0 never
     state_dir: str | None = None  # folder of the trajectory logs and checkpoints (service/transport/journal.py); None off
     state_sync: float = Field(0.5, gt=0.0)  # s between fsyncs of the logs and rewrites of the checkpoints
     resume_max_age: float = Field(60.0, ge=0.0)  # s: a checkpoint at most this old resumes its robot's track

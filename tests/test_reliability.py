@@ -199,8 +199,9 @@ def router(endpoint):
 
 
 def test_service_and_robot_reconnect_after_a_router_restart(sim_street):
-    """The service (a peer) and a robot (a client) both connect to a `fieldloc router`; the router is killed and
-    restarted on the same port: both sessions come back by themselves and poses flow again within 5 s."""
+    """The service (a peer) and a robot (a client) both connect to a `fieldloc router`; the router is killed and,
+    some seconds later, restarted on the same port: both sessions come back by themselves and poses flow again
+    within 5 s of the new router listening."""
     ds, points, field, _ = sim_street
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     proc = router(endpoint)
@@ -216,6 +217,7 @@ def test_service_and_robot_reconnect_after_a_router_restart(sim_street):
             wait_for(lambda: poses, timeout=60)
             proc.kill()
             proc.wait()
+            time.sleep(4.0)  # an outage of some seconds: the sessions' retries have backed off to their longest
             stamp = 2.0
             proc = router(endpoint)
             t0 = time.monotonic()
