@@ -54,6 +54,13 @@ def test_trajectory_log_drops_a_torn_last_line_and_checkpoints_the_last_tracking
     assert e.value.code == "STATE_LOG_CORRUPT" and "r.tum:1" in e.value.message
 
 
+def test_a_state_dir_that_cannot_be_made_is_one_error(tmp_path):
+    (tmp_path / "file").write_text("")
+    with pytest.raises(FieldlocError) as e:
+        Journal(tmp_path / "file" / "state", sync_s=0.5)
+    assert e.value.code == "STATE_DIR_UNWRITABLE" and "file/state" in e.value.message
+
+
 @contextmanager
 def service(sim_street, **settings):
     _, points, field, _ = sim_street
@@ -182,6 +189,7 @@ def test_a_killed_service_resumes_its_robot_from_the_checkpoint(sim_street, tmp_
             client.publish_scan(ds.scan(5), 5.0)
             wait_for(lambda: got, timeout=30)
             resume_s = time.monotonic() - t0
+            print(f"restart: first scan after the restart TRACKING {resume_s:.2f} s after it was sent")
             assert client.state()["state"] == "TRACKING" and resume_s < 2.0
             assert pose_error(ds.poses[5], got[0].T_map_base)[0] < 0.5
         proc.send_signal(signal.SIGTERM)

@@ -286,6 +286,9 @@ class Server:
                  warm_up_points: np.ndarray | None = None):
         self.session, self.config, self.info = session, config, info
         self.prefix = config.service.prefix
+        self.journal = Journal(config.service.state_dir, config.service.state_sync) if config.service.state_dir else None
+        if self.journal is not None:
+            log.info("trajectory logs and checkpoints in %s (config service.state_dir)", config.service.state_dir)
         warm = warm_up_scan(warm_up_points, config) if warm_up_points is not None else None
         ground = ground_map(warm_up_points, config) if warm_up_points is not None else None
         n = config.service.processes
@@ -319,7 +322,6 @@ class Server:
                 log.info("warmed up in %.1f s", self.lanes[0].warm_up(*warm))
         self.robots: dict[str, Robot] = {}
         self.invalid_ids: Counter = Counter()
-        self.journal = Journal(config.service.state_dir, config.service.state_sync) if config.service.state_dir else None
         self.lock = threading.Lock()  # guards robots, their slots, inboxes and counters, and the ready queues
         self._ready = [deque() for _ in self.lanes]  # per lane, the robots with input waiting
         self._ready_cond = [threading.Condition(self.lock) for _ in self.lanes]
