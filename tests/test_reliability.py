@@ -247,3 +247,22 @@ def test_a_missing_or_corrupt_map_is_one_clear_error(tmp_path):
         r = run_fieldloc("serve", "--map", map_file, "--listen", f"tcp/127.0.0.1:{free_port()}")
         assert r.returncode == 2 and r.stderr.count("\n") == 1, r.stderr
         assert r.stderr.startswith(f"fieldloc: error: {code}: {map_file}")
+
+
+def test_a_corrupt_field_cache_is_rebuilt_with_one_warning(sim_street, tmp_path):
+    """`fieldloc serve` on a good map whose cached field is garbage: one warning naming the cache, then it serves."""
+    write_pcd(tmp_path / "map.pcd", sim_street[1])
+    cache = tmp_path / "map.pcd.field.npz"
+    cache.write_bytes(b"PK\x03\x04 not a zip file")
+    config = tmp_path / "config.yaml"
+    config.write_text("service: {processes: 0}\n")
+    proc, lines = serve(tmp_path / "map.pcd", config, f"tcp/127.0.0.1:{free_port()}")
+    try:
+        warnings = [line for line in lines if "FIELD_CACHE_INVALID" in line]
+        assert len(warnings) == 1 and str(cache) in warnings[0] and "rebuilding" in warnings[0], lines
+        assert any("field built" in line for line in lines)
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=30) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
