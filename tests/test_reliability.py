@@ -2,7 +2,6 @@
 its torn last line, checkpoints, a SIGKILLed `fieldloc serve` resuming its robot, a failing disk, the limits
 (payload, rate, robots), a stale robot freed and resumed, a router restart, and a missing or corrupt map."""
 
-import json
 import os
 import signal
 import subprocess
@@ -20,7 +19,7 @@ from fieldloc.matching.config import Config
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.se3 import pose_error
 from fieldloc.service.transport.client import Client
-from fieldloc.service.transport.codecs import decode_pose, encode_pose, encode_scan
+from fieldloc.service.transport.codecs import decode_pose, encode_pose
 from fieldloc.service.transport.journal import Journal, read_trajectory
 from fieldloc.service.transport.server import Server, map_info
 from fieldloc.service.transport.session import free_port, open_session, zenoh_config

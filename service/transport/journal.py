@@ -150,7 +150,8 @@ class Journal:
                     self._checkpoints[robot] = entry.good
                 entry.good = None
         except OSError as e:
-            raise FieldlocError("STATE_LOG_FAILED", f"{self.directory}/{robot}: sync failed ({e.strerror or e})") from None
+            raise FieldlocError("STATE_LOG_FAILED",
+                                f"{self.directory}/{robot}: sync failed ({e.strerror or e})") from None
 
     @staticmethod
     def _drop(entry: _RobotLog) -> None:

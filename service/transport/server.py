@@ -112,8 +112,9 @@ class Robot:
         if kind == "scan":
             self.counts["scans_received"] += 1
         if not isinstance(payload, zenoh.Query) and len(payload) > limits.max_payload_bytes:
-            return self.reject(kind, "PAYLOAD_TOO_LARGE", f"{self.robot}/{kind}: {len(payload)} bytes, limit "
-                                                          f"{limits.max_payload_bytes} (config service.max_payload_bytes)")
+            return self.reject(kind, "PAYLOAD_TOO_LARGE",
+                               f"{self.robot}/{kind}: {len(payload)} bytes, limit {limits.max_payload_bytes} "
+                               "(config service.max_payload_bytes)")
         if kind == "scan":
             while self._accepted and self._accepted[0] <= t_received - 1.0:
                 self._accepted.popleft()
@@ -130,8 +131,8 @@ class Robot:
             self._inbox.append((kind, payload, t_received))
 
     def reject(self, kind: str, code: str, message: str) -> None:
-        """Count a rejection at a limit and queue its error status (the payload is not kept). A rejection beyond
-        service.inbox unanswered ones is counted only."""
+        """Count a rejection at a limit and queue its error status (the payload is not kept). With service.inbox
+        rejections unanswered, the oldest of them goes unanswered (it stays counted)."""
         self.counts["scans_rejected" if kind == "scan" else "messages_rejected"] += 1
         self.rejected[code] += 1
         self._rejections.append((kind, {"code": code, "message": message}))
@@ -286,7 +287,8 @@ class Server:
                  warm_up_points: np.ndarray | None = None):
         self.session, self.config, self.info = session, config, info
         self.prefix = config.service.prefix
-        self.journal = Journal(config.service.state_dir, config.service.state_sync) if config.service.state_dir else None
+        state_dir = config.service.state_dir
+        self.journal = Journal(state_dir, config.service.state_sync) if state_dir else None
         if self.journal is not None:
             log.info("trajectory logs and checkpoints in %s (config service.state_dir)", config.service.state_dir)
         warm = warm_up_scan(warm_up_points, config) if warm_up_points is not None else None
