@@ -152,13 +152,14 @@ def serve(map_file, config_file, endpoint):
     return proc, lines
 
 
-def test_a_killed_service_resumes_its_robot_from_the_checkpoint(sim_street, tmp_path):
+@pytest.mark.parametrize("processes", [0, 2])  # the trackers in the service's process, or in two children
+def test_a_killed_service_resumes_its_robot_from_the_checkpoint(sim_street, tmp_path, processes):
     """SIGKILL `fieldloc serve` while a robot streams: its log holds every pose it published, and the restarted
     service resumes the robot from its checkpoint: TRACKING on its first scan, no initial pose sent."""
     ds, points, _, _ = sim_street
     write_pcd(tmp_path / "map.pcd", points)
     config = tmp_path / "config.yaml"
-    config.write_text(f"service: {{processes: 0, state_dir: {tmp_path / 'state'}, state_sync: 0.05}}\n")
+    config.write_text(f"service: {{processes: {processes}, state_dir: {tmp_path / 'state'}, state_sync: 0.05}}\n")
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     proc, _ = serve(tmp_path / "map.pcd", config, endpoint)
     try:
