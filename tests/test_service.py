@@ -237,12 +237,12 @@ def test_robots_at_once_and_latest_only(street, processes):
 
 
 def test_tracker_processes_and_one_dying(street):
-    """service.processes 2: two robots tracked in two child processes; killing one child answers that robot's
-    next scan TRACKER_DIED, restarts the child, resumes the robot there from its last published pose and leaves
-    the other alone."""
+    """service.processes 2: robots a and c tracked in one child process, b in the other; killing a's child answers
+    a's next scan TRACKER_DIED, restarts the child, resumes a and c there from their last published poses and
+    leaves b alone."""
     config = Config.model_validate({"service": {"processes": 2}})
     with service(street, config) as (endpoint, server), ExitStack() as stack:
-        clients = {n: stack.enter_context(Client(endpoint, robot=n)) for n in ("a", "b")}
+        clients = {n: stack.enter_context(Client(endpoint, robot=n)) for n in ("a", "b", "c")}
         statuses = {n: [] for n in clients}
         for n, c in clients.items():
             c.on_status(statuses[n].append)
@@ -257,12 +257,13 @@ def test_tracker_processes_and_one_dying(street):
             assert (s["last_error"] or {}).get("code") == expect and s["stamp"] == pytest.approx(stamp), s
             return s
 
-        for n, first in (("a", 1), ("b", 2)):
+        for n, first in (("a", 1), ("b", 2), ("c", 9)):
             clients[n].set_initial_pose(street.poses[first])
             wait_for(lambda: statuses[n] and statuses[n][-1]["state"] == "TRACKING")
             for k, i in enumerate(range(first, 12, 2)):
                 send(n, i, 1.0 + k, None)
         assert {server.robots["a"].lane, server.robots["b"].lane} == {0, 1}
+        assert server.robots["c"].lane == server.robots["a"].lane
         lane = server.lanes[server.robots["a"].lane]
         old_pid = lane.pid
         os.kill(old_pid, signal.SIGKILL)
@@ -272,6 +273,8 @@ def test_tracker_processes_and_one_dying(street):
         assert statuses["a"][-1]["state"] == "TRACKING" and statuses["a"][-1]["reason"] == "resumed"
         back = send("a", 11, 11.0, None)  # where it was last published: tracked on in the new child
         assert back["state"] == "TRACKING" and back["inlier_fraction"] > 0.8
+        wait_for(lambda: statuses["c"][-1]["input"] == "resume")  # c had no input in hand, resumed all the same
+        assert send("c", 11, 12.0, None)["state"] == "TRACKING"
         send("b", 10, 10.0, None)  # the other process kept its track
         assert not [s for s in statuses["b"] if s["input"] == "resume"]
         s = statuses["a"][-1]
