@@ -7,9 +7,10 @@ import tempfile
 from pathlib import Path
 from typing import Callable
 
-from fieldloc.matching.config import Config
+from fieldloc.matching.config import Config, config_to_yaml
 from fieldloc.service.bench.auth import run_auth
 from fieldloc.service.bench.fuzz import fuzz_decoders, fuzz_service
+from fieldloc.service.bench.restarts import run_restart, run_router_restart
 from fieldloc.service.bench.service import ServiceProcess
 from fieldloc.service.bench.starvation import run_starvation
 from fieldloc.service.datasets.kitti import even_scans_map, open_dataset
@@ -42,6 +43,14 @@ def run_bench_reliability(keyframes: Path, config: Config, config_file: Path | N
                               "crashes": decoders["crashes"] + live["crashes"] + (code != 0),
                               "hangs": decoders["hangs"] + live["hangs"], "decoders": decoders,
                               "service": live | {"exit_code": code}}
+        if "restart" in parts:
+            state = Path(tmp) / "state"
+            restart_config = Path(tmp) / "restart.yaml"
+            restart_config.write_text(config_to_yaml(config.model_copy(update={"service": config.service.model_copy(
+                update={"state_dir": str(state)})})))
+            result["restart"] = run_restart(sim_map, sim, state, restart_config, echo=echo)
         if "starvation" in parts:
             result["starvation"] = run_starvation(keyframes, config, config_file, echo=echo)
+        if "router_restart" in parts:
+            result["router_restart"] = run_router_restart(sim_map, sim, config_file, echo=echo)
     return result

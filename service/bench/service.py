@@ -35,21 +35,24 @@ def default_dataset() -> Path:
 
 
 class ServiceProcess:
-    """`fieldloc serve` as a child process on a free local port (or `endpoint`), run in `cwd` with `extra` arguments;
-    up when a Client (`probe()`, default a plain Zenoh client) finds it; stopped with SIGTERM (or `kill()`ed), its
-    log kept in a file."""
+    """`fieldloc serve` as a child process listening on a free local port (or `endpoint`; with `listen` False it
+    listens on nothing, `extra` says where it connects), run in `cwd` with `extra` arguments; up when a Client
+    (`probe()`, default a plain Zenoh client of `endpoint`) finds it; stopped with SIGTERM (or `kill()`ed), its log
+    kept in a file."""
 
     def __init__(self, map_file: Path, config_file: Path | None, prefix: str, endpoint: str | None = None,
-                 cwd: Path | None = None, extra: list[str] = (), probe: Callable[[], Client] | None = None):
+                 cwd: Path | None = None, extra: list[str] = (), probe: Callable[[], Client] | None = None,
+                 listen: bool = True):
         self.endpoint = endpoint or f"tcp/127.0.0.1:{free_port()}"
-        self.map_file, self.config_file, self.prefix, self.cwd, self.extra = map_file, config_file, prefix, cwd, extra
+        self.map_file, self.config_file, self.prefix, self.cwd = map_file, config_file, prefix, cwd
+        self.extra = (["--listen", self.endpoint] if listen else []) + list(extra)
         self.probe = probe or (lambda: Client(self.endpoint, prefix=prefix))
         self.start()
 
     def start(self) -> None:
         """Start it (again, after a kill, on the same endpoint) and wait until it answers."""
         self.log = tempfile.NamedTemporaryFile("w+", prefix="fieldloc-serve-", suffix=".log", delete=False)
-        args = ["serve", "--map", str(self.map_file), "--listen", self.endpoint, *self.extra]
+        args = ["serve", "--map", str(self.map_file), *self.extra]
         if self.config_file is not None:
             args += ["--config", str(self.config_file)]
         self.proc = subprocess.Popen([sys.executable, "-c", "from fieldloc.service.cli import main; main()", *args],
