@@ -625,6 +625,35 @@ def bench_global(dataset: Path = typer.Argument(..., metavar="DATASET", help="A 
     _write_bench_json(json_out, result)
 
 
+@app.command("bench-reliability")
+def bench_reliability(json_out: Optional[Path] = typer.Option(None, "--json", help="Write the results as JSON."),
+                      soak_minutes: float = typer.Option(10.0, min=0.1, help="Length of the soak run."),
+                      fuzz_inputs: int = typer.Option(100_000, min=10, help="Fuzzed inputs fed to the decoders."),
+                      live_inputs: int = typer.Option(2_000, min=10, help="... and, one at a time, to a live service."),
+                      part: Optional[list[str]] = typer.Option(None, "--part", help="Run only these parts (repeat): "
+                                                               "auth, fuzz, restart, starvation, router_restart, soak."),
+                      dataset: Optional[Path] = typer.Option(None, help="The starvation run's data. Default: "
+                                                             "$FIELDLOC_DATA/kitti00-keyframes."),
+                      config: Optional[Path] = ConfigOption):
+    """The service's security and reliability against real `fieldloc serve` processes on 127.0.0.1: auth (every
+    access rule both ways), fuzz (decoders and a live service), restart (SIGKILL while 2 robots stream), starvation
+    (one core kept busy), router_restart and soak (6 robots at 10 Hz). Needs the test extra (hypothesis).
+
+    Example: fieldloc bench-reliability --soak-minutes 1 --json bench-reliability.json
+    """
+    from fieldloc.service.bench.reliability import PARTS, format_table, run_bench_reliability
+    from fieldloc.service.bench.service import default_dataset
+
+    part = part or list(PARTS)
+    unknown = sorted(set(part) - set(PARTS))
+    if unknown:
+        raise FieldlocError("BENCH_INVALID", f"--part {unknown[0]}: expected one of {', '.join(PARTS)}")
+    result = run_bench_reliability(dataset or default_dataset(), load_config(config), config, fuzz_inputs,
+                                   live_inputs, soak_minutes, part, echo=typer.echo)
+    typer.echo(format_table(result))
+    _write_bench_json(json_out, result)
+
+
 @app.command("bench-service")
 def bench_service(dataset: Optional[Path] = typer.Option(None, help="Default: $FIELDLOC_DATA/kitti00-keyframes."),
                   robots: int = typer.Option(4, min=1, help="Robots of the multi run."),

@@ -31,7 +31,7 @@ class Fleet:
         self.clients = {r: Client(endpoint, robot=r) for r in robots}
         self.poses = {r: [] for r in robots}  # (arrived, PoseUpdate)
         self.statuses = {r: [] for r in robots}  # (arrived, status)
-        self.sent = {r: {} for r in robots}  # stamp -> scan index
+        self.sent = {r: {} for r in robots}  # stamp -> (scan index, monotonic s sent)
         self._stop = threading.Event()
         for r, c in self.clients.items():
             c.on_pose(lambda p, r=r: self.poses[r].append((time.monotonic(), p)))
@@ -52,7 +52,7 @@ class Fleet:
         cycle = back_and_forth(len(self.ds), 2 * len(self.ds) - 2)
         while not self._stop.is_set():
             index, stamp = cycle[j % len(cycle)], 100.0 + j / self.rate
-            self.sent[robot][round(stamp, 6)] = index
+            self.sent[robot][round(stamp, 6)] = (index, time.monotonic())
             self.clients[robot].publish_scan(self.ds.scan(index), stamp)
             j += 1
             due += period
@@ -64,6 +64,16 @@ class Fleet:
             t.join()
         for c in self.clients.values():
             c.close()
+
+    def latencies_ms(self, after: float = 0.0) -> list[float]:
+        """Send to pose arrival of every pose sent after monotonic time `after`."""
+        out = []
+        for r in self.robots:
+            for at, p in self.poses[r]:
+                _, sent = self.sent[r].get(round(p.stamp, 6), (None, None))
+                if sent is not None and sent > after:
+                    out.append((at - sent) * 1e3)
+        return out
 
     def tracking_after(self, robot: str, t: float) -> float | None:
         """When the robot's first TRACKING status of a scan arrived after monotonic time t."""
@@ -80,7 +90,7 @@ class Fleet:
             tracking = {round(s["stamp"], 6) for _, s in self.statuses[r]
                         if s["input"] == "scan" and s["state"] == "TRACKING"}
             for _, p in self.poses[r]:
-                index = self.sent[r].get(round(p.stamp, 6))
+                index, _ = self.sent[r].get(round(p.stamp, 6), (None, None))
                 if index is not None and round(p.stamp, 6) in tracking:
                     meters, degrees = pose_error(self.ds.poses[index], p.T_map_base)
                     count += meters > FALSE_M or degrees > FALSE_DEG
