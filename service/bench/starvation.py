@@ -4,6 +4,7 @@ diverge: scans dropped and counted, and no pose far from the truth published as 
 
 import subprocess
 import sys
+import threading
 from pathlib import Path
 from typing import Callable
 
@@ -32,8 +33,12 @@ class Busy:
         return self
 
     def __exit__(self, *_) -> None:
-        self.proc.kill()
-        self.proc.wait()
+        self.stop()
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait()
 
 
 def false_tracking(answers, unscored=frozenset()) -> list[tuple[int, float, float]]:
@@ -58,8 +63,9 @@ def tracking_ate(answers, unscored=frozenset()) -> float | None:
 
 
 def run_starvation(dataset: Path, config: Config, config_file: Path | None, rate: float = 10.0,
-                   echo: Callable = print) -> dict:
-    """The single robot's run with one core kept busy: `{"ate_rmse_m", "false_tracking", ...}`."""
+                   busy_fraction: float = 0.7, echo: Callable = print) -> dict:
+    """The single robot's run with one core kept busy for its first `busy_fraction` (then the load goes, and the
+    track must come back): `{"ate_rmse_m", "false_tracking", "final_state", ...}`."""
     ds = open_dataset(dataset)
     if ds.poses is None:
         raise FieldlocError("POSES_MISSING", f"{ds.root}: the starvation run needs poses.txt (ground truth)")
@@ -69,14 +75,18 @@ def run_starvation(dataset: Path, config: Config, config_file: Path | None, rate
     service = ServiceProcess(map_file, config_file, config.service.prefix)
     try:
         factory = lambda name: Client(service.endpoint, robot=name, prefix=config.service.prefix)  # noqa: E731
-        with Busy(0):
-            echo(f"starvation: {len(odd)} odd scans at {rate:g} Hz, one core kept busy")
+        with Busy(0) as busy:
+            echo(f"starvation: {len(odd)} odd scans at {rate:g} Hz, one core kept busy for the first "
+                 f"{busy_fraction:.0%}")
+            timer = threading.Timer(busy_fraction * len(odd) / rate, busy.stop)
+            timer.start()
             answers, before, after = _run_robots(factory, ["starved"], [odd], rate, ds.poses[1], False)["starved"]
+            timer.cancel()
     finally:
         service.stop()
     s = summarize(answers, before, after, ds.unscored)
     false = false_tracking(answers, ds.unscored)
-    states = [a.status["state"] for a in answers if a.status is not None]
+    states = [a.status["state"] for a in sorted(answers, key=lambda a: a.index) if a.status is not None]
     return {"ate_rmse_m": tracking_ate(answers, ds.unscored), "false_tracking": len(false),
             "false_tracking_scans": [f[0] for f in false], "scans_sent": s["scans_sent"], "dropped": s["dropped"],
             "poses": s["poses"], "tracking": states.count("TRACKING"), "lost": states.count("LOST"),
