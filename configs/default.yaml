@@ -51,7 +51,10 @@ odometry:
   min_range: 1.5          # m
   max_points_per_voxel: 5 # points a voxel of KISS-ICP's local map keeps (its default 20: P2 step 52 vs 42 ms; 3 breaks)
   threads: 0              # KISS-ICP registration threads, 0: all cores (fieldloc eval sets cores / workers)
-  stamp_scaled: true      # KISS-ICP's prediction (its last increment) scaled to the gap between stamps (drops)
+  max_iterations: 3       # KISS-ICP's ICP iterations per scan at most (its default 500): the matcher corrects the seed (key frames with stamps, with predict_from_track: step median 25 vs 50 ms, p95 32-38 vs 180 ms, P2 ATE 0.0627 vs 0.0624 m)
+  convergence_criterion: 0.0001  # KISS-ICP stops earlier when a step's norm (rad, m) is below this (its default)
+  predict_from_track: true  # KISS-ICP predicts a stamped scan from the track's velocity (matched poses over their stamps), not its own last increment (bounded, it falls short: 8 odometry restarts a run, 0 with this)
+  stamp_scaled: true      # without predict_from_track: KISS-ICP's prediction (its last increment) scaled to the gap between stamps (drops)
 localizer:
   seed_disagreement_m: 1.0    # when KISS-ICP's prediction and the track's constant velocity differ by more than this
   seed_disagreement_deg: 5.0  # ... or this, the scan is matched from both and the likelier kept (needs stamps)
@@ -183,6 +186,8 @@ service:
   inbox: 32               # initial poses and landmark messages queued per robot at most (more are dropped, counted)
   workers: 2              # with processes 0: threads that take ready robots in turn (a slow robot holds one at most)
   processes: 2            # child processes holding the trackers, robots spread over them (4 robots: 66-71% vs 83% dropped)
+  rebalance_interval: 2.0 # s between checks of the tracker processes' drop rates (the share of their robots' scans dropped); 0: off
+  rebalance_gap: 0.1      # ... when one process's exceeds another's by more than this, one of its tracking robots moves there (resumed from its last pose)
   debug: false            # for `fieldloc view`: map/cloud, map/landmarks queryables and <robot>/debug/scan (docs/service.md)
   debug_rate: 2.0         # Hz per robot at most of <robot>/debug/scan (its downsampled scan in the map frame)
   debug_points: 5000      # points of one debug scan at most (a stride through the scan)

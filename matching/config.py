@@ -121,6 +121,9 @@ class OdometryConfig(_Section):
     min_range: float = 1.5
     max_points_per_voxel: int = Field(5, ge=1)  # KISS-ICP's local map (its default: 20)
     threads: int = Field(0, ge=0)  # KISS-ICP's registration threads; 0: all cores
+    max_iterations: int = Field(3, ge=1)  # KISS-ICP's ICP iterations at most per scan (its default: 500)
+    convergence_criterion: float = Field(1e-4, gt=0.0)  # ... stops when a step's norm is below this (its default)
+    predict_from_track: bool = True  # KISS-ICP predicts a stamped scan from the track's velocity, not its own
     stamp_scaled: bool = True  # KISS-ICP's prediction (its last increment) scaled to the gap between stamps
 
 
@@ -284,6 +287,8 @@ class ServiceConfig(_Section):
     inbox: int = 32
     workers: int = Field(2, ge=1)  # threads taking ready robots in turn (with processes: one per process)
     processes: int = Field(2, ge=0)  # >0: the trackers live in this many child processes, robots spread over them
+    rebalance_interval: float = Field(2.0, ge=0.0)  # s between checks of the processes' drop rates; 0: never move
+    rebalance_gap: float = Field(0.1, ge=0.0)  # a robot moves when one process's drop rate exceeds another's by this
     debug: bool = False  # the view's keys: <prefix>/map/cloud, <prefix>/map/landmarks, <prefix>/<robot>/debug/scan
     debug_rate: float = Field(2.0, gt=0.0)  # Hz per robot at most of debug/scan
     debug_points: int = Field(5000, ge=1)  # points of a debug scan at most (a stride through the scan)

@@ -21,6 +21,8 @@ class KissOdometry:
         kiss.mapping.voxel_size = config.voxel_size
         kiss.mapping.max_points_per_voxel = config.max_points_per_voxel
         kiss.registration.max_num_threads = config.threads
+        kiss.registration.max_num_iterations = config.max_iterations
+        kiss.registration.convergence_criterion = config.convergence_criterion
         self._kiss = KissICP(kiss)
         self.scans = 0  # registered so far; from 2 on KISS-ICP has an increment (a velocity) of its own
 

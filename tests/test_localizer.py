@@ -65,9 +65,17 @@ def test_dropped_scans_in_a_turn(third_turn, dropped):
 
 def test_odometry_velocity_follows_the_stamps(kitti_field):
     """KISS-ICP's prediction: its last increment over the gap between stamps (twice the gap, twice the motion),
-    left to KISS-ICP when off; a restarted KISS-ICP gets the track's constant velocity."""
+    left to KISS-ICP when off; a restarted KISS-ICP, or any with odometry.predict_from_track (the default), gets
+    the track's constant velocity."""
     ds, field = kitti_field
-    localizer = Localizer(field, Config())
+    tracked = Localizer(field, Config())
+    tracked.reset(ds.poses[0])
+    for i in range(3):
+        tracked.step(ds.scan(i), f"scan{i}", stamp=0.1 * i)
+    guess = se3_exp(tracked._odometry_velocity(0.4) * 0.2)
+    assert np.allclose(guess, np.linalg.inv(tracked._T_map_lidar) @ tracked._constant_velocity(0.4))
+    localizer = Localizer(field, Config.model_validate({"odometry": {"predict_from_track": False,
+                                                                     "max_iterations": 500}}))
     localizer.reset(ds.poses[0])
     for i in range(3):
         localizer.step(ds.scan(i), f"scan{i}", stamp=0.1 * i)
@@ -76,7 +84,8 @@ def test_odometry_velocity_follows_the_stamps(kitti_field):
     assert np.linalg.norm(guess[:3, 3]) == pytest.approx(2 * np.linalg.norm(increment[:3, 3]), rel=1e-3)
     t_err, r_err = pose_error(guess, increment @ increment)  # exp(2 xi) = exp(xi)^2
     assert t_err < 1e-6 and r_err < 1e-6
-    off = Localizer(field, Config.model_validate({"odometry": {"stamp_scaled": False}}))
+    off = Localizer(field, Config.model_validate({"odometry": {"stamp_scaled": False, "predict_from_track": False,
+                                                               "max_iterations": 500}}))
     off.reset(ds.poses[0])
     for i in range(3):
         off.step(ds.scan(i), f"scan{i}", stamp=0.1 * i)

@@ -1,15 +1,22 @@
 """One field for all tracker processes: the field file mapped read-only gives the loaded field's arrays and
 distances; a corrupt or missing file is FIELD_CACHE_INVALID, in the loader and at a tracker process's start; the
 service's two tracker processes share the field's pages (read from their /proc/PID/smaps), and the service removes
-the file it wrote, also when its start fails; a cache folder it cannot write to is CACHE_UNWRITABLE."""
+the file it wrote, also when its start fails; the service's own process keeps only its mapping of the file (its
+loaded copy is let go); a cache folder it cannot write to is CACHE_UNWRITABLE."""
 
+import gc
+import os
 import re
+import weakref
 from pathlib import Path
 
 import numpy as np
 import pytest
 from conftest import plane_points
 from test_service import service, street  # noqa: F401 (a fixture)
+
+from fieldloc.service.transport import server as server_module
+from fieldloc.service.transport.session import free_port, open_session, zenoh_config
 
 from fieldloc.matching.config import Config
 from fieldloc.matching.errors import FieldlocError
@@ -97,6 +104,30 @@ def test_tracker_processes_share_the_field_pages(street, tmp_path, monkeypatch):
             assert m["Rss"] >= 0.9 * field_kb and m["Private_Clean"] == m["Private_Dirty"] == 0, m
             assert m["Shared_Clean"] == m["Rss"] and m["Pss"] < 0.4 * m["Rss"], m
     assert not path.exists() and list(tmp_path.iterdir()) == []
+
+
+def test_the_service_process_keeps_only_its_mapping_of_the_field(street, tmp_path, monkeypatch):  # noqa: F811
+    """`fieldloc serve`'s start (server.start_server): the field it loads is freed once the server runs (nothing
+    refers to it) while the service's own process maps the shared file's pages read-only."""
+    monkeypatch.setenv("FIELDLOC_CACHE", str(tmp_path))
+    private = []
+
+    def load_field(map_file, config):
+        field, info = real_load_field(map_file, config)
+        private.extend(weakref.ref(g.blocks) for g in field.levels)
+        return field, info
+
+    real_load_field = server_module.load_field
+    monkeypatch.setattr(server_module, "load_field", load_field)
+    config = Config.model_validate({"service": {"processes": 2}})
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    with open_session(zenoh_config("peer", listen=[endpoint])) as session, \
+            server_module.start_server(session, street.root / "map.pcd", config, lambda _: None) as server:
+        gc.collect()
+        assert private and all(ref() is None for ref in private)
+        field_kb = server.shared.field.nbytes / 1024
+        m = _mapping(os.getpid(), server.shared.path)
+        assert m["perms"] == {"r--s"} and m["Rss"] >= 0.9 * field_kb and m["Private_Dirty"] == 0, m
 
 
 def test_a_failed_start_stops_the_processes_and_removes_the_file(street, tmp_path, monkeypatch):  # noqa: F811

@@ -22,6 +22,7 @@ from fieldloc.matching.fieldcache import load_field
 from fieldloc.matching.ground import GroundMap
 from fieldloc.matching.maps import load_map
 from fieldloc.landmarks.landmark_map import load_landmark_map
+from fieldloc.service.transport.balance import lane_to_relieve
 from fieldloc.service.transport.codecs import check_robot_id, encode_json, encode_scan, key, peek_stamp
 from fieldloc.service.transport.session import endpoints, open_session
 from fieldloc.service.transport.track import Outcome, warm_up, warm_up_scan
@@ -86,6 +87,8 @@ class Robot:
         self.state = "starting"  # the track's state after the robot's last input
         self.reason = ""  # ... and why it is in that state
         self.transitions: list = []  # the changes of state the last input caused
+        self.last_pose: bytes | None = None  # the last pose published (CDR): where the track resumes after a move
+        self.checked_counts = (0, 0)  # scans received and dropped at the server's last balance check
         self.started = False  # publishers declared, by the first worker that takes this robot
         self.scheduled = False  # in the server's ready queue or being worked on
         self._scan = None  # (payload, receipt time): the newest scan not yet taken
@@ -166,6 +169,7 @@ class Robot:
             latency_ms = (time.monotonic() - t_received) * 1e3
             if outcome.pose is not None:
                 self._pose_pub.put(outcome.pose)
+                self.last_pose = outcome.pose
             if outcome.debug_scan is not None:
                 self._debug_pub.put(outcome.debug_scan)
             with self.server.lock:
@@ -198,7 +202,9 @@ class Server:
     The robots' tracks live in lanes: with `service.processes` 0 one lane in this process, worked by
     `service.workers` threads; else one tracker process per lane, each worked by one thread, and a new robot joins
     the lane with the fewest robots. A lane's workers take its ready robots in turn (round robin), one input at a
-    time, so a robot never waits behind another robot's backlog and a slow robot holds at most one worker.
+    time, so a robot never waits behind another robot's backlog and a slow robot holds at most one worker. Every
+    service.rebalance_interval s the lanes' drop rates are compared (balance.py); when one's is too high, its next
+    tracking robot moves to the least loaded lane and resumes there from its last published pose.
     `warm_up_points` (the map's points) warms every lane up before the first input; with service.debug they are
     also the map/cloud reply."""
 
@@ -245,6 +251,8 @@ class Server:
         self._ready = [deque() for _ in self.lanes]  # per lane, the robots with input waiting
         self._ready_cond = [threading.Condition(self.lock) for _ in self.lanes]
         self._stopped = threading.Event()
+        self._relieve: tuple[int, int] | None = None  # (from, to) lanes: the next tracking robot of `from` moves
+        self._checked = time.monotonic()  # the last balance check
         self._threads = [threading.Thread(target=self._work, args=(lane,), name=f"fieldloc-worker-{k}", daemon=True)
                          for k, lane in enumerate(workers)]
         self._threads.append(threading.Thread(target=self._log_loop, name="fieldloc-log", daemon=True))
@@ -303,10 +311,45 @@ class Server:
                 robot.start()
             robot.handle(kind, payload, t_received)
             with self.lock:
-                robot.scheduled = robot.pending()
-                if robot.scheduled:  # to the back of the queue: robots take turns
-                    ready.append(robot)
-                    cond.notify()
+                self._check_balance()
+                moved = self._move_if_relieving(robot, lane)
+                robot.scheduled = False
+                if robot.pending():  # to the back of its lane's queue: robots take turns
+                    self._schedule(robot)
+            if moved:  # its track in this lane is stale now
+                self.lanes[lane].handle(robot.robot, "forget", b"")
+
+    # ---- rebalancing (under the lock) ----
+
+    def _check_balance(self) -> None:
+        """Every service.rebalance_interval s: which lane is to hand a robot to which (balance.lane_to_relieve),
+        from the scans each lane's robots received and dropped since the last check (a robot's count goes to the
+        lane it is in now)."""
+        interval = self.config.service.rebalance_interval
+        now = time.monotonic()
+        if len(self.lanes) < 2 or not interval or now < self._checked + interval:
+            return
+        self._checked = now
+        received, dropped, members = [0] * len(self.lanes), [0] * len(self.lanes), [0] * len(self.lanes)
+        for r in self.robots.values():
+            counts = (r.counts["scans_received"], r.counts["scans_dropped"])
+            received[r.lane] += counts[0] - r.checked_counts[0]
+            dropped[r.lane] += counts[1] - r.checked_counts[1]
+            members[r.lane] += 1
+            r.checked_counts = counts
+        self._relieve = lane_to_relieve(received, dropped, members, self.config.service.rebalance_gap)
+
+    def _move_if_relieving(self, robot: Robot, lane: int) -> bool:
+        """Move `robot` (just worked on in `lane`) to the lane that relieves it, if `lane` is to hand one over and
+        the robot can resume (tracking, with a published pose): its track restarts there from that pose."""
+        if self._relieve is None or self._relieve[0] != lane or robot.last_pose is None or robot.state != "TRACKING":
+            return False
+        target = self._relieve[1]
+        self._relieve = None
+        log.info("robot %s: moved from tracker process %d to %d (its scans dropped there)", robot.robot, lane, target)
+        robot.lane = target
+        robot.offer("resume", robot.last_pose, time.monotonic())
+        return True
 
     # ---- Zenoh callbacks: hand over, never work ----
 
@@ -409,16 +452,23 @@ class Server:
                          len(recent) / interval, lat, robot.state,
                          c["scans_received"], c["scans_processed"], c["scans_dropped"], c["scans_rejected"])
 
-def serve(map_file: Path, config: Config, zconfig: zenoh.Config, echo: Callable[[str], None]) -> None:
-    """`fieldloc serve`: load (or build and cache) the map's field, serve until SIGINT or SIGTERM, stop cleanly."""
+def start_server(session: zenoh.Session, map_file: Path, config: Config, echo: Callable[[str], None]) -> Server:
+    """Load (or build and cache) the map's field and serve it on `session`. With tracker processes the loaded
+    field goes when this returns: the server keeps only its mapping of the shared file, so this process adds no
+    copy of its own."""
     field, info = load_field(map_file, config.field)
     points = load_map(map_file)
     echo(f"{map_file}: {len(points)} points; field {'loaded' if info['cached'] else 'built'} in "
          f"{info['seconds']:.1f} s ({info['cache']}), {field.nbytes / 1e6:.1f} MB")
+    return Server(session, field, config, map_info(points, field), points)
+
+
+def serve(map_file: Path, config: Config, zconfig: zenoh.Config, echo: Callable[[str], None]) -> None:
+    """`fieldloc serve`: serve the map until SIGINT or SIGTERM, stop cleanly."""
     stop = threading.Event()
     previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
-        with open_session(zconfig) as session, Server(session, field, config, map_info(points, field), points):
+        with open_session(zconfig) as session, start_server(session, map_file, config, echo):
             mode = json.loads(zconfig.get_json("mode"))
             echo(f"fieldloc service ({mode}) listening on {', '.join(endpoints(zconfig, 'listen')) or 'nothing'}"
                  f"{'; connecting to ' + ', '.join(endpoints(zconfig, 'connect')) if endpoints(zconfig, 'connect') else ''}"

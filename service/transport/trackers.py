@@ -33,6 +33,10 @@ class LocalTracks:
         self._tracks: dict[str, Track] = {}
 
     def handle(self, robot: str, kind: str, payload: bytes) -> Outcome:
+        """Answer one input of a robot; "forget" drops its track (the robot moved to another lane)."""
+        if kind == "forget":
+            self._tracks.pop(robot, None)
+            return Outcome(WAITING_FOR_POSE)
         track = self._tracks.get(robot)
         if track is None:
             track = self._tracks[robot] = Track(robot, self.field, self.config, self.ground)

@@ -1,0 +1,54 @@
+"""Rebalancing the tracker processes: the rule (balance.lane_to_relieve) on exact counts, and a robot whose process
+drops scans moving to the other process in a real service, resumed there from its last published pose."""
+
+from contextlib import ExitStack
+
+import numpy as np
+from test_service import service, street, wait_for  # noqa: F401 (a fixture)
+
+from fieldloc.matching.config import Config
+from fieldloc.matching.se3 import pose_error
+from fieldloc.service.transport.balance import lane_to_relieve
+from fieldloc.service.transport.client import Client
+
+
+def test_the_lane_dropping_most_hands_a_robot_to_the_one_dropping_least():
+    assert lane_to_relieve([100, 100, 100], [40, 5, 0], [2, 2, 2], 0.1) == (0, 2)
+    assert lane_to_relieve([100, 100], [15, 10], [2, 2], 0.1) is None  # 0.05 apart: within the gap
+    assert lane_to_relieve([100, 100], [50, 0], [1, 2], 0.1) is None  # its only robot would just move the load
+    assert lane_to_relieve([100, 0], [50, 0], [3, 0], 0.1) == (0, 1)  # an idle lane dropped nothing
+    assert lane_to_relieve([0, 0], [0, 0], [2, 2], 0.0) is None
+
+
+def test_a_robot_moves_off_a_process_that_drops_its_scans(street):  # noqa: F811
+    """Robots a and c share process 0 (b is alone on 1); a burst of a's scans overwrites its slot (dropped), so
+    at the next check process 0 hands a (tracking, with a pose) to process 1: a status "resume" / "resumed" and
+    poses on the truth again, from process 1."""
+    config = Config.model_validate({"service": {"processes": 2, "rebalance_interval": 0.01}})
+    with service(street, config) as (endpoint, server), ExitStack() as stack:
+        clients = {n: stack.enter_context(Client(endpoint, robot=n)) for n in ("a", "b", "c")}
+        statuses, poses = {n: [] for n in clients}, []
+        for n, c in clients.items():
+            c.on_status(statuses[n].append)
+        clients["a"].on_pose(poses.append)
+        clients["a"].wait_for_service()
+        for n in clients:  # joining in turn: a to process 0, b to 1, c to 0
+            clients[n].set_initial_pose(street.poses[1])
+            wait_for(lambda: statuses[n] and statuses[n][-1]["state"] == "TRACKING")
+        assert [server.robots[n].lane for n in ("a", "b", "c")] == [0, 1, 0]
+        clients["a"].publish_scan(street.scans[1], 1.0)
+        wait_for(lambda: len(poses) == 1)
+        assert server.robots["a"].lane == 0
+        for k, i in enumerate((3, 5, 7, 9)):  # at once: the slot keeps the newest, the rest are dropped
+            clients["a"].publish_scan(street.scans[i], 2.0 + k)
+        wait_for(lambda: any(s["input"] == "resume" for s in statuses["a"]))
+        wait_for(lambda: statuses["a"][-1]["stamp"] == 5.0)
+        resumed = [s for s in statuses["a"] if s["input"] == "resume"][0]
+        assert resumed["reason"] == "resumed" and resumed["state"] == "TRACKING"
+        assert server.robots["a"].lane == 1 and server.robots["c"].lane == 0
+        assert statuses["a"][-1]["scans_dropped"] >= 1 and statuses["a"][-1]["last_error"] is None
+        clients["a"].publish_scan(street.scans[11], 6.0)
+        wait_for(lambda: statuses["a"][-1]["stamp"] == 6.0)
+        assert statuses["a"][-1]["state"] == "TRACKING" and statuses["a"][-1]["last_error"] is None
+        assert pose_error(street.poses[11], poses[-1].T_map_base)[0] < 0.3
+        assert poses[-1].sec == 6
