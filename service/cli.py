@@ -636,17 +636,24 @@ def bench_service(dataset: Optional[Path] = typer.Option(None, help="Default: $F
                   viewer: Optional[Path] = typer.Option(None, "--viewer", metavar="OUT.rrd", help="Attach `fieldloc "
                                                         "view --save OUT.rrd` throughout (the service's debug keys "
                                                         "on): the view's cost to the service."),
+                  stream: str = typer.Option("keyframes", "--stream", metavar="keyframes|simulated",
+                                             help="The multi run's stream: the key frames (two to four sweeps of "
+                                                  "motion a scan) or a simulated 10 Hz stream (fieldloc simulate "
+                                                  "--spacing 1 --speed 10, made once into FIELDLOC_CACHE)."),
+                  capacity: bool = typer.Option(False, "--capacity", help="Also find the most robots each stream "
+                                                "holds at --rate (<= 5% dropped, p99 <= 150 ms), from 1 up."),
                   config: Optional[Path] = ConfigOption):
     """The service benchmark: `fieldloc serve` in its own process; one robot replaying the odd scans at 10 Hz
     (answers, overhead, accuracy), then 4 robots at 10 Hz over all scans (drops, latency). --viewer OUT.rrd runs
     it with a viewer attached.
 
     Example: fieldloc bench-service --json bench-service.json
+    Example: fieldloc bench-service --stream simulated --robots 8 --capacity --json bench-service.json
     """
     from fieldloc.service.bench.service import default_dataset, format_table, run_bench_service
 
     result = run_bench_service(dataset or default_dataset(), load_config(config), config, robots, rate, seconds,
-                               echo=typer.echo, viewer=viewer)
+                               echo=typer.echo, viewer=viewer, stream=stream, capacity=capacity)
     typer.echo(format_table(result))
     _write_bench_json(json_out, result)
 

@@ -346,6 +346,43 @@ def test_bench_service_smoke(kitti12, tmp_path):
     assert result["service_exit_code"] == 0
 
 
+def test_bench_service_smoke_simulated_and_capacity(kitti12, tmp_path):
+    """`--stream simulated --capacity` on a CI scale (2 Hz, 3 s runs, service.max_robots 3): the multi run streams
+    the simulated stream, which bench-service made into FIELDLOC_CACHE; each stream's capacity is the robots of
+    its last run that held, its runs counting up from 1 to the first that did not (or to the limit)."""
+    out, cache = tmp_path / "bench-service.json", tmp_path / "cache"
+    (tmp_path / "config.yaml").write_text("service:\n  max_robots: 3\n")
+    r = subprocess.run(fieldloc("bench-service", "--dataset", kitti12, "--robots", 2, "--rate", 2, "--seconds", 3,
+                                "--stream", "simulated", "--capacity", "--config", tmp_path / "config.yaml",
+                                "--json", out), capture_output=True, text=True, cwd=ROOT, timeout=600,
+                       env={**os.environ, "FIELDLOC_CACHE": str(cache)})
+    assert r.returncode == 0, r.stderr
+    result = json.loads(out.read_text())
+    assert result["stream"] == "simulated" and result["multi"]["stream"] == "simulated"
+    assert result["multi"]["scans_sent"] == 12 and result["multi"]["unanswered"] == 0
+    assert result["single"]["scans_sent"] == 6
+    assert [p.name.split("-")[0] for p in cache.iterdir() if p.is_dir()] == ["simulated"]
+    for stream, limit in (("keyframes", 2), ("simulated", 3)):
+        runs = [run for run in result["capacity_runs"] if run["stream"] == stream]
+        held = [run["drop_rate"] <= 0.05 and run["latency_p99_ms"] <= 150 for run in runs]
+        assert [run["robots"] for run in runs] == list(range(1, len(runs) + 1))
+        assert all(held[:-1]) and (len(runs) == limit or not held[-1])
+        assert result["capacity"][stream] == sum(held) and all(run["unanswered"] == 0 for run in runs)
+
+
+def test_capacity_search_counts_up_to_the_first_count_that_fails():
+    from fieldloc.service.bench.service import capacity_search
+
+    def run(n, fails_at):
+        return {"robots": n, "drop_rate": 0.2 if n >= fails_at else 0.01, "latency_p99_ms": 90.0}
+
+    assert capacity_search(lambda n: run(n, 4), 10)[0] == 3 and len(capacity_search(lambda n: run(n, 4), 10)[1]) == 4
+    assert capacity_search(lambda n: run(n, 1), 10)[0] == 0
+    assert capacity_search(lambda n: run(n, 99), 5)[0] == 5
+    slow = lambda n: {"robots": n, "drop_rate": 0.0, "latency_p99_ms": 151.0 if n == 2 else 50.0}  # noqa: E731
+    assert capacity_search(slow, 10)[0] == 1
+
+
 def test_back_and_forth():
     from fieldloc.service.bench.service import back_and_forth
     assert back_and_forth(4, 12) == [0, 1, 2, 3, 2, 1, 0, 1, 2, 3, 2, 1]

@@ -1,8 +1,11 @@
 """`fieldloc bench-service`: `fieldloc serve` in its own process, robots as Zenoh clients in this one. `single`: the
 odd scans of kitti00-keyframes as one robot at 10 Hz against the map of the even ones; `multi`: 4 robots at 10 Hz,
-each replaying all scans in order (SPEC.md; `seconds` longer drives them back again). Latency is send to pose
-received, on this machine's monotonic clock."""
+each replaying all scans in order (SPEC.md; `seconds` longer drives them back again), of the key frames (the stress
+stream: two to four sweeps of motion a scan) or of the simulated 10 Hz stream; `capacity`: the most robots each
+stream holds. Latency is send to pose received, on this machine's monotonic clock."""
 
+import hashlib
+import json
 import os
 import re
 import signal
@@ -18,7 +21,7 @@ from tqdm import tqdm
 
 from fieldloc.matching.config import Config, config_to_yaml
 from fieldloc.matching.errors import FieldlocError
-from fieldloc.matching.fieldcache import load_field
+from fieldloc.matching.fieldcache import cache_dir, load_field
 from fieldloc.service.datasets.kitti import even_scans_map, open_dataset
 from fieldloc.service.transport.client import Client
 from fieldloc.service.transport.replay import Recorder, replay_robots, summarize
@@ -131,66 +134,151 @@ class ViewerProcess:
                 "recording_bytes": self.out.stat().st_size}
 
 
+STREAMS = ("keyframes", "simulated")
+# the simulated stream: `fieldloc simulate` at a real 10 Hz sweep spacing (1 m apart at 10 m/s), 20 s of it
+SIMULATED = {"spacing": 1.0, "speed": 10.0, "noise": 0.02, "seed": 0, "yaw": 0.0}
+CAPACITY_DROP_RATE, CAPACITY_P99_MS = 0.05, 150.0  # what a robot count must hold to count as held
+
+
+def simulated_stream(scans: int, progress: bool = True) -> Path:
+    """The simulated 10 Hz stream of `scans` scans (SIMULATED's arguments), made once into FIELDLOC_CACHE under a
+    name keyed by its arguments (`simulate` renames the folder into place when complete)."""
+    from fieldloc.service.datasets.simulate import simulate
+
+    arguments = {"scans": scans, **SIMULATED}
+    key = hashlib.sha256(json.dumps(arguments, sort_keys=True).encode()).hexdigest()[:16]
+    root = cache_dir() / f"simulated-{key}"
+    if not root.is_dir():
+        simulate(root, **arguments, progress=lambda it: tqdm(it, desc="simulating the 10 Hz stream", unit="scan",
+                                                               disable=not progress))
+    return root
+
+
+class Stream:
+    """A stream's dataset and its service: `fieldloc serve` on the map of the dataset's even scans, every scan read;
+    `multi` runs robots over it."""
+
+    def __init__(self, name: str, dataset: Path, config: Config, config_file: Path | None, progress: bool,
+                 echo: Callable):
+        self.name, self.prefix = name, config.service.prefix
+        self.ds = open_dataset(dataset)
+        if self.ds.poses is None:
+            raise FieldlocError("POSES_MISSING", f"{self.ds.root}: bench-service needs poses.txt (ground truth)")
+        map_file = even_scans_map(self.ds, config)
+        load_field(map_file, config.field)  # build and cache now, so the service only loads it
+        self.points = [self.ds.scan(i) for i in tqdm(range(len(self.ds)), desc=f"reading {name} scans",
+                                                     disable=not progress)]
+        self.service = ServiceProcess(map_file, config_file, self.prefix)
+        echo(f"service ({name}): fieldloc serve (pid {self.service.proc.pid}) on {self.service.endpoint}, "
+             f"log {self.service.log.name}")
+
+    def client(self, name: str) -> Client:
+        return Client(self.service.endpoint, robot=name, prefix=self.prefix)
+
+    def multi(self, robots: int, rate: float, seconds: float | None, echo: Callable) -> dict:
+        """`robots` robots at `rate` Hz, each replaying the stream's scans in order (and back, for `seconds`
+        longer than the stream), phases staggered; the SPEC's `multi` figures. Robot k is `robot{k}` in every run
+        (a new run resets its track with an initial pose)."""
+        ds, points = self.ds, self.points
+        names = [f"robot{k}" for k in range(robots)]
+        order = back_and_forth(len(ds), len(ds) if seconds is None else int(round(seconds * rate)))
+        echo(f"{self.name}: {robots} robots at {rate:g} Hz for {len(order) / rate:g} s, each {len(order)} scans "
+             f"(the {len(ds)} in order and back)")
+        streams = [[(i, points[i], 1000.0 * (k + 1) + j / rate, ds.poses[i]) for j, i in enumerate(order)]
+                   for k in range(robots)]
+        runs = _run_robots(self.client, names, streams, rate, ds.poses[0], True)
+        parts = [summarize(*runs[n]) for n in names]
+        latency = [a.latency_ms for n in names for a in runs[n][0] if a.pose is not None]
+        sent = sum(p["scans_sent"] for p in parts)
+        dropped = sum(p["dropped"] for p in parts)
+        steps = [p["step_median_ms"] for p in parts if p["step_median_ms"]]
+        return {"stream": self.name, "robots": robots, "rate_hz": rate, "seconds": len(order) / rate,
+                "scans_sent": sent, "dropped": dropped, "drop_rate": dropped / sent if sent else None,
+                "unanswered": sum(p["unanswered"] for p in parts),
+                "latency_p50_ms": float(np.percentile(latency, 50)) if latency else None,
+                "latency_p99_ms": float(np.percentile(latency, 99)) if latency else None,
+                "answered": sum(p["answered"] for p in parts), "rejected": sum(p["rejected"] for p in parts),
+                "lost_in_transport": sum(p["lost_in_transport"] for p in parts),
+                "step_median_ms": float(np.median(steps)) if steps else None,
+                "per_robot_dropped": [p["dropped"] for p in parts]}
+
+    def stop(self, echo: Callable) -> int:
+        code = self.service.stop()
+        if code != 0:
+            echo(f"warning: fieldloc serve ({self.name}) exited with {code}; its log: {self.service.log.name}")
+        else:
+            os.unlink(self.service.log.name)
+        return code
+
+
+def holds(run: dict) -> bool:
+    """Whether a multi run held its robots: <= 5% of the scans dropped and latency p99 <= 150 ms."""
+    return (run["drop_rate"] is not None and run["drop_rate"] <= CAPACITY_DROP_RATE
+            and run["latency_p99_ms"] is not None and run["latency_p99_ms"] <= CAPACITY_P99_MS)
+
+
+def capacity_search(run: Callable[[int], dict], limit: int) -> tuple[int, list[dict]]:
+    """The largest robot count that `run(n)` holds (`holds`), searched upwards from 1 and stopping at the first
+    count that fails (or at `limit`); returns it (0 when one robot fails) and every run's figures."""
+    runs = []
+    for n in range(1, limit + 1):
+        runs.append(run(n))
+        if not holds(runs[-1]):
+            return n - 1, runs
+    return limit, runs
+
+
 def run_bench_service(dataset: Path, config: Config, config_file: Path | None = None, robots: int = 4,
                       rate: float = 10.0, seconds: float | None = None, progress: bool = True,
-                      echo: Callable = print, viewer: Path | None = None) -> dict:
-    """Both runs; returns the benchmark JSON (SPEC shape, plus a few extra keys). With `viewer` (an .rrd path) a
-    `fieldloc view` records the service throughout (its debug keys on) and the JSON gains `viewer`."""
+                      echo: Callable = print, viewer: Path | None = None, stream: str = "keyframes",
+                      capacity: bool = False) -> dict:
+    """The runs; returns the benchmark JSON (SPEC shape, plus a few extra keys). `single` always replays the odd key
+    frames; `multi` streams `stream` ("keyframes": `dataset`, or "simulated": the 10 Hz simulated stream of as
+    many scans as the key frames, or rate x seconds). With `capacity`, `capacity` {"keyframes": N, "simulated":
+    N} (`capacity_search`, up to service.max_robots robots a service) and `capacity_runs`. With `viewer` (an .rrd path) a `fieldloc
+    view` records the key frames' service throughout (its debug keys on) and the JSON gains `viewer`."""
+    if stream not in STREAMS:
+        raise FieldlocError("BENCH_INVALID", f"--stream {stream}: expected one of {', '.join(STREAMS)}")
     if viewer is not None and not config.service.debug:  # the view's keys on, everything else as configured
         config = config.model_copy(update={"service": config.service.model_copy(update={"debug": True})})
         debug = tempfile.NamedTemporaryFile("w", prefix="fieldloc-view-", suffix=".yaml", delete=False)
         debug.write(config_to_yaml(config))
         debug.close()
         config_file = Path(debug.name)
-    ds = open_dataset(dataset)
-    if ds.poses is None:
-        raise FieldlocError("POSES_MISSING", f"{ds.root}: bench-service needs poses.txt (ground truth)")
-    map_file = even_scans_map(ds, config)
-    load_field(map_file, config.field)  # build and cache now, so the service only loads it
-    points = [ds.scan(i) for i in tqdm(range(len(ds)), desc="reading scans", disable=not progress)]
-    prefix = config.service.prefix
-    service = ServiceProcess(map_file, config_file, prefix)
-    echo(f"service: fieldloc serve (pid {service.proc.pid}) on {service.endpoint}, log {service.log.name}")
-    view = None
+    keyframes = Stream("keyframes", dataset, config, config_file, progress, echo)
+    streams = {"keyframes": keyframes}
+    view, result, codes = None, {"stream": stream}, {}
     try:
         if viewer is not None:
-            view = ViewerProcess(service.endpoint, viewer, config_file)
+            view = ViewerProcess(keyframes.service.endpoint, viewer, config_file)
             echo(f"viewer: fieldloc view (pid {view.proc.pid}) recording to {viewer}")
-        factory = lambda name: Client(service.endpoint, robot=name, prefix=prefix)  # noqa: E731
-        odd = [(i, points[i], ds.stamp(i), ds.poses[i]) for i in range(1, len(ds), 2)]
+        ds = keyframes.ds
+        odd = [(i, keyframes.points[i], ds.stamp(i), ds.poses[i]) for i in range(1, len(ds), 2)]
         echo(f"single: {len(odd)} odd scans, one robot at {rate:g} Hz")
-        answers, before, after = _run_robots(factory, ["single"], [odd], rate, ds.poses[1], False)["single"]
+        answers, before, after = _run_robots(keyframes.client, ["single"], [odd], rate, ds.poses[1],
+                                             False)["single"]
         s = summarize(answers, before, after, ds.unscored)
-        single = {k: s.get(k) for k in SINGLE_KEYS}
-
-        names = [f"multi{k}" for k in range(robots)]
-        order = back_and_forth(len(ds), len(ds) if seconds is None else int(round(seconds * rate)))
-        echo(f"multi: {robots} robots at {rate:g} Hz for {len(order) / rate:g} s, each {len(order)} scans "
-             f"(the {len(ds)} in order and back)")
-        streams = [[(i, points[i], 1000.0 * (k + 1) + j / rate, ds.poses[i]) for j, i in enumerate(order)]
-                   for k in range(robots)]
-        runs = _run_robots(factory, names, streams, rate, ds.poses[0], True)
-        parts = [summarize(*runs[n]) for n in names]
-        latency = [a.latency_ms for n in names for a in runs[n][0] if a.pose is not None]
-        sent = sum(p["scans_sent"] for p in parts)
-        dropped = sum(p["dropped"] for p in parts)
-        multi = {"robots": robots, "rate_hz": rate, "seconds": len(order) / rate, "scans_sent": sent, "dropped": dropped,
-                 "drop_rate": dropped / sent if sent else None, "unanswered": sum(p["unanswered"] for p in parts),
-                 "latency_p50_ms": float(np.percentile(latency, 50)) if latency else None,
-                 "latency_p99_ms": float(np.percentile(latency, 99)) if latency else None,
-                 "answered": sum(p["answered"] for p in parts), "rejected": sum(p["rejected"] for p in parts),
-                 "lost_in_transport": sum(p["lost_in_transport"] for p in parts),
-                 "step_median_ms": float(np.median([p["step_median_ms"] for p in parts if p["step_median_ms"]])),
-                 "per_robot_dropped": [p["dropped"] for p in parts]}
-        rss, pss = tracker_memory(service.proc.pid)  # after both runs: every process's field pages touched
+        result["single"] = {k: s.get(k) for k in SINGLE_KEYS}
+        if stream == "simulated" or capacity:
+            scans = len(ds) if seconds is None else max(10, int(round(seconds * rate)))
+            streams["simulated"] = Stream("simulated", simulated_stream(scans, progress), config, config_file,
+                                          progress, echo)
+        result["multi"] = streams[stream].multi(robots, rate, seconds, echo)
+        if capacity:
+            result["capacity"], result["capacity_runs"] = {}, []
+            for name, st in streams.items():  # the key frames' service has the single robot too
+                limit = config.service.max_robots - (name == "keyframes")
+                n, runs = capacity_search(lambda k: st.multi(k, rate, seconds, echo), limit)
+                result["capacity"][name] = n
+                result["capacity_runs"] += runs
+                echo(f"capacity ({name}): {n} robots at {rate:g} Hz")
+        rss, pss = tracker_memory(keyframes.service.proc.pid)  # after the runs: every process's field pages touched
+        result |= {"memory_mb": rss, "memory_pss_mb": pss}
     finally:
         drawn = view.stop() if view is not None else None
-        code = service.stop()
-    if code != 0:
-        echo(f"warning: fieldloc serve exited with {code}; its log: {service.log.name}")
-    else:
-        os.unlink(service.log.name)
-    result = {"single": single, "multi": multi, "memory_mb": rss, "memory_pss_mb": pss, "service_exit_code": code}
+        for name, st in streams.items():
+            codes[name] = st.stop(echo)
+    result["service_exit_code"] = max(codes.values(), key=abs)
     return result if drawn is None else result | {"viewer": drawn}
 
 
@@ -204,11 +292,15 @@ def format_table(result: dict) -> str:
         f"{'single 1x%gHz' % m['rate_hz']:<16} {s['scans_sent']:>6} {s['answered']:>8} {s['unanswered']:>6} {s['rejected']:>8} "
         f"{s['dropped']:>8} {f(s['latency_p50_ms'], '7.1f')} {f(s['latency_p99_ms'], '7.1f')} "
         f"{f(s['overhead_median_ms'], '8.1f')} {f(s['step_median_ms'], '7.1f')} {f(s['ate_rmse_m'], '6.3f')}",
-        f"{'multi %dx%gHz' % (m['robots'], m['rate_hz']):<16} {m['scans_sent']:>6} "
+        f"{'multi %dx%gHz' % (m['robots'], m['rate_hz']) + ('' if m.get('stream', 'keyframes') == 'keyframes' else ' sim'):<16} {m['scans_sent']:>6} "
         f"{m['answered']:>8} {m['unanswered']:>6} {m['rejected']:>8} "
         f"{m['dropped']:>8} {f(m['latency_p50_ms'], '7.1f')} {f(m['latency_p99_ms'], '7.1f')} {'-':>8} "
         f"{f(m['step_median_ms'], '7.1f')} {'-':>6}",
         f"multi drop rate {m['drop_rate']:.1%}; single overhead = latency - service step (median); without the wait "
         f"in the robot's slot: {f(s['overhead_unqueued_median_ms'], '.1f')} ms",
         f"tracker processes resident (Rss) {', '.join(f'{v:.0f}' for v in result['memory_mb'])} MB, proportional "
-        f"(Pss) {', '.join(f'{v:.0f}' for v in result['memory_pss_mb'])} MB"])
+        f"(Pss) {', '.join(f'{v:.0f}' for v in result['memory_pss_mb'])} MB"]
+        + [f"capacity at {m['rate_hz']:g} Hz (<= 5% dropped, p99 <= 150 ms): "
+           + ", ".join(f"{k} {v} robots" for k, v in result.get("capacity", {}).items())] * ("capacity" in result)
+        + [f"  {r['stream']:<9} {r['robots']:>2} robots: {r['drop_rate']:.1%} dropped, p99 "
+           f"{f(r['latency_p99_ms'], '.0f')} ms" for r in result.get("capacity_runs", [])])
