@@ -203,7 +203,20 @@ def _service_section(result: dict) -> list[str]:
             f"{m.get('answered', '-')} | {m['dropped']} ({_pct(m['drop_rate'])}) | {m['latency_p50_ms']:.0f} / "
             f"{m['latency_p99_ms']:.0f} ms | - | - |", "",
             "Latency is the client's send-to-pose time on the same machine; overhead is latency minus the Localizer "
-            "step the service measured ([service.md](service.md)).", ""]
+            "step the service measured ([service.md](service.md)).", ""] + _capacity_lines(result)
+
+
+def _capacity_lines(result: dict) -> list[str]:
+    """The capacity search's runs (bench-service --capacity), when the JSON has them."""
+    if "capacity" not in result:
+        return []
+    lines = [f"Capacity at {result['multi']['rate_hz']:g} Hz (the most robots with <= 5% dropped and p99 <= 150 ms, "
+             "searched up from 1): " + ", ".join(f"{k} {v}" for k, v in result["capacity"].items()) + ".", "",
+             "| stream | robots | dropped | latency p50 / p99 | step median |", "| --- | --- | --- | --- | --- |"]
+    for r in result["capacity_runs"]:
+        lines.append(f"| {r['stream']} | {r['robots']} | {_pct(r['drop_rate'])} | {_num(r['latency_p50_ms'], '.0f')} / "
+                     f"{_num(r['latency_p99_ms'], '.0f')} ms | {_num(r['step_median_ms'], '.1f', unit=' ms')} |")
+    return lines + [""]
 
 
 def _global_section(results: list[dict]) -> list[str]:
@@ -304,7 +317,11 @@ def _readme_block(groups: list[_Matching], landmarks: list[dict], service: list[
         s, m = service[0]["single"], service[0]["multi"]
         lines.append(f"Service (`fieldloc bench-service`): one robot at 10 Hz answered {s['answered']} of "
                      f"{s['scans_sent']} scans, latency p50 {s['latency_p50_ms']:.0f} ms; {m['robots']} robots at "
-                     f"{m['rate_hz']:g} Hz dropped {_pct(m['drop_rate'])}.")
+                     f"{m['rate_hz']:g} Hz dropped {_pct(m['drop_rate'])}"
+                     + ("" if "capacity" not in service[0] else
+                        f"; capacity at {m['rate_hz']:g} Hz (<= 5% dropped, p99 <= 150 ms) "
+                        + ", ".join(f"{v} robots on the {k} stream" for k, v in service[0]["capacity"].items()))
+                     + ".")
     for r in global_:
         b, m, k = r["global"].get("bnb"), r["global"]["mcl"], r["kidnap"]
         bnb = "" if b is None else f"branch and bound {_pct(b['success_rate'])} in {b['median_s']:.2f} s (median), "

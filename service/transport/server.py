@@ -324,7 +324,7 @@ class Server:
     def _check_balance(self) -> None:
         """Every service.rebalance_interval s: which lane is to hand a robot to which (balance.lane_to_relieve),
         from the scans each lane's robots received and dropped since the last check (a robot's count goes to the
-        lane it is in now)."""
+        lane it is in now) and the robots that sent any."""
         interval = self.config.service.rebalance_interval
         now = time.monotonic()
         if len(self.lanes) < 2 or not interval or now < self._checked + interval:
@@ -335,7 +335,7 @@ class Server:
             counts = (r.counts["scans_received"], r.counts["scans_dropped"])
             received[r.lane] += counts[0] - r.checked_counts[0]
             dropped[r.lane] += counts[1] - r.checked_counts[1]
-            members[r.lane] += 1
+            members[r.lane] += counts[0] > r.checked_counts[0]  # robots streaming now, not idle ones
             r.checked_counts = counts
         self._relieve = lane_to_relieve(received, dropped, members, self.config.service.rebalance_gap)
 
