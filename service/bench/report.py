@@ -315,7 +315,8 @@ def _readme_block(groups: list[_Matching], landmarks: list[dict], service: list[
                      f"{min(ms):.2f}-{max(ms):.2f} ms per update.")
     if service:
         s, m = service[0]["single"], service[0]["multi"]
-        lines.append(f"Service (`fieldloc bench-service`): one robot at 10 Hz answered {s['answered']} of "
+        command = service[0].get("command", "fieldloc bench-service").split(" --json")[0]
+        lines.append(f"Service (`{command}`): one robot at 10 Hz answered {s['answered']} of "
                      f"{s['scans_sent']} scans, latency p50 {s['latency_p50_ms']:.0f} ms; {m['robots']} robots at "
                      f"{m['rate_hz']:g} Hz dropped {_pct(m['drop_rate'])}"
                      + ("" if "capacity" not in service[0] else
