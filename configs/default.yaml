@@ -51,7 +51,7 @@ odometry:
   min_range: 1.5          # m
   max_points_per_voxel: 5 # points a voxel of KISS-ICP's local map keeps (its default 20: P2 step 52 vs 42 ms; 3 breaks)
   threads: 0              # KISS-ICP registration threads, 0: all cores (fieldloc eval sets cores / workers)
-  max_iterations: 3       # KISS-ICP's ICP iterations per scan at most (its default 500): the matcher corrects the seed (key frames with stamps, with predict_from_track: step median 25 vs 50 ms, p95 32-38 vs 180 ms, P2 ATE 0.0627 vs 0.0624 m)
+  max_iterations: 3       # KISS-ICP's ICP iterations per scan at most (its default 500): the matcher corrects the seed (odd key frames with stamps, with predict_from_track: step median 25-28 vs 40-50 ms, p95 32-38 vs 124-190 ms, ATE 0.0627 vs 0.0624 m; docs/matching.md)
   convergence_criterion: 0.0001  # KISS-ICP stops earlier when a step's norm (rad, m) is below this (its default)
   predict_from_track: true  # KISS-ICP predicts a stamped scan from the track's velocity (matched poses over their stamps), not its own last increment (bounded, it falls short: 8 odometry restarts a run, 0 with this)
   stamp_scaled: true      # without predict_from_track: KISS-ICP's prediction (its last increment) scaled to the gap between stamps (drops)
