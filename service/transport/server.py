@@ -96,8 +96,9 @@ class Robot:
 
     # ---- under the server's lock ----
 
-    def offer(self, kind: str, payload: zenoh.ZBytes | bytes, t_received: float) -> None:
-        """Put a scan into the slot (replacing a stale one, counted as dropped) or a message into the inbox."""
+    def offer(self, kind: str, payload: zenoh.ZBytes | bytes, t_received: float) -> bool:
+        """Put a scan into the slot (replacing a stale one, counted as dropped) or a message into the inbox; False
+        when the inbox is full (the message dropped, counted)."""
         if kind == "scan":
             self.counts["scans_received"] += 1
             if self._scan is not None:
@@ -105,8 +106,10 @@ class Robot:
             self._scan = (payload, t_received)
         elif len(self._inbox) >= self.server.config.service.inbox:
             self.counts["messages_dropped"] += 1
+            return False
         else:
             self._inbox.append((kind, payload, t_received))
+        return True
 
     def pending(self) -> bool:
         return self._scan is not None or bool(self._inbox)
@@ -344,11 +347,12 @@ class Server:
         the robot can resume (tracking, with a published pose): its track restarts there from that pose."""
         if self._relieve is None or self._relieve[0] != lane or robot.last_pose is None or robot.state != "TRACKING":
             return False
+        if not robot.offer("resume", robot.last_pose, time.monotonic()):  # a full inbox: it stays
+            return False
         target = self._relieve[1]
         self._relieve = None
         log.info("robot %s: moved from tracker process %d to %d (its scans dropped there)", robot.robot, lane, target)
         robot.lane = target
-        robot.offer("resume", robot.last_pose, time.monotonic())
         return True
 
     # ---- Zenoh callbacks: hand over, never work ----
