@@ -74,11 +74,11 @@ class Localizer:
 
     def _odometry_velocity(self, stamp: float | None) -> np.ndarray | None:
         """The velocity (se3 tangent per second) KISS-ICP is to predict and deskew this scan with, where its own
-        (the last increment, as if scans came at equal gaps) is wrong, or None: a restarted KISS-ICP knows no
-        velocity yet (it would predict standing still), and with `odometry.predict_from_track` none is trusted
-        (its ICP iterations are bounded, so its increment falls short of the motion): it gets the track's; else,
-        with `odometry.stamp_scaled`, its own last increment over that gap between stamps (after a dropped scan
-        the next gap is twice the last)."""
+        (the last increment, as if scans came at equal gaps) is wrong, or None. It is the track's when KISS-ICP
+        restarted (it knows no velocity yet and would predict standing still) and with
+        `odometry.predict_from_track` (its ICP bounded, its own increment falls short of the motion); else, with
+        `odometry.stamp_scaled`, its own last increment over that gap between stamps (after a dropped scan the
+        next gap is twice the last)."""
         velocity = self._track_velocity()
         if velocity is None or stamp is None:
             return None

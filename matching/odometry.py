@@ -56,6 +56,12 @@ class KissOdometry:
         return self._kiss.last_delta.copy()
 
 
+def uncorrected(config: OdometryConfig) -> OdometryConfig:
+    """`config` with KISS-ICP's own ICP iteration bound: for odometry whose increments no match corrects (the
+    relocaliser's particles, the bench peers' P2 seed), where KISS-ICP has to converge."""
+    return config.model_copy(update={"max_iterations": KISSConfig().registration.max_num_iterations})
+
+
 def _normalised(times: np.ndarray) -> np.ndarray:
     """Point times as KISS-ICP wants them: scaled to [0, 1] over the sweep."""
     return (times - times.min()) / np.ptp(times)

@@ -11,7 +11,7 @@ from .field import LikelihoodField
 from .errors import FieldlocError
 from .ground import GroundMap, level_scan, pose_on_ground
 from .matcher import MatchResult, ScanMatcher, match_failure
-from .odometry import KissOdometry
+from .odometry import KissOdometry, uncorrected
 from .particles import ParticleFilter, ParticleSummary
 from .preprocess import clean_and_crop, voxel_points
 from .search import SearchResult, bound_grids, global_search
@@ -44,7 +44,7 @@ class Relocalizer:
         """A new relocalisation: particles near the pose `near` (4x4) when given, else over the whole map."""
         self.near = None if near is None else np.asarray(near, dtype=np.float64)
         self.filter.start(self.near, self.config.recovery.near_radius_m)
-        self._odometry = KissOdometry(self.config.odometry)
+        self._odometry = KissOdometry(uncorrected(self.config.odometry))  # its increments move the particles
         self._T_odom: np.ndarray | None = None
         self.scans = 0
         self.summary = None

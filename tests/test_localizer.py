@@ -115,3 +115,15 @@ def test_deskew_by_the_sweep_not_the_gap(kitti_field):
     assert len(deskewed) > 0.99 * len(world) and np.median(distance) < 1e-3
     raw, _ = cKDTree(expected).query(seen)
     assert np.median(raw) > 0.05  # the distortion was real (nearest neighbours of a dense scan: a low bound)
+
+
+def test_odometry_no_match_corrects_keeps_kiss_icps_own_bound():
+    """The Localizer's KISS-ICP is bounded (the match corrects it); the relocaliser's and the bench peers' are not."""
+    from kiss_icp.config import KISSConfig
+
+    from fieldloc.matching.odometry import KissOdometry, uncorrected
+    config = Config().odometry
+    full = uncorrected(config)
+    assert config.max_iterations == 3 and full.max_iterations == KISSConfig().registration.max_num_iterations
+    assert full.model_dump() | {"max_iterations": 3} == config.model_dump()
+    assert KissOdometry(full)._kiss.config.registration.max_num_iterations == full.max_iterations

@@ -16,7 +16,7 @@ from fieldloc.matching.field import LikelihoodField
 from fieldloc.matching.fieldcache import cache_path, generated_map_file
 from fieldloc.matching.localizer import Localizer
 from fieldloc.matching.matcher import ScanMatcher
-from fieldloc.matching.odometry import KissOdometry
+from fieldloc.matching.odometry import KissOdometry, uncorrected
 from fieldloc.matching.preprocess import clean_and_crop, voxel_points
 from fieldloc.matching.se3 import inverse, pose_error, pose_from_xyzrpy, se3_log, so3_log
 from fieldloc.service.bench.peers import make_peers
@@ -249,7 +249,7 @@ def _p2_fieldloc(ds, queries, cropped, field_, config, progress, gt_sigma, name=
 def _run_p2(ds, queries, cropped, field_, config, methods, result, progress, gt_sigma=None) -> None:
     """P2: track the odd scans from the ground truth of the first, seeded by KISS-ICP odometry; fieldloc's NEES with
     the ground truth's noise `gt_sigma` (sigma_trans_m, sigma_rot_deg) added to its covariance."""
-    odometry = KissOdometry(config.odometry)
+    odometry = KissOdometry(uncorrected(config.odometry))  # the peers' seed: KISS-ICP converged, as it runs alone
     odom, odom_ms = [], []
     for i in tqdm(queries, desc="P2 KISS-ICP", disable=not progress):
         t0 = time.perf_counter()
