@@ -21,6 +21,8 @@ class KissOdometry:
         kiss.mapping.voxel_size = config.voxel_size
         kiss.mapping.max_points_per_voxel = config.max_points_per_voxel
         kiss.registration.max_num_threads = config.threads
+        kiss.registration.max_num_iterations = config.max_iterations
+        kiss.registration.convergence_criterion = config.convergence_criterion
         self._kiss = KissICP(kiss)
         self.scans = 0  # registered so far; from 2 on KISS-ICP has an increment (a velocity) of its own
 
@@ -52,6 +54,12 @@ class KissOdometry:
     def last_increment(self) -> np.ndarray:
         """KISS-ICP's motion between its last two scans (its prediction of the next one); identity after one."""
         return self._kiss.last_delta.copy()
+
+
+def uncorrected(config: OdometryConfig) -> OdometryConfig:
+    """`config` with KISS-ICP's own ICP iteration bound: for odometry whose increments no match corrects (the
+    relocaliser's particles, the bench peers' P2 seed), where KISS-ICP has to converge."""
+    return config.model_copy(update={"max_iterations": KISSConfig().registration.max_num_iterations})
 
 
 def _normalised(times: np.ndarray) -> np.ndarray:

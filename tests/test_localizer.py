@@ -65,9 +65,17 @@ def test_dropped_scans_in_a_turn(third_turn, dropped):
 
 def test_odometry_velocity_follows_the_stamps(kitti_field):
     """KISS-ICP's prediction: its last increment over the gap between stamps (twice the gap, twice the motion),
-    left to KISS-ICP when off; a restarted KISS-ICP gets the track's constant velocity."""
+    left to KISS-ICP when off; a restarted KISS-ICP, or any with odometry.predict_from_track (the default), gets
+    the track's constant velocity."""
     ds, field = kitti_field
-    localizer = Localizer(field, Config())
+    tracked = Localizer(field, Config())
+    tracked.reset(ds.poses[0])
+    for i in range(3):
+        tracked.step(ds.scan(i), f"scan{i}", stamp=0.1 * i)
+    guess = se3_exp(tracked._odometry_velocity(0.4) * 0.2)
+    assert np.allclose(guess, np.linalg.inv(tracked._T_map_lidar) @ tracked._constant_velocity(0.4))
+    localizer = Localizer(field, Config.model_validate({"odometry": {"predict_from_track": False,
+                                                                     "max_iterations": 500}}))
     localizer.reset(ds.poses[0])
     for i in range(3):
         localizer.step(ds.scan(i), f"scan{i}", stamp=0.1 * i)
@@ -76,7 +84,8 @@ def test_odometry_velocity_follows_the_stamps(kitti_field):
     assert np.linalg.norm(guess[:3, 3]) == pytest.approx(2 * np.linalg.norm(increment[:3, 3]), rel=1e-3)
     t_err, r_err = pose_error(guess, increment @ increment)  # exp(2 xi) = exp(xi)^2
     assert t_err < 1e-6 and r_err < 1e-6
-    off = Localizer(field, Config.model_validate({"odometry": {"stamp_scaled": False}}))
+    off = Localizer(field, Config.model_validate({"odometry": {"stamp_scaled": False, "predict_from_track": False,
+                                                               "max_iterations": 500}}))
     off.reset(ds.poses[0])
     for i in range(3):
         off.step(ds.scan(i), f"scan{i}", stamp=0.1 * i)
@@ -106,3 +115,15 @@ def test_deskew_by_the_sweep_not_the_gap(kitti_field):
     assert len(deskewed) > 0.99 * len(world) and np.median(distance) < 1e-3
     raw, _ = cKDTree(expected).query(seen)
     assert np.median(raw) > 0.05  # the distortion was real (nearest neighbours of a dense scan: a low bound)
+
+
+def test_odometry_no_match_corrects_keeps_kiss_icps_own_bound():
+    """The Localizer's KISS-ICP is bounded (the match corrects it); the relocaliser's and the bench peers' are not."""
+    from kiss_icp.config import KISSConfig
+
+    from fieldloc.matching.odometry import KissOdometry, uncorrected
+    config = Config().odometry
+    full = uncorrected(config)
+    assert config.max_iterations == 3 and full.max_iterations == KISSConfig().registration.max_num_iterations
+    assert full.model_dump() | {"max_iterations": 3} == config.model_dump()
+    assert KissOdometry(full)._kiss.config.registration.max_num_iterations == full.max_iterations

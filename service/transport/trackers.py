@@ -33,7 +33,8 @@ class LocalTracks:
         self._tracks: dict[str, Track] = {}
 
     def handle(self, robot: str, kind: str, payload: bytes) -> Outcome:
-        if kind == "forget":  # a stale robot
+        """Answer one input of a robot; "forget" drops its track (the robot is stale, or moved to another lane)."""
+        if kind == "forget":
             self._tracks.pop(robot, None)
             return Outcome(WAITING_FOR_POSE, "freed")
         track = self._tracks.get(robot)
@@ -109,8 +110,9 @@ class TrackerProcess:
     """One child process mapping the field file `field_file` (`SharedField`), its pipe and a shared memory block
     that carries the payloads (a pipe and pickle cost about 1.8 ms per 1.4 MB scan in a single timing; the block
     is one copy each way). If the child dies, the
-    input in hand is answered TRACKER_DIED and a fresh child starts: its robots' tracks are gone, and the server
-    resumes them there from their last TRACKING poses (Server.resume_lane)."""
+    input in hand is answered TRACKER_DIED and a fresh child starts, waited for by this lane's next input: its robots'
+    tracks are gone, and the server moves them to the other lanes, resuming the TRACKING ones from their last poses
+    (Server.resume_lane)."""
 
     _context = multiprocessing.get_context("spawn")  # numba's, open3d's and zenoh's threads do not survive fork
 
@@ -121,6 +123,7 @@ class TrackerProcess:
         self._start()
 
     def _start(self) -> None:
+        self._restarting = True  # until ready() has been waited for
         self._conn, child = self._context.Pipe()
         self._proc = self._context.Process(target=_child, args=(child, self.config.model_dump()),
                                            name=f"fieldloc-tracker-{self.index}", daemon=True)
@@ -132,6 +135,7 @@ class TrackerProcess:
     def ready(self, timeout: float = 600.0) -> float:
         """Wait until the child has mapped the field and has warmed up; returns its warm-up seconds. A field file
         the child cannot map is FIELD_CACHE_INVALID."""
+        self._restarting = False
         try:
             if self._conn.poll(timeout):
                 answer = self._conn.recv()
@@ -158,6 +162,14 @@ class TrackerProcess:
         return self._shm
 
     def handle(self, robot: str, kind: str, payload: bytes) -> Outcome:
+        if self._restarting:  # the child started after the last one died: wait until it is up
+            try:
+                self.ready()
+            except FieldlocError as e:  # the next input tries again
+                log.error("%s", e)
+                self._conn.close()
+                self._start()
+                return Outcome(WAITING_FOR_POSE, error={"code": e.code, "message": f"{robot}/{kind}: {e.message}"})
         shm = self._block(len(payload))
         shm.buf[:len(payload)] = payload
         try:
@@ -169,11 +181,7 @@ class TrackerProcess:
                        f"(exit code {self._proc.exitcode}); restarted")
             log.error(message)
             self._conn.close()
-            self._start()
-            try:
-                self.ready()
-            except FieldlocError as e:  # the next input tries again
-                log.error("%s", e)
+            self._start()  # not waited for here: the server moves this lane's robots to the others meanwhile
             return Outcome(WAITING_FOR_POSE, error={"code": "TRACKER_DIED", "message": message})
 
     def close(self) -> None:
