@@ -253,7 +253,7 @@ def test_tracker_processes_and_one_dying(street):
             count = len(statuses[n])
             clients[n].publish_scan(street.scans[i], stamp)
             wait_for(lambda: len(statuses[n]) > count)
-            s = statuses[n][-1]
+            s = statuses[n][count]  # its answer (a resume may follow at once)
             assert (s["last_error"] or {}).get("code") == expect and s["stamp"] == pytest.approx(stamp), s
             return s
 
