@@ -156,3 +156,25 @@ def test_a_cache_folder_that_cannot_be_made_is_cache_unwritable(saved, tmp_path,
     with pytest.raises(FieldlocError) as e:
         SharedField(saved[0])
     assert e.value.code == "CACHE_UNWRITABLE" and "FIELDLOC_CACHE" in e.value.message
+
+
+def test_the_file_of_a_killed_service_is_removed_by_the_next(saved, tmp_path, monkeypatch):
+    """A SIGKILLed service cannot remove its shared file; the next SharedField removes every one whose service's pid
+    is gone, and keeps a live service's (and any other file)."""
+    monkeypatch.setenv("FIELDLOC_CACHE", str(tmp_path))
+    import subprocess
+    import sys
+
+    gone = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    orphan = tmp_path / f"fieldloc-shared-{gone.stdout.strip()}-abc.field.npz"
+    alive = tmp_path / f"fieldloc-shared-{os.getpid()}-def.field.npz"
+    other = tmp_path / "map.pcd.field.npz"
+    for p in (orphan, alive, other):
+        p.write_bytes(b"x")
+    shared = SharedField(saved[0])
+    try:
+        assert not orphan.exists() and alive.exists() and other.exists()
+        assert shared.path.name.startswith(f"fieldloc-shared-{os.getpid()}-")
+    finally:
+        shared.close()
+    assert not shared.path.exists()

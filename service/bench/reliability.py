@@ -11,14 +11,14 @@ from fieldloc.matching.config import Config, config_to_yaml
 from fieldloc.service.bench.auth import run_auth
 from fieldloc.service.bench.fuzz import fuzz_decoders, fuzz_service
 from fieldloc.service.bench.restarts import run_restart, run_router_restart
-from fieldloc.service.bench.service import ServiceProcess
+from fieldloc.service.bench.service import ServiceProcess, simulated_stream
 from fieldloc.service.bench.soak import run_soak
 from fieldloc.service.bench.starvation import run_starvation
 from fieldloc.service.datasets.kitti import even_scans_map, open_dataset
-from fieldloc.service.datasets.simulate import simulate
 from fieldloc.service.transport.session import open_session, zenoh_config
 
 PARTS = ("auth", "fuzz", "restart", "starvation", "router_restart", "soak")
+SIMULATED_SCANS = 60  # of bench-service's simulated 10 Hz stream (1 m apart at 10 m/s): 6 s, driven back and forth
 
 
 def run_bench_reliability(keyframes: Path, config: Config, config_file: Path | None, fuzz_inputs: int = 100_000,
@@ -27,8 +27,7 @@ def run_bench_reliability(keyframes: Path, config: Config, config_file: Path | N
     """The parts named in `parts`, in order; the JSON of SPEC.md (plus detail keys)."""
     result = {}
     with tempfile.TemporaryDirectory(prefix="fieldloc-reliability-") as tmp:
-        simulate(Path(tmp) / "street", scans=40, spacing=2.0)
-        sim = open_dataset(Path(tmp) / "street")
+        sim = open_dataset(simulated_stream(SIMULATED_SCANS, progress=False))
         sim_map = even_scans_map(sim, config)
         if "auth" in parts:
             result["auth"] = run_auth(sim_map, sim, echo)

@@ -28,6 +28,7 @@ class Fleet:
 
     def __init__(self, endpoint: str, ds, robots: list[str], rate: float = 10.0):
         self.ds, self.robots, self.rate = ds, robots, rate
+        self.scans = [ds.scan(i) for i in range(len(ds))]  # read once: decoding LAZ per send would load the bench
         self.clients = {r: Client(endpoint, robot=r) for r in robots}
         self.poses = {r: [] for r in robots}  # (arrived, PoseUpdate)
         self.statuses = {r: [] for r in robots}  # (arrived, status)
@@ -53,7 +54,7 @@ class Fleet:
         while not self._stop.is_set():
             index, stamp = cycle[j % len(cycle)], 100.0 + j / self.rate
             self.sent[robot][round(stamp, 6)] = (index, time.monotonic())
-            self.clients[robot].publish_scan(self.ds.scan(index), stamp)
+            self.clients[robot].publish_scan(self.scans[index], stamp)
             j += 1
             due += period
             time.sleep(max(0.0, due - time.monotonic()))

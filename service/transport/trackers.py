@@ -52,12 +52,17 @@ class LocalTracks:
 class SharedField:
     """The field written once, uncompressed, to a file of this process in cache_dir(), which the tracker processes
     map read-only (`LikelihoodField.load(mmap=True)`): the pages are the page cache's, one copy for all of them.
-    `field` is this process's own mapping of it; `close` removes the file. CACHE_UNWRITABLE if it cannot be made."""
+    `field` is this process's own mapping of it; `close` removes the file. The file's name holds the service's pid,
+    so the files of services that were killed (their pid gone) are removed when the next one starts.
+    CACHE_UNWRITABLE if it cannot be made."""
+
+    PREFIX = "fieldloc-shared-"
 
     def __init__(self, field: LikelihoodField):
         try:
             cache_dir().mkdir(parents=True, exist_ok=True)
-            fd, name = tempfile.mkstemp(prefix="fieldloc-shared-", suffix=".field.npz", dir=cache_dir())
+            self.remove_orphans()
+            fd, name = tempfile.mkstemp(prefix=f"{self.PREFIX}{os.getpid()}-", suffix=".field.npz", dir=cache_dir())
         except OSError as e:
             raise FieldlocError("CACHE_UNWRITABLE", f"{cache_dir()}: no file for the tracker processes' shared "
                                                     f"field ({e.strerror}); set FIELDLOC_CACHE to a writable folder")
@@ -72,6 +77,18 @@ class SharedField:
 
     def close(self) -> None:
         self.path.unlink(missing_ok=True)
+
+    @classmethod
+    def remove_orphans(cls) -> list[Path]:
+        """Remove the shared field files in cache_dir() whose service (the pid in the name) is gone; returns them."""
+        removed = []
+        for path in cache_dir().glob(f"{cls.PREFIX}*-*.field.npz"):
+            pid = path.name[len(cls.PREFIX):].split("-")[0]
+            if pid.isdigit() and not Path(f"/proc/{pid}").exists():
+                path.unlink(missing_ok=True)
+                log.info("removed %s (left by a service that was killed)", path)
+                removed.append(path)
+        return removed
 
 
 def _child(conn, config: dict) -> None:
