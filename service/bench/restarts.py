@@ -128,8 +128,10 @@ def run_restart(map_file: Path, ds, state_dir: Path, config_file: Path, robots: 
         t_start = time.monotonic()
         service.start()
         startup_s = time.monotonic() - t_start
-        first = fleet.first_status_after(t_kill)
-        back = _wait_all_tracking(fleet, names, t_kill, 30.0)
+        # statuses in flight at the kill arrive within milliseconds; a restart takes seconds (the field, the
+        # tracker processes' warm-up): what arrives a second after the kill is the restarted service's
+        first = fleet.first_status_after(t_kill + 1.0)
+        back = _wait_all_tracking(fleet, names, t_kill + 1.0, 30.0)
         resume = [None if at is None or first is None else at - first for at in back.values()]
         echo(f"restart: service up again in {startup_s:.1f} s; robots TRACKING "
              f"{', '.join('never' if v is None else f'{v:.2f} s' for v in resume)} after its first status; "

@@ -1,6 +1,7 @@
 """The soak run of `fieldloc bench-reliability`: robots streaming at 10 Hz to `fieldloc serve` for minutes; the
-service's memory (its process and its tracker processes, resident) from after the first tenth of the run (warmed
-up) to the end, the scans dropped and the latency percentiles."""
+service's memory (its process and its tracker processes, resident) from the end of the warm-up (the first minute,
+or the first third of a shorter run: tracks, local maps and allocator pools filled) to the end, the scans dropped
+and the latency percentiles."""
 
 import time
 from pathlib import Path
@@ -31,7 +32,7 @@ def run_soak(map_file: Path, ds, config_file: Path | None, minutes: float, robot
     try:
         fleet.start()
         t0 = time.monotonic()
-        time.sleep(seconds / 10)
+        time.sleep(min(60.0, seconds / 3))
         t_base = time.monotonic()
         base = resident_mb(service.proc.pid)
         samples = [base]
