@@ -85,3 +85,26 @@ def test_two_runs_of_the_same_bench_and_a_readme_without_its_block_are_refused(t
         build([tmp_path / "a.json", tmp_path / "a.json"])
     with pytest.raises(FieldlocError, match="no '<!-- results"):
         replace_readme_block("no block here", "x")
+
+
+def test_a_bench_reliability_json_is_a_section_and_a_readme_line(tmp_path):
+    from fieldloc.service.bench.report import build
+
+    result = {"command": "fieldloc bench-reliability --json r.json", "machine": MACHINE,
+              "auth": {"cases": 24, "passed": 23, "failed": ["mutual TLS: r1 queries map/info"]},
+              "fuzz": {"inputs": 1200, "crashes": 0, "hangs": 1, "service": {"inputs": 200}},
+              "soak": {"minutes": 10, "robots": 6, "rate_hz": 10.0, "memory_growth": 0.021, "crashed": False,
+                       "dropped_fraction": 0.031, "p50_ms": 41.0, "p99_ms": 133.4}}
+    path = tmp_path / "r.json"
+    path.write_text(json.dumps(result))
+    document, block = build([path])
+    assert "## Reliability" in document and "fieldloc bench-reliability --json r.json" in document
+    assert "auth: 23 of 24 access cases passed" in document and "failed: mutual TLS: r1 queries map/info" in document
+    assert "fuzz: 1200 inputs (200 of them to a live service, one at a time), 0 crashes, 1 hangs." in document
+    assert "memory +2.1% after the warm-up, 3.1% dropped, latency p50 / p99 41 / 133 ms" in document
+    assert "Reliability (`fieldloc bench-reliability`): auth: 23 of 24" in block
+    path.write_text(json.dumps(result))
+    other = tmp_path / "s.json"
+    other.write_text(json.dumps(result))
+    with pytest.raises(FieldlocError, match="a second bench-reliability"):
+        build([path, other])

@@ -57,10 +57,12 @@ def _load(path: Path) -> dict:
 
 
 def _kind(result: dict, path: Path) -> str:
-    for kind, key in (("matching", "methods"), ("landmarks", "robot"), ("service", "single"), ("global", "kidnap")):
+    for kind, key in (("matching", "methods"), ("landmarks", "robot"), ("service", "single"), ("global", "kidnap"),
+                      ("reliability", "fuzz")):
         if key in result:
             return kind
-    raise FieldlocError("REPORT_INVALID", f"{path}: not a bench, bench-landmarks, bench-service or bench-global JSON")
+    raise FieldlocError("REPORT_INVALID", f"{path}: not a bench, bench-landmarks, bench-service, bench-global or "
+                                          "bench-reliability JSON")
 
 
 def _num(v, fmt: str, scale: float = 1.0, unit: str = "") -> str:
@@ -254,7 +256,7 @@ def build(paths: list[Path]) -> tuple[str, str]:
     if not paths:
         raise FieldlocError("REPORT_INVALID", "no bench JSON files given")
     matching: dict[str, _Matching] = {}
-    landmarks, service, global_ = [], [], []
+    landmarks, service, global_, reliability = [], [], [], []
     for path in paths:
         result = _load(path)
         kind = _kind(result, path)
@@ -265,6 +267,10 @@ def build(paths: list[Path]) -> tuple[str, str]:
             if any(r["robot"] == result["robot"] for r in landmarks):
                 raise FieldlocError("REPORT_INVALID", f"{path}: a second bench-landmarks of robot {result['robot']}")
             landmarks.append(result)
+        elif kind == "reliability":
+            if reliability:
+                raise FieldlocError("REPORT_INVALID", f"{path}: a second bench-reliability JSON")
+            reliability.append(result)
         elif kind == "global":
             if any(r["dataset"] == result["dataset"] for r in global_):
                 raise FieldlocError("REPORT_INVALID", f"{path}: a second bench-global of {result['dataset']}")
@@ -288,10 +294,54 @@ def build(paths: list[Path]) -> tuple[str, str]:
     global_.sort(key=lambda r: (r.get("simulated") is not None, _label(r)))
     if global_:
         doc += _global_section(global_)
-    return "\n".join(doc).rstrip() + "\n", _readme_block(groups, landmarks, service, global_)
+    if reliability:
+        doc += ["## Reliability", "", "```sh", reliability[0]["command"], "```", "",
+                f"Machine: {_machine_line(reliability[0]['machine'])}.", "",
+                *(f"- {line}" for line in reliability_lines(reliability[0])), ""]
+    block = _readme_block(groups, landmarks, service, global_, reliability)
+    return "\n".join(doc).rstrip() + "\n", block
 
 
-def _readme_block(groups: list[_Matching], landmarks: list[dict], service: list[dict], global_: list[dict]) -> str:
+def reliability_lines(result: dict) -> list[str]:
+    """One sentence per part of a bench-reliability JSON."""
+    lines = []
+    if "auth" in result:
+        a = result["auth"]
+        lines.append(f"auth: {a['passed']} of {a['cases']} access cases passed (each rule allowed and denied, mutual "
+                     "TLS and user/password, a real `fieldloc serve`)" + (f"; failed: {'; '.join(a['failed'])}"
+                                                                          if a["failed"] else "") + ".")
+    if "fuzz" in result:
+        z = result["fuzz"]
+        lines.append(f"fuzz: {z['inputs']} inputs ({z['service']['inputs']} of them to a live service, one at a time), "
+                     f"{z['crashes']} crashes, {z['hangs']} hangs.")
+    if "restart" in result:
+        r = result["restart"]
+        lines.append(f"restart: SIGKILL while {r['robots']} robots stream at 10 Hz; every robot TRACKING "
+                     f"{_num(r['resume_s'], '.2f', unit=' s')} after the restarted service's first status (its start-up "
+                     f"{r['startup_s']:.1f} s); {r['poses_lost']} of {r['poses_before_kill']} poses published before "
+                     f"the kill missing from the trajectory logs; one tracker process SIGKILLed: every robot TRACKING "
+                     f"again within {_num(r.get('tracker_resume_s'), '.2f', unit=' s')}.")
+    if "starvation" in result:
+        t = result["starvation"]
+        lines.append(f"starvation (the single robot of bench-service, one core kept busy for the first 70% of the "
+                     f"stream): ATE {_num(t['ate_rmse_m'], '.3f', unit=' m')} over the poses published as TRACKING, "
+                     f"{t['false_tracking']} more than 1 m or 5 deg off, {t['dropped']} of {t['scans_sent']} scans "
+                     f"dropped, {t['final_state']} at the end.")
+    if "router_restart" in result:
+        r = result["router_restart"]
+        lines.append(f"router restart: `fieldloc router` SIGKILLed, back after {r['outage_s']:g} s; poses flowing again "
+                     f"{_num(r['reconnect_s'], '.2f', unit=' s')} after it listened.")
+    if "soak" in result:
+        k = result["soak"]
+        lines.append(f"soak: {k['robots']} robots at {k['rate_hz']:g} Hz for {k['minutes']:g} min, "
+                     f"{'the service died' if k['crashed'] else 'no crash'}; memory {k['memory_growth']:+.1%} after "
+                     f"the warm-up, {_pct(k['dropped_fraction'])} dropped, latency p50 / p99 "
+                     f"{_num(k['p50_ms'], '.0f')} / {_num(k['p99_ms'], '.0f')} ms.")
+    return lines
+
+
+def _readme_block(groups: list[_Matching], landmarks: list[dict], service: list[dict], global_: list[dict],
+                  reliability: list[dict] = ()) -> str:
     lines = [README_BEGIN,
              "| data | method | P1 success | P1 median error | P1 ms | `--hard` | P2 ATE RMSE | P2 NEES |",
              "| --- | --- | --- | --- | --- | --- | --- | --- |"]
@@ -330,6 +380,9 @@ def _readme_block(groups: list[_Matching], landmarks: list[dict], service: list[
                      f"in {_num(m['median_scans'], '.0f')} scans; {k['recovered']} of {k['kidnaps']} kidnaps recovered "
                      f"in {_num(k['median_scans_to_recover'], '.0f')} scans (median), {k['false_tracking']} wrong poses "
                      "published as TRACKING.")
+    for r in reliability:
+        command = r.get("command", "fieldloc bench-reliability").split(" --json")[0]
+        lines.append(f"Reliability (`{command}`): " + " ".join(reliability_lines(r)))
     if groups:
         lines.append(f"Machine: {_machine_line(groups[0].first['machine'])}.")
     return "\n".join(lines + [README_END])
