@@ -59,33 +59,7 @@ def run_bench_reliability(keyframes: Path, config: Config, config_file: Path | N
 
 
 def format_table(result: dict) -> str:
-    """One line per part that ran."""
-    f = lambda v, spec: "-" if v is None else format(v, spec)  # noqa: E731
-    lines = []
-    if "auth" in result:
-        a = result["auth"]
-        lines.append(f"auth            {a['passed']} of {a['cases']} cases passed"
-                     + (f"; failed: {'; '.join(a['failed'])}" if a["failed"] else ""))
-    if "fuzz" in result:
-        z = result["fuzz"]
-        lines.append(f"fuzz            {z['inputs']} inputs ({z['service']['inputs']} to a live service): "
-                     f"{z['crashes']} crashes, {z['hangs']} hangs")
-    if "restart" in result:
-        r = result["restart"]
-        lines.append(f"restart         robots TRACKING {f(r['resume_s'], '.2f')} s after the restarted service's first "
-                     f"status (start-up {r['startup_s']:.1f} s), {r['poses_lost']} of {r['poses_before_kill']} poses "
-                     f"missing from the logs; a tracker process killed: TRACKING again in "
-                     f"{f(r.get('tracker_resume_s'), '.2f')} s")
-    if "starvation" in result:
-        s = result["starvation"]
-        lines.append(f"starvation      ATE {f(s['ate_rmse_m'], '.3f')} m (TRACKING poses), {s['false_tracking']} false "
-                     f"TRACKING, {s['dropped']} of {s['scans_sent']} scans dropped, ends {s['final_state']}")
-    if "router_restart" in result:
-        lines.append(f"router_restart  poses again {f(result['router_restart']['reconnect_s'], '.2f')} s after the "
-                     f"router is back")
-    if "soak" in result:
-        k = result["soak"]
-        lines.append(f"soak            {k['robots']} robots x {k['rate_hz']:g} Hz for {k['minutes']:g} min: memory "
-                     f"{k['memory_growth']:+.1%}, {f(k['dropped_fraction'], '.1%')} dropped, p99 "
-                     f"{f(k['p99_ms'], '.0f')} ms" + (", the service died" if k["crashed"] else ""))
-    return "\n".join(lines)
+    """One line per part that ran (the report's sentences)."""
+    from fieldloc.service.bench.report import reliability_lines
+
+    return "\n".join(reliability_lines(result))
