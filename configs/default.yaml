@@ -187,5 +187,7 @@ service:
   debug_rate: 2.0         # Hz per robot at most of <robot>/debug/scan (its downsampled scan in the map frame)
   debug_points: 5000      # points of one debug scan at most (a stride through the scan)
   debug_map_points: 200000  # points of the map/cloud reply at most (a stride through the map)
+  cluster_connect_timeout: 5.0  # s for `serve --cluster` to reach a Zenoh router, else CLUSTER_UNREACHABLE
+  cluster_robot_timeout: 10.0   # s without input after which a cluster's instances forget a robot (rebalancing)
 robot:
   T_base_lidar: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]  # x y z (m) roll pitch yaw (deg) of the lidar in the base frame

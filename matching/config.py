@@ -288,6 +288,8 @@ class ServiceConfig(_Section):
     debug_rate: float = Field(2.0, gt=0.0)  # Hz per robot at most of debug/scan
     debug_points: int = Field(5000, ge=1)  # points of a debug scan at most (a stride through the scan)
     debug_map_points: int = Field(200_000, ge=1)  # points of map/cloud at most
+    cluster_connect_timeout: float = Field(5.0, gt=0.0)  # s for `serve --cluster` to reach a router
+    cluster_robot_timeout: float = Field(10.0, gt=0.0)  # s without input after which a cluster forgets a robot
 
 
 class RobotConfig(_Section):

@@ -437,16 +437,25 @@ ZenohConfigOption = typer.Option(None, "--zenoh-config", help="Zenoh JSON5 confi
 def serve(map_file: Path = typer.Option(..., "--map", help="Prior map (.pcd/.ply/.laz); its field is cached."),
           mode: Optional[str] = typer.Option(None, help="Zenoh mode: peer (default), router (a site's router) or client."),
           listen: list[str] = ListenOption, connect: list[str] = ConnectOption,
-          zenoh_config_file: Optional[Path] = ZenohConfigOption, config: Optional[Path] = ConfigOption):
+          zenoh_config_file: Optional[Path] = ZenohConfigOption,
+          cluster: Optional[str] = typer.Option(None, "--cluster", metavar="NAME", help="Be one instance of cluster "
+                                                "NAME behind the site's routers (--connect; default mode client): "
+                                                "the live instances split the robots, and take over a dead one's."),
+          config: Optional[Path] = ConfigOption):
     """Serve localisation to any number of robots over Zenoh until SIGINT/SIGTERM (default: a peer on
-    tcp/127.0.0.1:7447, multicast scouting off).
+    tcp/127.0.0.1:7447, multicast scouting off). With --cluster NAME, many instances serve one site's robots
+    together (docs/service.md).
 
     Example: fieldloc serve --map map.pcd --mode router --listen tcp/0.0.0.0:7447
+    Example: fieldloc serve --map map.pcd --cluster site --connect tcp/router:7447
     """
     from fieldloc.service.transport.server import serve as run_serve
     from fieldloc.service.transport.session import zenoh_config
 
-    run_serve(map_file, load_config(config), zenoh_config(mode, listen, connect, zenoh_config_file), typer.echo)
+    if cluster is not None and mode is None and zenoh_config_file is None:
+        mode = "client"  # through the site's routers; an instance does not listen itself
+    zconfig = zenoh_config(mode, listen, connect, zenoh_config_file)
+    run_serve(map_file, load_config(config), zconfig, typer.echo, cluster)
 
 
 @app.command()

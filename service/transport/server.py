@@ -22,6 +22,7 @@ from fieldloc.matching.fieldcache import load_field
 from fieldloc.matching.ground import GroundMap
 from fieldloc.matching.maps import load_map
 from fieldloc.landmarks.landmark_map import load_landmark_map
+from fieldloc.service.transport.cluster import Cluster, assign, describe
 from fieldloc.service.transport.codecs import check_robot_id, encode_json, encode_scan, key, peek_stamp
 from fieldloc.service.transport.session import endpoints, open_session
 from fieldloc.service.transport.track import Outcome, warm_up, warm_up_scan
@@ -105,6 +106,12 @@ class Robot:
         else:
             self._inbox.append((kind, payload, t_received))
 
+    def release(self) -> None:
+        """The robot moved to another instance: its waiting inputs are that instance's now (it keeps the newest
+        scan of every robot too)."""
+        self._scan = None
+        self._inbox = deque(item for item in self._inbox if item[0] == "relocalize")  # a query is answered here
+
     def pending(self) -> bool:
         return self._scan is not None or bool(self._inbox)
 
@@ -165,7 +172,7 @@ class Robot:
         elif kind == "scan":
             latency_ms = (time.monotonic() - t_received) * 1e3
             if outcome.pose is not None:
-                self._pose_pub.put(outcome.pose)
+                self._pose_pub.put(outcome.pose, attachment=self.server.instance)
             if outcome.debug_scan is not None:
                 self._debug_pub.put(outcome.debug_scan)
             with self.server.lock:
@@ -186,6 +193,8 @@ class Robot:
                   "score": _number(score), "inlier_fraction": _number(inlier_fraction),
                   "latency_ms": _number(latency_ms), "step_ms": _number(step_ms), "wait_ms": _number(wait_ms),
                   **counts, "last_error": error}
+        if self.server.instance is not None:
+            status["instance"] = self.server.instance
         if self.landmarks_rejected:
             status["landmarks_rejected"] = dict(self.landmarks_rejected)
         self.last_status = status
@@ -205,9 +214,10 @@ class Server:
     TOPICS = ("scan", "initialpose", "landmarks")
 
     def __init__(self, session: zenoh.Session, field: LikelihoodField, config: Config, info: dict,
-                 warm_up_points: np.ndarray | None = None):
-        self.session, self.config, self.info = session, config, info
+                 warm_up_points: np.ndarray | None = None, cluster: Cluster | None = None):
+        self.session, self.config, self.info, self.cluster = session, config, info, cluster
         self.prefix = config.service.prefix
+        self.instance = cluster.id if cluster is not None else None
         warm = warm_up_scan(warm_up_points, config) if warm_up_points is not None else None
         ground = ground_map(warm_up_points, config) if warm_up_points is not None else None
         n = config.service.processes
@@ -241,17 +251,28 @@ class Server:
                 log.info("warmed up in %.1f s", self.lanes[0].warm_up(*warm))
         self.robots: dict[str, Robot] = {}
         self.invalid_ids: Counter = Counter()
-        self.lock = threading.Lock()  # guards robots, their slots, inboxes and counters, and the ready queues
+        self.lock = threading.Lock()  # guards robots, their slots, inboxes and counters, the ready queues, and
+        # with a cluster: the known robots, the owned ones, the kept poses and scans
+        self.known: dict[str, float] = {}  # robot id -> monotonic s of its last input (any instance's robot)
+        self.owned: set[str] = set()
+        self.kept_poses: dict[str, tuple[float, bytes]] = {}  # robot id -> (stamp, the last pose any instance published)
+        self.kept_scans: dict[str, tuple[zenoh.ZBytes, float]] = {}  # robot id -> (its newest scan, receipt time)
+        self._foreign: Counter = Counter()  # robot id -> poses another instance published while this one owned it
+        self._yielded: set[str] = set()  # robots left to an older instance that also claimed them (see _keep_pose)
         self._ready = [deque() for _ in self.lanes]  # per lane, the robots with input waiting
         self._ready_cond = [threading.Condition(self.lock) for _ in self.lanes]
         self._stopped = threading.Event()
         self._threads = [threading.Thread(target=self._work, args=(lane,), name=f"fieldloc-worker-{k}", daemon=True)
                          for k, lane in enumerate(workers)]
         self._threads.append(threading.Thread(target=self._log_loop, name="fieldloc-log", daemon=True))
+        if cluster is not None:
+            self._threads.append(threading.Thread(target=self._expire_loop, name="fieldloc-cluster", daemon=True))
         for t in self._threads:
             t.start()
         self._declared = [session.declare_subscriber(f"{self.prefix}/*/{topic}", self._callback(topic))
                           for topic in self.TOPICS]
+        if cluster is not None:
+            self._join(cluster)
         self._declared += [session.declare_queryable(f"{self.prefix}/map/info", self._reply_map_info),
                            session.declare_queryable(f"{self.prefix}/*/state", self._reply_state),
                            session.declare_queryable(f"{self.prefix}/robots", self._reply_robots),
@@ -270,7 +291,10 @@ class Server:
         self.close()
 
     def close(self) -> None:
-        """Stop taking input, let the workers finish the inputs they hold, stop the log and the lanes."""
+        """Stop taking input (and leave the cluster), let the workers finish the inputs they hold, stop the log and
+        the lanes."""
+        if self.cluster is not None:
+            self.cluster.leave()
         for d in self._declared:
             d.undeclare()
         self._declared = []
@@ -334,8 +358,11 @@ class Server:
     def _callback(self, topic: str):
         def on_sample(sample: zenoh.Sample) -> None:
             t_received = time.monotonic()
+            robot_id = str(sample.key_expr).split("/")[-2]
             with self.lock:
-                robot = self._robot(str(sample.key_expr).split("/")[-2])
+                if self.cluster is not None and not self._mine(robot_id, topic, sample.payload, t_received):
+                    return
+                robot = self._robot(robot_id)
                 if robot is None:
                     return
                 robot.offer(topic, sample.payload, t_received)
@@ -347,12 +374,118 @@ class Server:
         last published, from a checkpoint or another instance): queued like an initial pose, answered with a status
         whose `input` is "resume" and reason "resumed". False when the robot id is refused."""
         with self.lock:
-            robot = self._robot(robot_id)
-            if robot is None:
-                return False
-            robot.offer("resume", pose, time.monotonic())
-            self._schedule(robot)
+            return self._resume(robot_id, pose)
+
+    def _resume(self, robot_id: str, pose: bytes) -> bool:
+        robot = self._robot(robot_id)
+        if robot is None:
+            return False
+        robot.offer("resume", pose, time.monotonic())
+        self._schedule(robot)
         return True
+
+    # ---- the cluster (cluster.py): which robots are this instance's, handing them over ----
+
+    def _join(self, cluster: Cluster) -> None:
+        """Start with what the other instances know (robots, last poses), then join: keep every robot's last pose,
+        take the robots the rule gives this instance."""
+        now = time.monotonic()
+        robots, poses = cluster.check()
+        with self.lock:
+            self.known.update({r: now for r in robots})
+            self.kept_poses.update(poses)
+        cluster.robots = lambda: sorted(self.known)
+        cluster.poses = lambda: dict(self.kept_poses)
+        cluster.on_change = self._membership_changed
+        self._declared.append(self.session.declare_subscriber(f"{self.prefix}/*/pose", self._keep_pose))
+        cluster.join()
+        self._membership_changed()
+
+    def _membership_changed(self) -> None:
+        with self.lock:
+            self._yielded.clear()
+            self._reassign()
+
+    def _mine(self, robot_id: str, topic: str, payload: zenoh.ZBytes, t_received: float) -> bool:
+        """Note an input of any robot (a new id changes the assignment) and keep its newest scan; True when the
+        robot is this instance's. Under the lock, on a Zenoh thread: a dict lookup unless the robot is new."""
+        if robot_id not in self.known:
+            try:
+                check_robot_id(robot_id)
+            except FieldlocError:
+                return True  # refused (and counted) by _robot, as without a cluster
+            self.known[robot_id] = t_received
+            self._reassign()
+        self.known[robot_id] = t_received
+        if topic == "scan":
+            self.kept_scans[robot_id] = (payload, t_received)
+        return robot_id in self.owned
+
+    def _reassign(self) -> None:
+        """Apply the rule to the live instances and known robots: release the robots that went to another instance,
+        resume the ones that came here from their last pose (and answer their newest scan if it is newer). Under
+        the lock."""
+        owners = assign(self.known, self.cluster.members)
+        owned = {r for r, i in owners.items() if i == self.instance} - self._yielded
+        if owned == self.owned:
+            return
+        gained, lost = owned - self.owned, self.owned - owned
+        self.owned = owned
+        log.info("cluster %s: %d instances, %d robots; %s", self.cluster.name, len(self.cluster.members),
+                 len(owners), describe(owners))
+        for r in sorted(lost):
+            if r in self.robots:
+                self.robots[r].release()
+            self._foreign[r] = 0
+        for r in sorted(gained):
+            kept = self.kept_poses.get(r)
+            if kept is None:  # a new robot, or one no instance published a pose of: its own inputs start it
+                continue
+            stamp, pose = kept
+            if not self._resume(r, pose):
+                continue
+            scan = self.kept_scans.get(r)
+            if scan is not None and (peek_stamp(scan[0].to_bytes()) or 0.0) > stamp:
+                self.robots[r].offer("scan", *scan)  # accepted by the instance before, not answered yet
+            log.info("robot %s: now on this instance, resumed from its pose at %.3f s", r, stamp)
+
+    def _keep_pose(self, sample: zenoh.Sample) -> None:
+        """Keep the newest pose of every robot (any instance's), for taking the robot over. A pose of a robot this
+        instance owns, from another instance, more than once (one in flight at a hand-over is normal) is two
+        owners: views of the membership differ; the younger instance leaves the robot to the older one until the
+        membership changes again."""
+        robot_id = str(sample.key_expr).split("/")[-2]
+        payload = sample.payload.to_bytes()
+        stamp = peek_stamp(payload)
+        sender = sample.attachment.to_bytes().decode() if sample.attachment is not None else None
+        with self.lock:
+            kept = self.kept_poses.get(robot_id)
+            if stamp is not None and (kept is None or stamp >= kept[0]):
+                self.kept_poses[robot_id] = (stamp, payload)
+            if robot_id not in self.owned or sender in (None, self.instance):
+                return
+            self._foreign[robot_id] += 1
+            if self._foreign[robot_id] < 2:
+                return
+            log.warning("ROBOT_TWO_OWNERS: robot %s: instance %s publishes its poses too (%d)", robot_id, sender,
+                        self._foreign[robot_id])
+            if sender < self.instance:
+                self._yielded.add(robot_id)
+                self._reassign()
+
+    def _expire_loop(self) -> None:
+        """Forget robots with no input for service.cluster_robot_timeout s (every instance sees the same inputs, so
+        they forget them together), which rebalances the others."""
+        timeout = self.config.service.cluster_robot_timeout
+        while not self._stopped.wait(1.0):
+            with self.lock:
+                old = [r for r, t in self.known.items() if t < time.monotonic() - timeout]
+                for r in old:
+                    del self.known[r]
+                    self.kept_scans.pop(r, None)
+                if old:
+                    log.info("cluster %s: no input from %s for %g s", self.cluster.name, ", ".join(old), timeout)
+                    self._reassign()
 
     def _schedule(self, robot: Robot) -> None:
         """Put a robot with input into its lane's ready queue, unless it is there or being worked on. Under the lock."""
@@ -367,19 +500,24 @@ class Server:
     def _reply_state(self, query: zenoh.Query) -> None:
         replied = False
         with self.lock:
-            robots = list(self.robots.items())
+            robots = [(r, robot) for r, robot in self.robots.items() if self.cluster is None or r in self.owned]
+            known = bool(self.known) and any(query.key_expr.intersects(key(self.prefix, r, "state")) for r in self.known)
         for robot_id, robot in robots:
             state_key = key(self.prefix, robot_id, "state")
             if robot.last_status is not None and query.key_expr.intersects(state_key):
                 query.reply(state_key, encode_json(robot.last_status))
                 replied = True
-        if not replied and "*" not in str(query.key_expr):
+        if not replied and not known and "*" not in str(query.key_expr):
             query.reply_err(encode_json({"code": "ROBOT_UNKNOWN", "message": f"{query.key_expr}: no status yet"}))
 
     def _relocalize(self, query: zenoh.Query) -> None:
         """Hand a relocalise request to the robot's lane (replied there, after the robot's earlier inputs)."""
         robot_id = str(query.key_expr).split("/")[-2]
         with self.lock:
+            if self.cluster is not None and robot_id not in self.owned:
+                # another instance's robot; an unknown one is answered by the oldest instance alone
+                if robot_id in self.known or self.instance != min(self.cluster.members):
+                    return
             robot = self.robots.get(robot_id)
             if robot is not None:
                 robot.offer("relocalize", query, time.monotonic())
@@ -388,8 +526,8 @@ class Server:
             query.reply_err(encode_json({"code": "ROBOT_UNKNOWN", "message": f"{query.key_expr}: no such robot"}))
 
     def _reply_robots(self, query: zenoh.Query) -> None:
-        with self.lock:
-            robots = sorted(self.robots)
+        with self.lock:  # a cluster's instances all answer with every robot they know
+            robots = sorted(self.robots) if self.cluster is None else sorted(self.known)
         query.reply(query.key_expr, encode_json(robots))
 
     # ---- the log: one line per robot every service.log_interval seconds ----
@@ -399,7 +537,7 @@ class Server:
         while not self._stopped.wait(interval):
             now = time.monotonic()
             with self.lock:
-                robots = sorted(self.robots.items())
+                robots = sorted((r, robot) for r, robot in self.robots.items() if self.cluster is None or r in self.owned)
             for robot_id, robot in robots:
                 recent = [ms for t, ms in list(robot.latencies) if t > now - interval]
                 lat = (f"latency p50 {np.percentile(recent, 50):.0f} ms, p99 {np.percentile(recent, 99):.0f} ms"
@@ -409,24 +547,48 @@ class Server:
                          len(recent) / interval, lat, robot.state,
                          c["scans_received"], c["scans_processed"], c["scans_dropped"], c["scans_rejected"])
 
-def serve(map_file: Path, config: Config, zconfig: zenoh.Config, echo: Callable[[str], None]) -> None:
-    """`fieldloc serve`: load (or build and cache) the map's field, serve until SIGINT or SIGTERM, stop cleanly."""
-    field, info = load_field(map_file, config.field)
-    points = load_map(map_file)
-    echo(f"{map_file}: {len(points)} points; field {'loaded' if info['cached'] else 'built'} in "
-         f"{info['seconds']:.1f} s ({info['cache']}), {field.nbytes / 1e6:.1f} MB")
-    stop = threading.Event()
-    previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
+def open_cluster_session(zconfig: zenoh.Config, name: str) -> zenoh.Session:
+    """A session for `serve --cluster`: a router that cannot be reached is CLUSTER_UNREACHABLE, never a solo service."""
     try:
-        with open_session(zconfig) as session, Server(session, field, config, map_info(points, field), points):
-            mode = json.loads(zconfig.get_json("mode"))
-            echo(f"fieldloc service ({mode}) listening on {', '.join(endpoints(zconfig, 'listen')) or 'nothing'}"
-                 f"{'; connecting to ' + ', '.join(endpoints(zconfig, 'connect')) if endpoints(zconfig, 'connect') else ''}"
-                 f"; keys {config.service.prefix}/<robot>/{{scan,initialpose,landmarks,pose,status,state,relocalize}}")
-            while not stop.wait(0.5):
-                pass
-            echo("stopping: finishing the inputs in hand")
+        return open_session(zconfig)
+    except FieldlocError as e:
+        raise FieldlocError("CLUSTER_UNREACHABLE", f"cluster {name}: {e.message}") from None
+
+
+def serve(map_file: Path, config: Config, zconfig: zenoh.Config, echo: Callable[[str], None],
+          cluster_name: str | None = None) -> None:
+    """`fieldloc serve`: load (or build and cache) the map's field, serve until SIGINT or SIGTERM, stop cleanly.
+    With `cluster_name`, first reach the site's router and check the cluster's map, then serve the robots the
+    cluster's rule gives this instance."""
+    session = open_cluster_session(zconfig, cluster_name) if cluster_name else None
+    try:
+        cluster = None
+        if session is not None:
+            cluster = Cluster(session, zconfig, config.service.prefix, cluster_name, map_file,
+                              config.service.cluster_connect_timeout)
+            cluster.check()  # a map mismatch fails now, before the field is loaded
+        field, info = load_field(map_file, config.field)
+        points = load_map(map_file)
+        echo(f"{map_file}: {len(points)} points; field {'loaded' if info['cached'] else 'built'} in "
+             f"{info['seconds']:.1f} s ({info['cache']}), {field.nbytes / 1e6:.1f} MB")
+        stop = threading.Event()
+        previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
+        session = session or open_session(zconfig)
+        try:
+            with Server(session, field, config, map_info(points, field), points, cluster):
+                mode = json.loads(zconfig.get_json("mode"))
+                echo(f"fieldloc service ({mode}) listening on {', '.join(endpoints(zconfig, 'listen')) or 'nothing'}"
+                     f"{'; connecting to ' + ', '.join(endpoints(zconfig, 'connect')) if endpoints(zconfig, 'connect') else ''}"
+                     f"; keys {config.service.prefix}/<robot>/{{scan,initialpose,landmarks,pose,status,state,relocalize}}"
+                     + (f"; cluster {cluster_name} as instance {cluster.id}" if cluster else ""))
+                while not stop.wait(0.2):
+                    if cluster is not None and cluster.failed is not None:
+                        raise cluster.failed
+                echo("stopping: finishing the inputs in hand")
+        finally:
+            for s, handler in previous.items():
+                signal.signal(s, handler)
     finally:
-        for s, handler in previous.items():
-            signal.signal(s, handler)
+        if session is not None:
+            session.close()
     echo("stopped")
