@@ -645,17 +645,25 @@ def bench_service(dataset: Optional[Path] = typer.Option(None, help="Default: $F
                   viewer: Optional[Path] = typer.Option(None, "--viewer", metavar="OUT.rrd", help="Attach `fieldloc "
                                                         "view --save OUT.rrd` throughout (the service's debug keys "
                                                         "on): the view's cost to the service."),
+                  failover: bool = typer.Option(False, "--failover", help="Then a router and --instances `serve "
+                                                "--cluster` instances, 6 robots streaming: a 4th instance joins and "
+                                                "leaves, one instance is SIGKILLed (JSON `failover`)."),
+                  instances: int = typer.Option(3, "--instances", min=2, help="Instances of the failover run."),
+                  failover_seconds: float = typer.Option(45.0, "--failover-seconds", min=20.0, help="Length of the "
+                                                         "failover run's stream."),
                   config: Optional[Path] = ConfigOption):
     """The service benchmark: `fieldloc serve` in its own process; one robot replaying the odd scans at 10 Hz
     (answers, overhead, accuracy), then 4 robots at 10 Hz over all scans (drops, latency). --viewer OUT.rrd runs
-    it with a viewer attached.
+    it with a viewer attached. --failover adds the cluster's failover run.
 
     Example: fieldloc bench-service --json bench-service.json
+    Example: fieldloc bench-service --failover --instances 3 --json bench-service.json
     """
     from fieldloc.service.bench.service import default_dataset, format_table, run_bench_service
 
     result = run_bench_service(dataset or default_dataset(), load_config(config), config, robots, rate, seconds,
-                               echo=typer.echo, viewer=viewer)
+                               echo=typer.echo, viewer=viewer, failover=failover, instances=instances,
+                               failover_seconds=failover_seconds)
     typer.echo(format_table(result))
     _write_bench_json(json_out, result)
 

@@ -19,6 +19,7 @@ from tqdm import tqdm
 from fieldloc.matching.config import Config, config_to_yaml
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.fieldcache import load_field
+from fieldloc.service.bench.failover import run_failover
 from fieldloc.service.datasets.kitti import even_scans_map, open_dataset
 from fieldloc.service.transport.client import Client
 from fieldloc.service.transport.replay import Recorder, replay_robots, summarize
@@ -133,9 +134,12 @@ class ViewerProcess:
 
 def run_bench_service(dataset: Path, config: Config, config_file: Path | None = None, robots: int = 4,
                       rate: float = 10.0, seconds: float | None = None, progress: bool = True,
-                      echo: Callable = print, viewer: Path | None = None) -> dict:
+                      echo: Callable = print, viewer: Path | None = None, failover: bool = False,
+                      instances: int = 3, failover_robots: int = 6, failover_seconds: float = 45.0) -> dict:
     """Both runs; returns the benchmark JSON (SPEC shape, plus a few extra keys). With `viewer` (an .rrd path) a
-    `fieldloc view` records the service throughout (its debug keys on) and the JSON gains `viewer`."""
+    `fieldloc view` records the service throughout (its debug keys on) and the JSON gains `viewer`. With
+    `failover`, then `instances` instances of a cluster and `failover_robots` robots for `failover_seconds`
+    (bench/failover.py), and the JSON gains `failover`."""
     if viewer is not None and not config.service.debug:  # the view's keys on, everything else as configured
         config = config.model_copy(update={"service": config.service.model_copy(update={"debug": True})})
         debug = tempfile.NamedTemporaryFile("w", prefix="fieldloc-view-", suffix=".yaml", delete=False)
@@ -191,6 +195,11 @@ def run_bench_service(dataset: Path, config: Config, config_file: Path | None = 
     else:
         os.unlink(service.log.name)
     result = {"single": single, "multi": multi, "memory_mb": rss, "memory_pss_mb": pss, "service_exit_code": code}
+    if failover:
+        order = back_and_forth(len(ds), int(round(failover_seconds * rate)))
+        streams = [[(i, points[i], 1000.0 * (k + 1) + j / rate, ds.poses[i]) for j, i in enumerate(order)]
+                   for k in range(failover_robots)]
+        result["failover"] = run_failover(map_file, streams, ds.poses[0], prefix, config_file, instances, rate, echo)
     return result if drawn is None else result | {"viewer": drawn}
 
 
@@ -211,4 +220,14 @@ def format_table(result: dict) -> str:
         f"multi drop rate {m['drop_rate']:.1%}; single overhead = latency - service step (median); without the wait "
         f"in the robot's slot: {f(s['overhead_unqueued_median_ms'], '.1f')} ms",
         f"tracker processes resident (Rss) {', '.join(f'{v:.0f}' for v in result['memory_mb'])} MB, proportional "
-        f"(Pss) {', '.join(f'{v:.0f}' for v in result['memory_pss_mb'])} MB"])
+        f"(Pss) {', '.join(f'{v:.0f}' for v in result['memory_pss_mb'])} MB"]
+        + ([format_failover(result["failover"])] if "failover" in result else []))
+
+
+def format_failover(r: dict) -> str:
+    """The failover run as one line."""
+    resume = "not all" if r["resume_s"] is None else f"{r['resume_s']:.2f} s"
+    return (f"failover {r['instances']} instances, {r['robots']} robots at {r['rate_hz']:g} Hz: one SIGKILLed with "
+            f"{r['killed_robots']} robots, {r['robots_moved']} moved, TRACKING again on the others after {resume}, "
+            f"{r['poses_lost']} scans lost, {r['false_tracking']} false TRACKING; a 4th instance joining moved "
+            f"{r['join_moved']}, leaving {r['leave_moved']}")

@@ -85,6 +85,7 @@ class Cluster:
         self.failed: FieldlocError | None = None
         self.robots: Callable[[], list[str]] = list
         self.poses: Callable[[], dict[str, tuple[float, bytes]]] = dict
+        self.owned: Callable[[], list[str]] = list
         self.on_change: Callable[[], None] = lambda: None
         self._declared: list = []
         self._wait_for_router(zconfig, connect_timeout)
@@ -102,9 +103,10 @@ class Cluster:
             time.sleep(0.05)
 
     def info(self) -> dict:
-        """The info reply: this instance's id and map, the robots it knows and the last pose of each (stamp, CDR as
-        hex)."""
-        return {"instance": self.id, "map": self.map_file, "map_digest": self.digest, "robots": self.robots(),
+        """The info reply: this instance's id and map, the live instances it sees, the robots it knows, the ones it
+        serves, and the last pose of each robot (stamp, CDR as hex)."""
+        return {"instance": self.id, "map": self.map_file, "map_digest": self.digest, "members": sorted(self.members),
+                "robots": self.robots(), "owned": self.owned(),
                 "poses": {r: [stamp, pose.hex()] for r, (stamp, pose) in self.poses().items()}}
 
     def peers(self, timeout: float = 2.0) -> list[dict]:

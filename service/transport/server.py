@@ -255,7 +255,8 @@ class Server:
         # with a cluster: the known robots, the owned ones, the kept poses and scans
         self.known: dict[str, float] = {}  # robot id -> monotonic s of its last input (any instance's robot)
         self.owned: set[str] = set()
-        self.kept_poses: dict[str, tuple[float, bytes]] = {}  # robot id -> (stamp, the last pose any instance published)
+        self.kept_poses: dict[str, tuple[float, bytes]] = {}  # robot id -> (stamp, CDR): the last pose any instance
+        # published for it, or its initial pose when that came later
         self.kept_scans: dict[str, tuple[zenoh.ZBytes, float]] = {}  # robot id -> (its newest scan, receipt time)
         self._foreign: Counter = Counter()  # robot id -> poses another instance published while this one owned it
         self._yielded: set[str] = set()  # robots left to an older instance that also claimed them (see _keep_pose)
@@ -322,6 +323,9 @@ class Server:
                 if self._stopped.is_set():
                     return
                 robot = ready.popleft()
+                if not robot.pending():  # released to another instance while it waited
+                    robot.scheduled = False
+                    continue
                 kind, payload, t_received = robot.take()
             if not robot.started:
                 robot.start()
@@ -396,6 +400,7 @@ class Server:
             self.kept_poses.update(poses)
         cluster.robots = lambda: sorted(self.known)
         cluster.poses = lambda: dict(self.kept_poses)
+        cluster.owned = lambda: sorted(self.owned)
         cluster.on_change = self._membership_changed
         self._declared.append(self.session.declare_subscriber(f"{self.prefix}/*/pose", self._keep_pose))
         cluster.join()
@@ -419,6 +424,9 @@ class Server:
         self.known[robot_id] = t_received
         if topic == "scan":
             self.kept_scans[robot_id] = (payload, t_received)
+        elif topic == "initialpose":  # a (re)start: where the robot's owner, whichever it becomes, begins
+            data = payload.to_bytes()
+            self.kept_poses[robot_id] = (peek_stamp(data) or 0.0, data)
         return robot_id in self.owned
 
     def _reassign(self) -> None:
@@ -459,8 +467,7 @@ class Server:
         stamp = peek_stamp(payload)
         sender = sample.attachment.to_bytes().decode() if sample.attachment is not None else None
         with self.lock:
-            kept = self.kept_poses.get(robot_id)
-            if stamp is not None and (kept is None or stamp >= kept[0]):
+            if stamp is not None:  # the newest to arrive: an initial pose after it starts the robot again
                 self.kept_poses[robot_id] = (stamp, payload)
             if robot_id not in self.owned or sender in (None, self.instance):
                 return

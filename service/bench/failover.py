@@ -1,0 +1,175 @@
+"""`fieldloc bench-service --failover`: a `fieldloc router` and K `fieldloc serve --cluster` instances as processes,
+robots streaming through the router as Zenoh clients. A 4th instance joins and leaves again (the robots it moves),
+then one of the K is SIGKILLed: how many robots move, how long until its robots are TRACKING again on the others,
+the scans lost, and the poses published as TRACKING more than 1 m or 5 deg off the truth."""
+
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from fieldloc.matching.errors import FieldlocError
+from fieldloc.matching.se3 import pose_error
+from fieldloc.service.transport.client import Client
+from fieldloc.service.transport.codecs import decode_json
+from fieldloc.service.transport.replay import Recorder, replay
+from fieldloc.service.transport.session import free_port, open_session, zenoh_config
+
+CLUSTER = "bench"
+
+
+class Process:
+    """A fieldloc command as a child process, its output in a log file; `wait_for(text)` until a line has it."""
+
+    def __init__(self, args: list[str]):
+        self.log = tempfile.NamedTemporaryFile("w+", prefix="fieldloc-failover-", suffix=".log", delete=False)
+        self.proc = subprocess.Popen([sys.executable, "-c", "from fieldloc.service.cli import main; main()", *args],
+                                     stdout=self.log, stderr=subprocess.STDOUT)
+
+    def wait_for(self, text: str, timeout: float = 180.0) -> str:
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            for line in Path(self.log.name).read_text().splitlines():
+                if text in line:
+                    return line
+            if self.proc.poll() is not None:
+                break
+            time.sleep(0.2)
+        raise FieldlocError("SERVICE_UNREACHABLE", f"no {text!r} from {' '.join(self.proc.args[3:])}; its log: "
+                                                   f"{self.log.name}")
+
+    def stop(self) -> int:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+        try:
+            return self.proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            return self.proc.wait()
+
+
+def start_instance(map_file: Path, endpoint: str, config_file: Path | None) -> tuple[str, Process]:
+    args = ["serve", "--map", str(map_file), "--cluster", CLUSTER, "--connect", endpoint]
+    proc = Process(args + (["--config", str(config_file)] if config_file else []))
+    line = proc.wait_for(f"cluster {CLUSTER} as instance")
+    return line.split("as instance ")[1].split()[0], proc
+
+
+def owners(session, prefix: str) -> tuple[dict[str, str], set[str]]:
+    """(robot -> instance, the members every instance sees) from the instances' info replies."""
+    out, members = {}, set()
+    for reply in session.get(f"{prefix}/cluster/{CLUSTER}/*/*", timeout=2.0):
+        if reply.ok is not None:
+            info = decode_json(reply.ok.payload.to_bytes(), "REPLY_INVALID", "cluster info")
+            out.update({r: info["instance"] for r in info["owned"]})
+            members.add(tuple(info["members"]))
+    return out, members
+
+
+def settled(session, prefix: str, live: set[str], robots: list[str], timeout: float = 30.0) -> dict[str, str]:
+    """Wait until every live instance sees exactly `live` and every robot has one of them as its owner."""
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        out, members = owners(session, prefix)
+        if members == {tuple(sorted(live))} and set(out) == set(robots) and set(out.values()) <= live:
+            return out
+        time.sleep(0.1)
+    raise FieldlocError("CLUSTER_UNSETTLED", f"cluster {CLUSTER}: instances {sorted(live)} did not agree on "
+                                             f"{len(robots)} robots within {timeout:g} s")
+
+
+def run_failover(map_file: Path, streams: list[list], T0: np.ndarray, prefix: str, config_file: Path | None,
+                 instances: int = 3, rate: float = 10.0, echo: Callable = print) -> dict:
+    """The failover run (module docstring) over `streams` (per robot: (index, points, stamp, T_gt)): 2 s in, an
+    instance joins, then leaves (SIGTERM); 2 s later the instance with the most robots is SIGKILLed; the stream goes
+    on to its end. Returns the `failover` JSON."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    router = Process(["router", "--listen", endpoint])
+    router.wait_for("listening on")
+    procs: dict[str, Process] = {}
+    names = [f"fail{k}" for k in range(len(streams))]
+    seconds = len(streams[0]) / rate
+    try:
+        for _ in range(instances):
+            iid, proc = start_instance(map_file, endpoint, config_file)
+            procs[iid] = proc
+        echo(f"failover: router on {endpoint}, {instances} instances of cluster {CLUSTER}: {', '.join(procs)}")
+        session = open_session(zenoh_config("client", connect=[endpoint]))
+        clients = [Client(endpoint, robot=n, prefix=prefix) for n in names]
+        recorders = [Recorder(c) for c in clients]
+        statuses: list[tuple[float, dict]] = []  # (monotonic s received, status) of every robot
+        for c in clients:
+            c.on_status(lambda s: statuses.append((time.monotonic(), s)))
+        for n, c, r in zip(names, clients, recorders):
+            r.start(c, n, T0, timeout=30.0)
+        live = set(procs)
+        before = settled(session, prefix, live, names)
+        threads = [threading.Thread(target=replay, args=(c, n, s, rate, r))
+                   for c, n, s, r in zip(clients, names, streams, recorders)]
+        t0 = time.monotonic()
+        for t in threads:
+            t.start()
+
+        time.sleep(2.0)
+        iid, joiner = start_instance(map_file, endpoint, config_file)  # joins (the youngest), then leaves
+        after_join = settled(session, prefix, live | {iid}, names)
+        join_moved = sum(before[r] != after_join[r] for r in names)
+        echo(f"failover: instance {iid} joined: {join_moved} of {len(names)} robots moved to it")
+        joiner.stop()
+        back = settled(session, prefix, live, names)
+        leave_moved = sum(after_join[r] != back[r] for r in names)
+
+        time.sleep(2.0)
+        if time.monotonic() - t0 > seconds - 10.0:
+            raise FieldlocError("BENCH_TOO_SHORT", f"failover: the join took until {time.monotonic() - t0:.0f} s of "
+                                                   f"the {seconds:g} s stream; give a longer --seconds")
+        counts = {i: list(back.values()).count(i) for i in live}
+        killed = max(sorted(live), key=lambda i: counts[i])
+        procs[killed].proc.send_signal(signal.SIGKILL)
+        t_kill = time.monotonic()
+        procs[killed].proc.wait()
+        live.discard(killed)
+        echo(f"failover: SIGKILL instance {killed} ({counts[killed]} robots) at {t_kill - t0:.1f} s")
+        after_kill = settled(session, prefix, live, names)
+        for t in threads:
+            t.join()
+        for n, r in zip(names, recorders):
+            r.settle({n: r.statuses[n]}, idle=3.0)
+        session.close()
+        for c in clients:
+            c.close()
+    finally:
+        for proc in procs.values():
+            proc.stop()
+        router.stop()
+
+    dead = [r for r in names if back[r] == killed]
+    resumed = {}
+    for t, s in statuses:
+        if (t > t_kill and s["robot"] in dead and s["robot"] not in resumed and s["input"] == "scan"
+                and s["state"] == "TRACKING" and s.get("instance") != killed):
+            resumed[s["robot"]] = t - t_kill
+    answers = [a for r in recorders for a in r.answers.values()]
+    lost = 0
+    for n in names:
+        sent = sorted((a for a in answers if a.robot == n and a.sent < t_kill), key=lambda a: a.stamp)
+        answered = [a.pose is not None or a.status is not None for a in sent]
+        # a scan nobody answered, with no answered scan after it (else the latest-only slot dropped it as stale)
+        lost += sum(1 for k, ok in enumerate(answered) if not ok and not any(answered[k + 1:]))
+    false_tracking = sum(1 for a in answers if a.pose is not None and a.status is not None
+                         and a.status["state"] == "TRACKING" and a.T_gt is not None
+                         and (lambda e: e[0] > 1.0 or e[1] > 5.0)(pose_error(a.T_gt, a.pose.T_map_base)))
+    return {"instances": instances, "robots": len(names), "rate_hz": rate, "seconds": seconds,
+            "robots_moved": sum(back[r] != after_kill[r] for r in names), "killed_robots": len(dead),
+            "resume_s": max(resumed.values()) if len(resumed) == len(dead) else None,
+            "resume_s_per_robot": [round(v, 3) for v in sorted(resumed.values())],
+            "poses_lost": lost, "false_tracking": false_tracking,
+            "join_moved": join_moved, "leave_moved": leave_moved,
+            "scans_sent": len(answers), "poses": sum(a.pose is not None for a in answers),
+            "unanswered_before_kill": sum(1 for a in answers if a.sent < t_kill and a.pose is None and a.status is None)}
