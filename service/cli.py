@@ -649,8 +649,10 @@ def bench_service(dataset: Optional[Path] = typer.Option(None, help="Default: $F
                                                 "--cluster` instances, 6 robots streaming: a 4th instance joins and "
                                                 "leaves, one instance is SIGKILLed (JSON `failover`)."),
                   instances: int = typer.Option(3, "--instances", min=2, help="Instances of the failover run."),
-                  failover_seconds: float = typer.Option(45.0, "--failover-seconds", min=20.0, help="Length of the "
+                  failover_seconds: float = typer.Option(60.0, "--failover-seconds", min=20.0, help="Length of the "
                                                          "failover run's stream."),
+                  failover_rate: float = typer.Option(10.0, "--failover-rate", min=0.1, help="Scans per second per "
+                                                      "robot of the failover run (2 cores hold about 1.5)."),
                   config: Optional[Path] = ConfigOption):
     """The service benchmark: `fieldloc serve` in its own process; one robot replaying the odd scans at 10 Hz
     (answers, overhead, accuracy), then 4 robots at 10 Hz over all scans (drops, latency). --viewer OUT.rrd runs
@@ -663,7 +665,7 @@ def bench_service(dataset: Optional[Path] = typer.Option(None, help="Default: $F
 
     result = run_bench_service(dataset or default_dataset(), load_config(config), config, robots, rate, seconds,
                                echo=typer.echo, viewer=viewer, failover=failover, instances=instances,
-                               failover_seconds=failover_seconds)
+                               failover_seconds=failover_seconds, failover_rate=failover_rate)
     typer.echo(format_table(result))
     _write_bench_json(json_out, result)
 

@@ -135,11 +135,12 @@ class ViewerProcess:
 def run_bench_service(dataset: Path, config: Config, config_file: Path | None = None, robots: int = 4,
                       rate: float = 10.0, seconds: float | None = None, progress: bool = True,
                       echo: Callable = print, viewer: Path | None = None, failover: bool = False,
-                      instances: int = 3, failover_robots: int = 6, failover_seconds: float = 45.0) -> dict:
+                      instances: int = 3, failover_robots: int = 6, failover_seconds: float = 60.0,
+                      failover_rate: float = 10.0) -> dict:
     """Both runs; returns the benchmark JSON (SPEC shape, plus a few extra keys). With `viewer` (an .rrd path) a
     `fieldloc view` records the service throughout (its debug keys on) and the JSON gains `viewer`. With
-    `failover`, then `instances` instances of a cluster and `failover_robots` robots for `failover_seconds`
-    (bench/failover.py), and the JSON gains `failover`."""
+    `failover`, then `instances` instances of a cluster and `failover_robots` robots at `failover_rate` Hz for
+    `failover_seconds` (bench/failover.py), and the JSON gains `failover`."""
     if viewer is not None and not config.service.debug:  # the view's keys on, everything else as configured
         config = config.model_copy(update={"service": config.service.model_copy(update={"debug": True})})
         debug = tempfile.NamedTemporaryFile("w", prefix="fieldloc-view-", suffix=".yaml", delete=False)
@@ -196,10 +197,11 @@ def run_bench_service(dataset: Path, config: Config, config_file: Path | None = 
         os.unlink(service.log.name)
     result = {"single": single, "multi": multi, "memory_mb": rss, "memory_pss_mb": pss, "service_exit_code": code}
     if failover:
-        order = back_and_forth(len(ds), int(round(failover_seconds * rate)))
-        streams = [[(i, points[i], 1000.0 * (k + 1) + j / rate, ds.poses[i]) for j, i in enumerate(order)]
+        order = back_and_forth(len(ds), int(round(failover_seconds * failover_rate)))
+        streams = [[(i, points[i], 1000.0 * (k + 1) + j / failover_rate, ds.poses[i]) for j, i in enumerate(order)]
                    for k in range(failover_robots)]
-        result["failover"] = run_failover(map_file, streams, ds.poses[0], prefix, config_file, instances, rate, echo)
+        result["failover"] = run_failover(map_file, streams, ds.poses[0], prefix, config_file, instances,
+                                          failover_rate, echo)
     return result if drawn is None else result | {"viewer": drawn}
 
 
