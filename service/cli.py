@@ -649,8 +649,8 @@ def bench_service(dataset: Optional[Path] = typer.Option(None, help="Default: $F
                                                 "--cluster` instances, 6 robots streaming: a 4th instance joins and "
                                                 "leaves, one instance is SIGKILLed (JSON `failover`)."),
                   instances: int = typer.Option(3, "--instances", min=2, help="Instances of the failover run."),
-                  failover_seconds: float = typer.Option(60.0, "--failover-seconds", min=20.0, help="Length of the "
-                                                         "failover run's stream."),
+                  failover_seconds: float = typer.Option(10.0, "--failover-seconds", min=3.0, help="Seconds the "
+                                                         "failover run's robots stream on after the kill."),
                   failover_rate: float = typer.Option(10.0, "--failover-rate", min=0.1, help="Scans per second per "
                                                       "robot of the failover run (2 cores hold about 1.5)."),
                   config: Optional[Path] = ConfigOption):

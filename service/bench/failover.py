@@ -10,7 +10,7 @@ import tempfile
 import threading
 import time
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Iterable
 
 import numpy as np
 
@@ -84,17 +84,24 @@ def settled(session, prefix: str, live: set[str], robots: list[str], timeout: fl
                                              f"{len(robots)} robots within {timeout:g} s")
 
 
-def run_failover(map_file: Path, streams: list[list], T0: np.ndarray, prefix: str, config_file: Path | None,
-                 instances: int = 3, rate: float = 10.0, echo: Callable = print) -> dict:
-    """The failover run (module docstring) over `streams` (per robot: (index, points, stamp, T_gt)): 2 s in, an
-    instance joins, then leaves (SIGTERM); 2 s later the instance with the most robots is SIGKILLed; the stream goes
-    on to its end. Returns the `failover` JSON."""
+def _until(stop: threading.Event, items: Iterable):
+    for item in items:
+        if stop.is_set():
+            return
+        yield item
+
+
+def run_failover(map_file: Path, streams: list[Iterable], T0: np.ndarray, prefix: str, config_file: Path | None,
+                 instances: int = 3, rate: float = 10.0, echo: Callable = print, stream_on: float = 10.0) -> dict:
+    """The failover run (module docstring) over `streams` (per robot, endless: (index, points, stamp, T_gt)): 2 s
+    in, an instance joins, then leaves (SIGTERM); 2 s later the instance with the most robots is SIGKILLed; the
+    robots stream on for `stream_on` s after the others agree on the new owners. Returns the `failover` JSON."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     router = Process(["router", "--listen", endpoint])
     router.wait_for("listening on")
     procs: dict[str, Process] = {}
     names = [f"fail{k}" for k in range(len(streams))]
-    seconds = len(streams[0]) / rate
+    stop = threading.Event()
     try:
         for _ in range(instances):
             iid, proc = start_instance(map_file, endpoint, config_file)
@@ -110,7 +117,7 @@ def run_failover(map_file: Path, streams: list[list], T0: np.ndarray, prefix: st
             r.start(c, n, T0, timeout=30.0)
         live = set(procs)
         before = settled(session, prefix, live, names)
-        threads = [threading.Thread(target=replay, args=(c, n, s, rate, r))
+        threads = [threading.Thread(target=replay, args=(c, n, _until(stop, s), rate, r))
                    for c, n, s, r in zip(clients, names, streams, recorders)]
         t0 = time.monotonic()
         for t in threads:
@@ -126,9 +133,6 @@ def run_failover(map_file: Path, streams: list[list], T0: np.ndarray, prefix: st
         leave_moved = sum(after_join[r] != back[r] for r in names)
 
         time.sleep(2.0)
-        if time.monotonic() - t0 > seconds - 10.0:
-            raise FieldlocError("BENCH_TOO_SHORT", f"failover: the join took until {time.monotonic() - t0:.0f} s of "
-                                                   f"the {seconds:g} s stream; give a longer --seconds")
         counts = {i: list(back.values()).count(i) for i in live}
         killed = max(sorted(live), key=lambda i: counts[i])
         procs[killed].proc.send_signal(signal.SIGKILL)
@@ -137,14 +141,18 @@ def run_failover(map_file: Path, streams: list[list], T0: np.ndarray, prefix: st
         live.discard(killed)
         echo(f"failover: SIGKILL instance {killed} ({counts[killed]} robots) at {t_kill - t0:.1f} s")
         after_kill = settled(session, prefix, live, names)
+        time.sleep(stream_on)
+        stop.set()
         for t in threads:
             t.join()
+        seconds = time.monotonic() - t0
         for n, r in zip(names, recorders):
             r.settle({n: r.statuses[n]}, idle=3.0)
         session.close()
         for c in clients:
             c.close()
     finally:
+        stop.set()
         for proc in procs.values():
             proc.stop()
         router.stop()
@@ -165,7 +173,7 @@ def run_failover(map_file: Path, streams: list[list], T0: np.ndarray, prefix: st
     false_tracking = sum(1 for a in answers if a.pose is not None and a.status is not None
                          and a.status["state"] == "TRACKING" and a.T_gt is not None
                          and (lambda e: e[0] > 1.0 or e[1] > 5.0)(pose_error(a.T_gt, a.pose.T_map_base)))
-    return {"instances": instances, "robots": len(names), "rate_hz": rate, "seconds": seconds,
+    return {"instances": instances, "robots": len(names), "rate_hz": rate, "seconds": round(seconds, 1),
             "robots_moved": sum(back[r] != after_kill[r] for r in names), "killed_robots": len(dead),
             "resume_s": max(resumed.values()) if len(resumed) == len(dead) else None,
             "resume_s_per_robot": [round(v, 3) for v in sorted(resumed.values())],

@@ -203,7 +203,20 @@ def _service_section(result: dict) -> list[str]:
             f"{m.get('answered', '-')} | {m['dropped']} ({_pct(m['drop_rate'])}) | {m['latency_p50_ms']:.0f} / "
             f"{m['latency_p99_ms']:.0f} ms | - | - |", "",
             "Latency is the client's send-to-pose time on the same machine; overhead is latency minus the Localizer "
-            "step the service measured ([service.md](service.md)).", ""]
+            "step the service measured ([service.md](service.md)).", ""] + _failover_lines(result.get("failover"))
+
+
+def _failover_lines(f: dict | None) -> list[str]:
+    """The `--failover` run, when the JSON has one."""
+    if f is None:
+        return []
+    resume = "not all of them" if f["resume_s"] is None else f"{f['resume_s']:.2f} s"
+    return [f"Failover (`--failover`): {f['instances']} `serve --cluster` instances behind a router, {f['robots']} "
+            f"robots at {f['rate_hz']:g} Hz; the instance SIGKILLed held {f['killed_robots']} robots, "
+            f"{f['robots_moved']} robots moved, its robots were TRACKING again on the others after {resume}; "
+            f"{f['poses_lost']} scans lost, {f['false_tracking']} poses published as TRACKING more than 1 m or 5 deg "
+            f"off; a 4th instance joining moved {f['join_moved']} robots, leaving again {f['leave_moved']} "
+            "([service.md](service.md#many-instances)).", ""]
 
 
 def _global_section(results: list[dict]) -> list[str]:

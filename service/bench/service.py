@@ -3,6 +3,7 @@ odd scans of kitti00-keyframes as one robot at 10 Hz against the map of the even
 each replaying all scans in order (SPEC.md; `seconds` longer drives them back again). Latency is send to pose
 received, on this machine's monotonic clock."""
 
+import itertools
 import os
 import re
 import signal
@@ -11,7 +12,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Iterator
 
 import numpy as np
 from tqdm import tqdm
@@ -101,6 +102,14 @@ def back_and_forth(n: int, count: int) -> list[int]:
     return [k % period if k % period < n else period - k % period for k in range(count)]
 
 
+def endless(ds, points: list, k: int, rate: float) -> Iterator[tuple[int, np.ndarray, float, np.ndarray]]:
+    """Robot k's scans without end, in order and back (as back_and_forth), stamps 1000 (k + 1) + j / rate s."""
+    period = max(1, 2 * (len(ds) - 1))
+    for j in itertools.count():
+        i = j % period if j % period < len(ds) else period - j % period
+        yield i, points[i], 1000.0 * (k + 1) + j / rate, ds.poses[i]
+
+
 class ViewerProcess:
     """`fieldloc view --connect ENDPOINT --save OUT.rrd` attached to the service for the benchmark's runs."""
 
@@ -135,12 +144,12 @@ class ViewerProcess:
 def run_bench_service(dataset: Path, config: Config, config_file: Path | None = None, robots: int = 4,
                       rate: float = 10.0, seconds: float | None = None, progress: bool = True,
                       echo: Callable = print, viewer: Path | None = None, failover: bool = False,
-                      instances: int = 3, failover_robots: int = 6, failover_seconds: float = 60.0,
+                      instances: int = 3, failover_robots: int = 6, failover_seconds: float = 10.0,
                       failover_rate: float = 10.0) -> dict:
     """Both runs; returns the benchmark JSON (SPEC shape, plus a few extra keys). With `viewer` (an .rrd path) a
     `fieldloc view` records the service throughout (its debug keys on) and the JSON gains `viewer`. With
-    `failover`, then `instances` instances of a cluster and `failover_robots` robots at `failover_rate` Hz for
-    `failover_seconds` (bench/failover.py), and the JSON gains `failover`."""
+    `failover`, then `instances` instances of a cluster and `failover_robots` robots at `failover_rate` Hz, on
+    for `failover_seconds` after the kill (bench/failover.py), and the JSON gains `failover`."""
     if viewer is not None and not config.service.debug:  # the view's keys on, everything else as configured
         config = config.model_copy(update={"service": config.service.model_copy(update={"debug": True})})
         debug = tempfile.NamedTemporaryFile("w", prefix="fieldloc-view-", suffix=".yaml", delete=False)
@@ -197,11 +206,9 @@ def run_bench_service(dataset: Path, config: Config, config_file: Path | None = 
         os.unlink(service.log.name)
     result = {"single": single, "multi": multi, "memory_mb": rss, "memory_pss_mb": pss, "service_exit_code": code}
     if failover:
-        order = back_and_forth(len(ds), int(round(failover_seconds * failover_rate)))
-        streams = [[(i, points[i], 1000.0 * (k + 1) + j / failover_rate, ds.poses[i]) for j, i in enumerate(order)]
-                   for k in range(failover_robots)]
+        streams = [endless(ds, points, k, failover_rate) for k in range(failover_robots)]
         result["failover"] = run_failover(map_file, streams, ds.poses[0], prefix, config_file, instances,
-                                          failover_rate, echo)
+                                          failover_rate, echo, failover_seconds)
     return result if drawn is None else result | {"viewer": drawn}
 
 

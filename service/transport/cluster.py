@@ -156,7 +156,7 @@ class Cluster:
             return
         if digest != self.digest:
             if sample.kind == zenoh.SampleKind.PUT:
-                self._other_map(instance)
+                self._other_map(instance, digest)
             return
         if sample.kind == zenoh.SampleKind.PUT:
             self.members.add(instance)
@@ -166,14 +166,14 @@ class Cluster:
             log.info("cluster %s: instance %s left (%d live)", self.name, instance, len(self.members))
         self.on_change()
 
-    def _other_map(self, instance: str) -> None:
-        """An instance with another map: left out; the younger of the two fails (its info names both maps)."""
+    def _other_map(self, instance: str, digest: str) -> None:
+        """An instance with another map (two started at once, past each other's check): left out; the younger of
+        the two fails. No query here, in a Zenoh callback: the token names the other map by its digest."""
         if instance > self.id:
-            log.warning("cluster %s: instance %s serves another map; it is left out", self.name, instance)
+            log.warning("cluster %s: instance %s serves another map (sha256 %s); it is left out", self.name,
+                        instance, digest)
             return
-        other = next((p for p in self.peers() if p["instance"] == instance), None)
-        self.failed = self._mismatch(other or {"instance": instance, "map": "another map",
-                                               "map_digest": "unknown"})
+        self.failed = self._mismatch({"instance": instance, "map": "a map", "map_digest": digest})
         log.error("%s", self.failed)
         self.on_change()
 
