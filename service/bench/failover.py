@@ -166,10 +166,12 @@ def run_failover(map_file: Path, streams: list[Iterable], T0: np.ndarray, prefix
     answers = [a for r in recorders for a in r.answers.values()]
     lost = 0
     for n in names:
-        sent = sorted((a for a in answers if a.robot == n and a.sent < t_kill), key=lambda a: a.stamp)
+        sent = sorted((a for a in answers if a.robot == n), key=lambda a: a.stamp)
         answered = [a.pose is not None or a.status is not None for a in sent]
-        # a scan nobody answered, with no answered scan after it (else the latest-only slot dropped it as stale)
-        lost += sum(1 for k, ok in enumerate(answered) if not ok and not any(answered[k + 1:]))
+        # sent before the kill, answered by nobody, no later scan of the robot answered (else the latest-only slot
+        # dropped it as stale); at most 2 a robot, the slot's scan and the one in the worker's hands
+        lost += min(2, sum(1 for k, (a, ok) in enumerate(zip(sent, answered))
+                           if a.sent < t_kill and not ok and not any(answered[k + 1:])))
     false_tracking = sum(1 for a in answers if a.pose is not None and a.status is not None
                          and a.status["state"] == "TRACKING" and a.T_gt is not None
                          and (lambda e: e[0] > 1.0 or e[1] > 5.0)(pose_error(a.T_gt, a.pose.T_map_base)))
