@@ -85,3 +85,23 @@ def test_two_runs_of_the_same_bench_and_a_readme_without_its_block_are_refused(t
         build([tmp_path / "a.json", tmp_path / "a.json"])
     with pytest.raises(FieldlocError, match="no '<!-- results"):
         replace_readme_block("no block here", "x")
+
+
+def test_a_failover_run_is_shown_with_the_service(tmp_path):
+    run = {"scans_sent": 100, "answered": 93, "dropped": 7, "latency_p50_ms": 50.0, "latency_p99_ms": 300.0,
+           "overhead_median_ms": 5.0, "ate_rmse_m": 0.066}
+    multi = {"robots": 4, "rate_hz": 10.0, "seconds": 20.0, "scans_sent": 800, "answered": 464, "dropped": 336,
+             "drop_rate": 0.42, "latency_p50_ms": 124.0, "latency_p99_ms": 478.0}
+    failover = {"instances": 3, "robots": 6, "rate_hz": 1.5, "killed_robots": 2, "robots_moved": 3,
+                "resume_s": 2.425, "poses_lost": 0, "false_tracking": 0, "join_moved": 1, "leave_moved": 1}
+    result = {"command": "fieldloc bench-service --failover", "machine": MACHINE, "single": run, "multi": multi,
+              "failover": failover}
+    (tmp_path / "s.json").write_text(json.dumps(result))
+    document, _ = build([tmp_path / "s.json"])
+    assert ("Failover (`--failover`): 3 `serve --cluster` instances behind a router, 6 robots at 1.5 Hz; the "
+            "instance SIGKILLed held 2 robots, 3 robots moved, its robots were TRACKING again on the others after "
+            "2.42 s; 0 scans lost, 0 poses published as TRACKING more than 1 m or 5 deg off; robots moved by a 4th "
+            "instance joining: 1, by it leaving again: 1") in document
+    del result["failover"]
+    (tmp_path / "s.json").write_text(json.dumps(result))
+    assert "Failover" not in build([tmp_path / "s.json"])[0]

@@ -215,8 +215,8 @@ def _failover_lines(f: dict | None) -> list[str]:
             f"robots at {f['rate_hz']:g} Hz; the instance SIGKILLed held {f['killed_robots']} robots, "
             f"{f['robots_moved']} robots moved, its robots were TRACKING again on the others after {resume}; "
             f"{f['poses_lost']} scans lost, {f['false_tracking']} poses published as TRACKING more than 1 m or 5 deg "
-            f"off; a 4th instance joining moved {f['join_moved']} robots, leaving again {f['leave_moved']} "
-            "([service.md](service.md#many-instances)).", ""]
+            f"off; robots moved by a 4th instance joining: {f['join_moved']}, by it leaving again: "
+            f"{f['leave_moved']} ([service.md](service.md#many-instances)).", ""]
 
 
 def _global_section(results: list[dict]) -> list[str]:
