@@ -40,13 +40,14 @@ def _check_parses(line: str) -> str:
 
 
 def _commands(text: str) -> list[str]:
-    """Every `fieldloc ...` in inline code or at the start of a code block's line (split at && and |)."""
+    """Every `fieldloc ...` in inline code or at the start of a code block's line (split at &&, | and a
+    background &)."""
     import re
 
     found = re.findall(r"`((?:\.venv/bin/)?fieldloc(?: [^`]*)?)`", text)
     for block in re.findall(r"```(?:sh)?\n(.*?)```", text, flags=re.S):
         found += [line for line in block.splitlines() if "fieldloc " in line]
-    return [part.strip() for line in found for part in re.split(r"&&|\s\|\s", line)
+    return [part.strip() for line in found for part in re.split(r"&&|\s\|\s|\s&(?:\s|$)", line)
             if re.match(r"\s*(\.venv/bin/)?fieldloc\b", part.strip())]
 
 
