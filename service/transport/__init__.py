@@ -1,1 +1,2 @@
-"""The transport: wire codecs, the Zenoh session, the server and its tracker processes, the client, replay."""
+"""The transport: wire codecs, the Zenoh session, the server and its tracker processes, the cluster of
+instances, the client, replay."""
