@@ -117,7 +117,7 @@ class Cluster:
 
     def check(self) -> tuple[list[str], dict[str, tuple[float, bytes]]]:
         """Before serving: CLUSTER_MAP_MISMATCH if an instance of this cluster serves another map; else the robot ids
-        the instances know and the newest pose of each they kept; the live instances with this map are `members`."""
+        the instances know and the newest pose of each they kept."""
         peers = self.peers()
         for p in peers:
             if p["map_digest"] != self.digest:
@@ -127,7 +127,6 @@ class Cluster:
             for r, (stamp, pose) in p["poses"].items():
                 if r not in poses or stamp > poses[r][0]:
                     poses[r] = (stamp, bytes.fromhex(pose))
-        self.members |= {p["instance"] for p in peers}
         return sorted({r for p in peers for r in p["robots"]}), poses
 
     def _mismatch(self, other: dict) -> FieldlocError:
@@ -136,11 +135,15 @@ class Cluster:
                                                      f"{self.map_file} (sha256 {self.digest})")
 
     def join(self) -> None:
-        """Declare the token and the info queryable, watch the other tokens (the present ones first)."""
+        """Declare the token and the info queryable, watch the other tokens, and take the live ones now (a query of
+        the tokens, so the first assignment already counts them; the subscriber's history brings them too)."""
         self._declared = [self.session.declare_queryable(self.key, self._reply_info),
                           self.session.liveliness().declare_token(self.key)]
         self._declared.append(self.session.liveliness().declare_subscriber(f"{self.base}/*/*", self._on_token,
                                                                            history=True))
+        for reply in self.session.liveliness().get(f"{self.base}/*/*", timeout=2.0):
+            if reply.ok is not None and str(reply.ok.key_expr).endswith(f"/{self.digest}"):
+                self.members.add(str(reply.ok.key_expr).split("/")[-2])
 
     def leave(self) -> None:
         for d in reversed(self._declared):
