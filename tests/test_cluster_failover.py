@@ -118,15 +118,16 @@ def test_an_instance_killed_its_robots_resume_on_the_others(site, sim_street):
             for i, p in ids.items():
                 print(i, "".join(p.lines))
             raise
-        owner = {r: next(s["instance"] for _, s in statuses[r] if s["input"] == "initialpose") for r in ROBOTS}
-        assert set(owner.values()) <= set(ids) and max(list(owner.values()).count(i) for i in ids) <= 2
-        truth, killed, t_kill = {}, None, None
+        truth, killed, t_kill, owner = {}, None, None, {}
         for k, i in enumerate(range(1, 40)):
             stamp = 1.0 + 0.3 * k
             truth[round(stamp, 6)] = ds.poses[i]
             for r in ROBOTS:
                 client.publish_scan(ds.scan(i), stamp, robot=r)
-            if k == 6:  # SIGKILL the instance with the most robots
+            if k == 6:  # the robots have settled (each arrival may move others): SIGKILL the busiest instance
+                owner = {r: statuses[r][-1][1]["instance"] for r in ROBOTS}
+                assert set(owner.values()) <= set(ids) and max(list(owner.values()).count(i) for i in ids) <= 2
+                assert all(len({s["instance"] for _, s in statuses[r][-3:]}) == 1 for r in ROBOTS), statuses
                 killed = max(ids, key=lambda i: list(owner.values()).count(i))
                 ids[killed].proc.send_signal(signal.SIGKILL)
                 t_kill = time.monotonic()
