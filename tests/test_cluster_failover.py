@@ -113,7 +113,8 @@ def test_an_instance_killed_its_robots_resume_on_the_others(site, sim_street):
         for r in ROBOTS:
             client.set_initial_pose(ds.poses[0], robot=r)
         try:
-            wait_for(lambda: all(any(s["input"] == "initialpose" for _, s in statuses[r]) for r in ROBOTS))
+            # answered by its instance, or, when the next robot's arrival moved it first, resumed from it by another
+            wait_for(lambda: all(any(s["input"] in ("initialpose", "resume") for _, s in statuses[r]) for r in ROBOTS))
         except AssertionError:
             for i, p in ids.items():
                 print(i, "".join(p.lines))
@@ -140,7 +141,7 @@ def test_an_instance_killed_its_robots_resume_on_the_others(site, sim_street):
         assert {s["instance"] for _, s in after} - {killed} and len({s["instance"] for _, s in after}) == 1, r
         assert after[-1][1]["state"] == "TRACKING", (r, after[-1])
     for r in moved:
-        resumed = [(t, s) for t, s in statuses[r] if s["input"] == "resume"]
+        resumed = [(t, s) for t, s in statuses[r] if s["input"] == "resume" and t > t_kill]
         assert resumed and resumed[0][1]["instance"] != killed and resumed[0][1]["reason"] == "resumed"
         back = next(t for t, s in statuses[r] if t > resumed[0][0] and s["state"] == "TRACKING" and s["input"] == "scan")
         assert back - t_kill < 5.0, back - t_kill
