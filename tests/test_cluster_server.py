@@ -6,7 +6,6 @@ import json
 import time
 from contextlib import contextmanager
 
-import zenoh
 from test_service import wait_for
 
 from fieldloc.matching.config import Config

@@ -172,9 +172,9 @@ def run_failover(map_file: Path, streams: list[Iterable], T0: np.ndarray, prefix
         # dropped it as stale); at most 2 a robot, the slot's scan and the one in the worker's hands
         lost += min(2, sum(1 for k, (a, ok) in enumerate(zip(sent, answered))
                            if a.sent < t_kill and not ok and not any(answered[k + 1:])))
-    false_tracking = sum(1 for a in answers if a.pose is not None and a.status is not None
-                         and a.status["state"] == "TRACKING" and a.T_gt is not None
-                         and (lambda e: e[0] > 1.0 or e[1] > 5.0)(pose_error(a.T_gt, a.pose.T_map_base)))
+    errors = [pose_error(a.T_gt, a.pose.T_map_base) for a in answers if a.pose is not None and a.status is not None
+              and a.status["state"] == "TRACKING" and a.T_gt is not None]
+    false_tracking = sum(1 for meters, degrees in errors if meters > 1.0 or degrees > 5.0)
     return {"instances": instances, "robots": len(names), "rate_hz": rate, "seconds": round(seconds, 1),
             "robots_moved": sum(back[r] != after_kill[r] for r in names), "killed_robots": len(dead),
             "resume_s": max(resumed.values()) if len(resumed) == len(dead) else None,
