@@ -198,5 +198,7 @@ service:
   state_dir: null         # folder for each robot's trajectory log (<robot>.tum) and checkpoint (<robot>.checkpoint.json); null off
   state_sync: 0.5         # s between fsyncs of the trajectory logs and rewrites of the checkpoints (each line is flushed first)
   resume_max_age: 60.0    # s: at start-up (or when a stale robot comes back) a checkpoint at most this old resumes its track
+  cluster_connect_timeout: 5.0  # s for `serve --cluster` to reach a Zenoh router, else CLUSTER_UNREACHABLE
+  cluster_robot_timeout: 10.0   # s without input after which a cluster's instances forget a robot (rebalancing)
 robot:
   T_base_lidar: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]  # x y z (m) roll pitch yaw (deg) of the lidar in the base frame

@@ -299,6 +299,8 @@ class ServiceConfig(_Section):
     state_dir: str | None = None  # folder of the trajectory logs and checkpoints (service/transport/journal.py); None off
     state_sync: float = Field(0.5, gt=0.0)  # s between fsyncs of the logs and rewrites of the checkpoints
     resume_max_age: float = Field(60.0, ge=0.0)  # s: a checkpoint at most this old resumes its robot's track
+    cluster_connect_timeout: float = Field(5.0, gt=0.0)  # s for `serve --cluster` to reach a router
+    cluster_robot_timeout: float = Field(10.0, gt=0.0)  # s without input after which a cluster forgets a robot
 
 
 class RobotConfig(_Section):

@@ -437,16 +437,25 @@ ZenohConfigOption = typer.Option(None, "--zenoh-config", help="Zenoh JSON5 confi
 def serve(map_file: Path = typer.Option(..., "--map", help="Prior map (.pcd/.ply/.laz); its field is cached."),
           mode: Optional[str] = typer.Option(None, help="Zenoh mode: peer (default), router (a site's router) or client."),
           listen: list[str] = ListenOption, connect: list[str] = ConnectOption,
-          zenoh_config_file: Optional[Path] = ZenohConfigOption, config: Optional[Path] = ConfigOption):
+          zenoh_config_file: Optional[Path] = ZenohConfigOption,
+          cluster: Optional[str] = typer.Option(None, "--cluster", metavar="NAME", help="Be one instance of cluster "
+                                                "NAME behind the site's routers (--connect; default mode client): "
+                                                "the live instances split the robots, and take over a dead one's."),
+          config: Optional[Path] = ConfigOption):
     """Serve localisation to any number of robots over Zenoh until SIGINT/SIGTERM (default: a peer on
-    tcp/127.0.0.1:7447, multicast scouting off).
+    tcp/127.0.0.1:7447, multicast scouting off). With --cluster NAME, many instances serve one site's robots
+    together (docs/service.md).
 
     Example: fieldloc serve --map map.pcd --mode router --listen tcp/0.0.0.0:7447
+    Example: fieldloc serve --map map.pcd --cluster site --connect tcp/router:7447
     """
     from fieldloc.service.transport.server import serve as run_serve
     from fieldloc.service.transport.session import zenoh_config
 
-    run_serve(map_file, load_config(config), zenoh_config(mode, listen, connect, zenoh_config_file), typer.echo)
+    if cluster is not None and mode is None and zenoh_config_file is None:
+        mode = "client"  # through the site's routers; an instance does not listen itself
+    zconfig = zenoh_config(mode, listen, connect, zenoh_config_file)
+    run_serve(map_file, load_config(config), zconfig, typer.echo, cluster)
 
 
 @app.command()
@@ -671,10 +680,18 @@ def bench_service(dataset: Optional[Path] = typer.Option(None, help="Default: $F
                                                   "--spacing 1 --speed 10, made once into FIELDLOC_CACHE)."),
                   capacity: bool = typer.Option(False, "--capacity", help="Also find the most robots each stream "
                                                 "holds at --rate (<= 5% dropped, p99 <= 150 ms), from 1 up."),
+                  failover: bool = typer.Option(False, "--failover", help="Then a router and --instances `serve "
+                                                "--cluster` instances, 6 robots streaming: a 4th instance joins and "
+                                                "leaves, one instance is SIGKILLed (JSON `failover`)."),
+                  instances: int = typer.Option(3, "--instances", min=2, help="Instances of the failover run."),
+                  failover_seconds: float = typer.Option(10.0, "--failover-seconds", min=3.0, help="Seconds the "
+                                                         "failover run's robots stream on after the kill."),
+                  failover_rate: float = typer.Option(10.0, "--failover-rate", min=0.1, help="Scans per second per "
+                                                      "robot of the failover run (2 cores hold about 1.5)."),
                   config: Optional[Path] = ConfigOption):
     """The service benchmark: `fieldloc serve` in its own process; one robot replaying the odd scans at 10 Hz
     (answers, overhead, accuracy), then 4 robots at 10 Hz over all scans (drops, latency). --viewer OUT.rrd runs
-    it with a viewer attached.
+    it with a viewer attached. --failover adds the cluster's failover run.
 
     Example: fieldloc bench-service --json bench-service.json
     Example: fieldloc bench-service --stream simulated --robots 8 --capacity --json bench-service.json
@@ -682,7 +699,8 @@ def bench_service(dataset: Optional[Path] = typer.Option(None, help="Default: $F
     from fieldloc.service.bench.service import default_dataset, format_table, run_bench_service
 
     result = run_bench_service(dataset or default_dataset(), load_config(config), config, robots, rate, seconds,
-                               echo=typer.echo, viewer=viewer, stream=stream, capacity=capacity)
+                               echo=typer.echo, viewer=viewer, stream=stream, capacity=capacity, failover=failover,
+                               instances=instances, failover_seconds=failover_seconds, failover_rate=failover_rate)
     typer.echo(format_table(result))
     _write_bench_json(json_out, result)
 

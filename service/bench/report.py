@@ -205,7 +205,8 @@ def _service_section(result: dict) -> list[str]:
             f"{m.get('answered', '-')} | {m['dropped']} ({_pct(m['drop_rate'])}) | {m['latency_p50_ms']:.0f} / "
             f"{m['latency_p99_ms']:.0f} ms | - | - |", "",
             "Latency is the client's send-to-pose time on the same machine; overhead is latency minus the Localizer "
-            "step the service measured ([service.md](service.md)).", ""] + _capacity_lines(result)
+            "step the service measured ([service.md](service.md)).", ""] + _capacity_lines(result) \
+        + _failover_lines(result.get("failover"))
 
 
 def _capacity_lines(result: dict) -> list[str]:
@@ -219,6 +220,19 @@ def _capacity_lines(result: dict) -> list[str]:
         lines.append(f"| {r['stream']} | {r['robots']} | {_pct(r['drop_rate'])} | {_num(r['latency_p50_ms'], '.0f')} / "
                      f"{_num(r['latency_p99_ms'], '.0f')} ms | {_num(r['step_median_ms'], '.1f', unit=' ms')} |")
     return lines + [""]
+
+
+def _failover_lines(f: dict | None) -> list[str]:
+    """The `--failover` run, when the JSON has one."""
+    if f is None:
+        return []
+    resume = "not all of them" if f["resume_s"] is None else f"{f['resume_s']:.2f} s"
+    return [f"Failover (`--failover`): {f['instances']} `serve --cluster` instances behind a router, {f['robots']} "
+            f"robots at {f['rate_hz']:g} Hz; the instance SIGKILLed held {f['killed_robots']} robots, "
+            f"{f['robots_moved']} robots moved, its robots were TRACKING again on the others after {resume}; "
+            f"{f['poses_lost']} scans lost, {f['false_tracking']} poses published as TRACKING more than 1 m or 5 deg "
+            f"off; robots moved by a 4th instance joining: {f['join_moved']}, by it leaving again: "
+            f"{f['leave_moved']} ([service.md](service.md#many-instances)).", ""]
 
 
 def _global_section(results: list[dict]) -> list[str]:

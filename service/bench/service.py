@@ -5,6 +5,7 @@ stream: two to four sweeps of motion a scan) or of the simulated 10 Hz stream; `
 stream holds. Latency is send to pose received, on this machine's monotonic clock."""
 
 import hashlib
+import itertools
 import json
 import os
 import re
@@ -14,7 +15,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Iterator
 
 import numpy as np
 from tqdm import tqdm
@@ -22,6 +23,7 @@ from tqdm import tqdm
 from fieldloc.matching.config import Config, config_to_yaml
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.fieldcache import cache_dir, load_field
+from fieldloc.service.bench.failover import run_failover
 from fieldloc.service.datasets.kitti import even_scans_map, open_dataset
 from fieldloc.service.transport.client import Client
 from fieldloc.service.transport.replay import Recorder, replay_robots, summarize
@@ -118,6 +120,14 @@ def back_and_forth(n: int, count: int) -> list[int]:
     any length from one recording, driven in reverse on the way back."""
     period = max(1, 2 * (n - 1))
     return [k % period if k % period < n else period - k % period for k in range(count)]
+
+
+def endless(ds, points: list, k: int, rate: float) -> Iterator[tuple[int, np.ndarray, float, np.ndarray]]:
+    """Robot k's scans without end, in order and back (as back_and_forth), stamps 1000 (k + 1) + j / rate s."""
+    period = max(1, 2 * (len(ds) - 1))
+    for j in itertools.count():
+        i = j % period if j % period < len(ds) else period - j % period
+        yield i, points[i], 1000.0 * (k + 1) + j / rate, ds.poses[i]
 
 
 class ViewerProcess:
@@ -248,12 +258,16 @@ def capacity_search(run: Callable[[int], dict], limit: int) -> tuple[int, list[d
 def run_bench_service(dataset: Path, config: Config, config_file: Path | None = None, robots: int = 4,
                       rate: float = 10.0, seconds: float | None = None, progress: bool = True,
                       echo: Callable = print, viewer: Path | None = None, stream: str = "keyframes",
-                      capacity: bool = False) -> dict:
+                      capacity: bool = False, failover: bool = False, instances: int = 3, failover_robots: int = 6,
+                      failover_seconds: float = 10.0, failover_rate: float = 10.0) -> dict:
     """The runs; returns the benchmark JSON (SPEC shape, plus a few extra keys). `single` always replays the odd key
     frames; `multi` streams `stream` ("keyframes": `dataset`, or "simulated": the 10 Hz simulated stream of as
     many scans as the key frames, or rate x seconds). With `capacity`, `capacity` {"keyframes": N, "simulated":
-    N} (`capacity_search`, up to service.max_robots robots a service) and `capacity_runs`. With `viewer` (an .rrd path) a `fieldloc
-    view` records the key frames' service throughout (its debug keys on) and the JSON gains `viewer`."""
+    N} (`capacity_search`, up to service.max_robots robots a service) and `capacity_runs`. With `viewer` (an .rrd
+    path) a `fieldloc view` records the key frames' service throughout (its debug keys on) and the JSON gains
+    `viewer`. With `failover`, then `instances` instances of a cluster and `failover_robots` robots at
+    `failover_rate` Hz on the key frames, on for `failover_seconds` after the kill (bench/failover.py), and the
+    JSON gains `failover`."""
     if stream not in STREAMS:
         raise FieldlocError("BENCH_INVALID", f"--stream {stream}: expected one of {', '.join(STREAMS)}")
     if viewer is not None and not config.service.debug:  # the view's keys on, everything else as configured
@@ -296,6 +310,11 @@ def run_bench_service(dataset: Path, config: Config, config_file: Path | None = 
         for name, st in streams.items():
             codes[name] = st.stop(echo)
     result["service_exit_code"] = max(codes.values(), key=abs)
+    if failover:
+        ds, points = keyframes.ds, keyframes.points
+        robots_streams = [endless(ds, points, k, failover_rate) for k in range(failover_robots)]
+        result["failover"] = run_failover(keyframes.service.map_file, robots_streams, ds.poses[0], keyframes.prefix,
+                                          config_file, instances, failover_rate, echo, failover_seconds)
     return result if drawn is None else result | {"viewer": drawn}
 
 
@@ -320,4 +339,14 @@ def format_table(result: dict) -> str:
         + [f"capacity at {m['rate_hz']:g} Hz (<= 5% dropped, p99 <= 150 ms): "
            + ", ".join(f"{k} {v} robots" for k, v in result.get("capacity", {}).items())] * ("capacity" in result)
         + [f"  {r['stream']:<9} {r['robots']:>2} robots: {r['drop_rate']:.1%} dropped, p99 "
-           f"{f(r['latency_p99_ms'], '.0f')} ms" for r in result.get("capacity_runs", [])])
+           f"{f(r['latency_p99_ms'], '.0f')} ms" for r in result.get("capacity_runs", [])]
+        + ([format_failover(result["failover"])] if "failover" in result else []))
+
+
+def format_failover(r: dict) -> str:
+    """The failover run as one line."""
+    resume = "not all" if r["resume_s"] is None else f"{r['resume_s']:.2f} s"
+    return (f"failover {r['instances']} instances, {r['robots']} robots at {r['rate_hz']:g} Hz: one SIGKILLed with "
+            f"{r['killed_robots']} robots, {r['robots_moved']} moved, TRACKING again on the others after {resume}, "
+            f"{r['poses_lost']} scans lost, {r['false_tracking']} false TRACKING; a 4th instance joining moved "
+            f"{r['join_moved']}, leaving {r['leave_moved']}")

@@ -25,6 +25,7 @@ from fieldloc.matching.localizer import TRACKING
 from fieldloc.matching.maps import load_map
 from fieldloc.landmarks.landmark_map import load_landmark_map
 from fieldloc.service.transport.balance import lane_to_relieve
+from fieldloc.service.transport.cluster import Cluster, assign, describe
 from fieldloc.service.transport.codecs import check_robot_id, encode_json, encode_scan, key, peek_stamp
 from fieldloc.service.transport.journal import Journal
 from fieldloc.service.transport.session import endpoints, open_session
@@ -143,6 +144,12 @@ class Robot:
         self._rejections.append((kind, {"code": code, "message": message}))
         return False
 
+    def release(self) -> None:
+        """The robot moved to another instance: its waiting inputs are that instance's now (it keeps the newest
+        scan of every robot too)."""
+        self._scan = None
+        self._inbox = deque(item for item in self._inbox if item[0] == "relocalize")  # a query is answered here
+
     def pending(self) -> bool:
         return self._scan is not None or bool(self._inbox) or bool(self._rejections)
 
@@ -183,7 +190,8 @@ class Robot:
         if self.server.journal is not None:
             self.server.journal.close_robot(self.robot)
         self.state, self.reason, self.transitions = "STALE", f"no input for {silent:.0f} s", []
-        self._publish_status("stale", None)
+        if self.server.cluster is None or self.robot in self.server.owned:  # not a robot another instance serves
+            self._publish_status("stale", None)
         self.close()
         self.server.forget(self)
 
@@ -228,7 +236,7 @@ class Robot:
             latency_ms = (time.monotonic() - t_received) * 1e3
             if outcome.pose is not None:
                 self._journal(outcome.pose, outcome.state)  # on disk (the OS's) before it is on the wire
-                self._pose_pub.put(outcome.pose)
+                self._pose_pub.put(outcome.pose, attachment=self.server.instance)
                 if outcome.state == TRACKING:
                     self.good_pose = outcome.pose
             if outcome.debug_scan is not None:
@@ -271,6 +279,8 @@ class Robot:
                   **counts, "last_error": error, "state_log": self.state_log}
         if rejected:
             status["rejected"] = rejected
+        if self.server.instance is not None:
+            status["instance"] = self.server.instance
         if self.landmarks_rejected:
             status["landmarks_rejected"] = dict(self.landmarks_rejected)
         self.last_status = status
@@ -292,13 +302,14 @@ class Server:
     TOPICS = ("scan", "initialpose", "landmarks")
 
     def __init__(self, session: zenoh.Session, field: LikelihoodField, config: Config, info: dict,
-                 warm_up_points: np.ndarray | None = None):
-        self.session, self.config, self.info = session, config, info
+                 warm_up_points: np.ndarray | None = None, cluster: Cluster | None = None):
+        self.session, self.config, self.info, self.cluster = session, config, info, cluster
         self.prefix = config.service.prefix
         state_dir = config.service.state_dir
         self.journal = Journal(state_dir, config.service.state_sync) if state_dir else None
         if self.journal is not None:
             log.info("trajectory logs and checkpoints in %s (config service.state_dir)", config.service.state_dir)
+        self.instance = cluster.id if cluster is not None else None
         warm = warm_up_scan(warm_up_points, config) if warm_up_points is not None else None
         ground = ground_map(warm_up_points, config) if warm_up_points is not None else None
         n = config.service.processes
@@ -332,7 +343,15 @@ class Server:
                 log.info("warmed up in %.1f s", self.lanes[0].warm_up(*warm))
         self.robots: dict[str, Robot] = {}
         self.invalid_ids: Counter = Counter()
-        self.lock = threading.Lock()  # guards robots, their slots, inboxes and counters, and the ready queues
+        self.lock = threading.Lock()  # guards robots, their slots, inboxes and counters, the ready queues, and
+        # with a cluster: the known robots, the owned ones, the kept poses and scans
+        self.known: dict[str, float] = {}  # robot id -> monotonic s of its last input (any instance's robot)
+        self.owned: set[str] = set()
+        self.kept_poses: dict[str, tuple[float, bytes]] = {}  # robot id -> (stamp, CDR): the last pose any instance
+        # published for it, or its initial pose when that came later
+        self.kept_scans: dict[str, tuple[zenoh.ZBytes, float]] = {}  # robot id -> (its newest scan, receipt time)
+        self._foreign: Counter = Counter()  # robot id -> poses another instance published while this one owned it
+        self._yielded: set[str] = set()  # robots left to an older instance that also claimed them (see _keep_pose)
         self._ready = [deque() for _ in self.lanes]  # per lane, the robots with input waiting
         self._ready_cond = [threading.Condition(self.lock) for _ in self.lanes]
         self._stopped = threading.Event()
@@ -341,10 +360,14 @@ class Server:
         self._threads = [threading.Thread(target=self._work, args=(lane,), name=f"fieldloc-worker-{k}", daemon=True)
                          for k, lane in enumerate(workers)]
         self._threads.append(threading.Thread(target=self._housekeeping, name="fieldloc-log", daemon=True))
+        if cluster is not None:
+            self._threads.append(threading.Thread(target=self._expire_loop, name="fieldloc-cluster", daemon=True))
         for t in self._threads:
             t.start()
         self._declared = [session.declare_subscriber(f"{self.prefix}/*/{topic}", self._callback(topic))
                           for topic in self.TOPICS]
+        if cluster is not None:
+            self._join(cluster)
         self._declared += [session.declare_queryable(f"{self.prefix}/map/info", self._reply_map_info),
                            session.declare_queryable(f"{self.prefix}/*/state", self._reply_state),
                            session.declare_queryable(f"{self.prefix}/robots", self._reply_robots),
@@ -371,7 +394,10 @@ class Server:
         self.close()
 
     def close(self) -> None:
-        """Stop taking input, let the workers finish the inputs they hold, stop the log and the lanes."""
+        """Stop taking input (and leave the cluster), let the workers finish the inputs they hold, stop the log and
+        the lanes."""
+        if self.cluster is not None:
+            self.cluster.leave()
         for d in self._declared:
             d.undeclare()
         self._declared = []
@@ -401,6 +427,9 @@ class Server:
                 if self._stopped.is_set():
                     return
                 robot = ready.popleft()
+                if not robot.pending():  # released to another instance while it waited
+                    robot.scheduled = False
+                    continue
                 kind, payload, t_received = robot.take()
             if not robot.started:
                 robot.start()
@@ -486,8 +515,11 @@ class Server:
     def _callback(self, topic: str):
         def on_sample(sample: zenoh.Sample) -> None:
             t_received = time.monotonic()  # the size check (in offer) reads len(), never the bytes
+            robot_id = str(sample.key_expr).split("/")[-2]
             with self.lock:
-                robot = self._robot(str(sample.key_expr).split("/")[-2])
+                if self.cluster is not None and not self._mine(robot_id, topic, sample.payload, t_received):
+                    return
+                robot = self._robot(robot_id)
                 if robot is None:
                     return
                 robot.offer(topic, sample.payload, t_received)
@@ -499,11 +531,14 @@ class Server:
         last published, from a checkpoint or another instance): queued like an initial pose, answered with a status
         whose `input` is "resume" and reason "resumed". False when the robot id is refused."""
         with self.lock:
-            robot = self._robot(robot_id)
-            if robot is None:
-                return False
-            robot.offer("resume", pose, time.monotonic())
-            self._schedule(robot)
+            return self._resume(robot_id, pose)
+
+    def _resume(self, robot_id: str, pose: bytes) -> bool:
+        robot = self._robot(robot_id)
+        if robot is None:
+            return False
+        robot.offer("resume", pose, time.monotonic())
+        self._schedule(robot)
         return True
 
     def resume_lane(self, lane: int) -> None:
@@ -546,6 +581,112 @@ class Server:
             if kept is not None:
                 robot._inbox.appendleft(("resume", kept, time.monotonic()))
 
+    # ---- the cluster (cluster.py): which robots are this instance's, handing them over ----
+
+    def _join(self, cluster: Cluster) -> None:
+        """Start with what the other instances know (robots, last poses), then join: keep every robot's last pose,
+        take the robots the rule gives this instance."""
+        now = time.monotonic()
+        robots, poses = cluster.check()
+        with self.lock:
+            self.known.update({r: now for r in robots})
+            self.kept_poses.update(poses)
+        cluster.robots = lambda: sorted(self.known)
+        cluster.poses = lambda: dict(self.kept_poses)
+        cluster.owned = lambda: sorted(self.owned)
+        cluster.on_change = self._membership_changed
+        self._declared.append(self.session.declare_subscriber(f"{self.prefix}/*/pose", self._keep_pose))
+        cluster.join()
+        self._membership_changed()
+
+    def _membership_changed(self) -> None:
+        with self.lock:
+            self._yielded.clear()
+            self._reassign()
+
+    def _mine(self, robot_id: str, topic: str, payload: zenoh.ZBytes, t_received: float) -> bool:
+        """Note an input of any robot (a new id changes the assignment) and keep its newest scan; True when the
+        robot is this instance's. Under the lock, on a Zenoh thread: a dict lookup unless the robot is new."""
+        if robot_id not in self.known:
+            try:
+                check_robot_id(robot_id)
+            except FieldlocError:
+                return True  # refused (and counted) by _robot, as without a cluster
+            self.known[robot_id] = t_received
+            self._reassign()
+        self.known[robot_id] = t_received
+        if topic == "scan":
+            self.kept_scans[robot_id] = (payload, t_received)
+        elif topic == "initialpose":  # a (re)start: where the robot's owner, whichever it becomes, begins
+            data = payload.to_bytes()
+            self.kept_poses[robot_id] = (peek_stamp(data) or 0.0, data)
+        return robot_id in self.owned
+
+    def _reassign(self) -> None:
+        """Apply the rule to the live instances and known robots: release the robots that went to another instance,
+        resume the ones that came here from their last pose (and answer their newest scan if it is newer). Under
+        the lock."""
+        owners = assign(self.known, self.cluster.members)
+        owned = {r for r, i in owners.items() if i == self.instance} - self._yielded
+        if owned == self.owned:
+            return
+        gained, lost = owned - self.owned, self.owned - owned
+        self.owned = owned
+        log.info("cluster %s: %d instances, %d robots; %s", self.cluster.name, len(self.cluster.members),
+                 len(owners), describe(owners))
+        for r in sorted(lost):
+            if r in self.robots:
+                self.robots[r].release()
+            self._foreign[r] = 0
+        for r in sorted(gained):
+            kept = self.kept_poses.get(r)
+            if kept is None:  # a new robot, or one no instance published a pose of: its own inputs start it
+                continue
+            stamp, pose = kept
+            if not self._resume(r, pose):
+                continue
+            scan = self.kept_scans.get(r)
+            if scan is not None and (peek_stamp(scan[0].to_bytes()) or 0.0) > stamp:
+                self.robots[r].offer("scan", *scan)  # accepted by the instance before, not answered yet
+            log.info("robot %s: now on this instance, resumed from its pose at %.3f s", r, stamp)
+
+    def _keep_pose(self, sample: zenoh.Sample) -> None:
+        """Keep the newest pose of every robot (any instance's), for taking the robot over. A pose of a robot this
+        instance owns, from another instance, more than once (one in flight at a hand-over is normal) is two
+        owners: views of the membership differ; the younger instance leaves the robot to the older one until the
+        membership changes again."""
+        robot_id = str(sample.key_expr).split("/")[-2]
+        payload = sample.payload.to_bytes()
+        stamp = peek_stamp(payload)
+        sender = sample.attachment.to_bytes().decode() if sample.attachment is not None else None
+        with self.lock:
+            if stamp is not None:  # the newest to arrive: an initial pose after it starts the robot again
+                self.kept_poses[robot_id] = (stamp, payload)
+            if robot_id not in self.owned or sender in (None, self.instance):
+                return
+            self._foreign[robot_id] += 1
+            if self._foreign[robot_id] < 2:
+                return
+            log.warning("ROBOT_TWO_OWNERS: robot %s: instance %s publishes its poses too (%d)", robot_id, sender,
+                        self._foreign[robot_id])
+            if sender < self.instance:
+                self._yielded.add(robot_id)
+                self._reassign()
+
+    def _expire_loop(self) -> None:
+        """Forget robots with no input for service.cluster_robot_timeout s (every instance sees the same inputs, so
+        they forget them together), which rebalances the others."""
+        timeout = self.config.service.cluster_robot_timeout
+        while not self._stopped.wait(1.0):
+            with self.lock:
+                old = [r for r, t in self.known.items() if t < time.monotonic() - timeout]
+                for r in old:
+                    del self.known[r]
+                    self.kept_scans.pop(r, None)
+                if old:
+                    log.info("cluster %s: no input from %s for %g s", self.cluster.name, ", ".join(old), timeout)
+                    self._reassign()
+
     def _schedule(self, robot: Robot) -> None:
         """Put a robot with input into its lane's ready queue, unless it is there or being worked on. Under the lock."""
         if not robot.scheduled:
@@ -559,19 +700,24 @@ class Server:
     def _reply_state(self, query: zenoh.Query) -> None:
         replied = False
         with self.lock:
-            robots = list(self.robots.items())
+            robots = [(r, robot) for r, robot in self.robots.items() if self.cluster is None or r in self.owned]
+            known = bool(self.known) and any(query.key_expr.intersects(key(self.prefix, r, "state")) for r in self.known)
         for robot_id, robot in robots:
             state_key = key(self.prefix, robot_id, "state")
             if robot.last_status is not None and query.key_expr.intersects(state_key):
                 query.reply(state_key, encode_json(robot.last_status))
                 replied = True
-        if not replied and "*" not in str(query.key_expr):
+        if not replied and not known and "*" not in str(query.key_expr):
             query.reply_err(encode_json({"code": "ROBOT_UNKNOWN", "message": f"{query.key_expr}: no status yet"}))
 
     def _relocalize(self, query: zenoh.Query) -> None:
         """Hand a relocalise request to the robot's lane (replied there, after the robot's earlier inputs)."""
         robot_id = str(query.key_expr).split("/")[-2]
         with self.lock:
+            if self.cluster is not None and robot_id not in self.owned:
+                # another instance's robot; an unknown one is answered by the oldest instance alone
+                if robot_id in self.known or self.instance != min(self.cluster.members):
+                    return
             robot = self.robots.get(robot_id)
             if robot is not None:
                 robot.offer("relocalize", query, time.monotonic())
@@ -580,8 +726,8 @@ class Server:
             query.reply_err(encode_json({"code": "ROBOT_UNKNOWN", "message": f"{query.key_expr}: no such robot"}))
 
     def _reply_robots(self, query: zenoh.Query) -> None:
-        with self.lock:
-            robots = sorted(self.robots)
+        with self.lock:  # a cluster's instances all answer with every robot they know
+            robots = sorted(self.robots) if self.cluster is None else sorted(self.known)
         query.reply(query.key_expr, encode_json(robots))
 
     # ---- housekeeping: stale robots; the log, one line per robot every service.log_interval seconds ----
@@ -599,7 +745,8 @@ class Server:
                             robot.freeing = True
                             robot._inbox.append(("forget", b"", now))
                             self._schedule(robot)
-                robots = sorted(self.robots.items())
+                robots = sorted((r, robot) for r, robot in self.robots.items()
+                                if self.cluster is None or r in self.owned)
             if now - logged < interval:
                 continue
             logged = now
@@ -612,31 +759,55 @@ class Server:
                          len(recent) / interval, lat, robot.state,
                          c["scans_received"], c["scans_processed"], c["scans_dropped"], c["scans_rejected"])
 
-def start_server(session: zenoh.Session, map_file: Path, config: Config, echo: Callable[[str], None]) -> Server:
-    """Load (or build and cache) the map's field and serve it on `session`. With tracker processes the loaded
-    field goes when this returns: the server keeps only its mapping of the shared file, so this process adds no
-    copy of its own."""
+def open_cluster_session(zconfig: zenoh.Config, name: str) -> zenoh.Session:
+    """A session for `serve --cluster`: a router that cannot be reached is CLUSTER_UNREACHABLE, never a solo service."""
+    try:
+        return open_session(zconfig)
+    except FieldlocError as e:
+        raise FieldlocError("CLUSTER_UNREACHABLE", f"cluster {name}: {e.message}") from None
+
+
+def start_server(session: zenoh.Session, map_file: Path, config: Config, echo: Callable[[str], None],
+                 cluster: Cluster | None = None) -> Server:
+    """Load (or build and cache) the map's field and serve it on `session` (in `cluster` when given). With tracker
+    processes the loaded field goes when this returns: the server keeps only its mapping of the shared file, so
+    this process adds no copy of its own."""
     field, info = load_field(map_file, config.field)
     points = load_map(map_file)
     echo(f"{map_file}: {len(points)} points; field {'loaded' if info['cached'] else 'built'} in "
          f"{info['seconds']:.1f} s ({info['cache']}), {field.nbytes / 1e6:.1f} MB")
-    return Server(session, field, config, map_info(points, field), points)
+    return Server(session, field, config, map_info(points, field), points, cluster)
 
 
-def serve(map_file: Path, config: Config, zconfig: zenoh.Config, echo: Callable[[str], None]) -> None:
-    """`fieldloc serve`: serve the map until SIGINT or SIGTERM, stop cleanly."""
-    stop = threading.Event()
-    previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
+def serve(map_file: Path, config: Config, zconfig: zenoh.Config, echo: Callable[[str], None],
+          cluster_name: str | None = None) -> None:
+    """`fieldloc serve`: serve the map until SIGINT or SIGTERM, stop cleanly. With `cluster_name`, first reach the
+    site's router and check the cluster's map, then serve the robots the cluster's rule gives this instance."""
+    session = open_cluster_session(zconfig, cluster_name) if cluster_name else None
     try:
-        with open_session(zconfig) as session, start_server(session, map_file, config, echo):
-            mode = json.loads(zconfig.get_json("mode"))
-            echo(f"fieldloc service ({mode}) listening on {', '.join(endpoints(zconfig, 'listen')) or 'nothing'}"
-                 f"{'; connecting to ' + ', '.join(endpoints(zconfig, 'connect')) if endpoints(zconfig, 'connect') else ''}"
-                 f"; keys {config.service.prefix}/<robot>/{{scan,initialpose,landmarks,pose,status,state,relocalize}}")
-            while not stop.wait(0.5):
-                pass
-            echo("stopping: finishing the inputs in hand")
+        cluster = None
+        if session is not None:
+            cluster = Cluster(session, zconfig, config.service.prefix, cluster_name, map_file,
+                              config.service.cluster_connect_timeout)
+            cluster.check()  # a map mismatch fails now, before the field is loaded
+        stop = threading.Event()
+        previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGINT, signal.SIGTERM)}
+        session = session or open_session(zconfig)
+        try:
+            with start_server(session, map_file, config, echo, cluster):
+                mode = json.loads(zconfig.get_json("mode"))
+                echo(f"fieldloc service ({mode}) listening on {', '.join(endpoints(zconfig, 'listen')) or 'nothing'}"
+                     f"{'; connecting to ' + ', '.join(endpoints(zconfig, 'connect')) if endpoints(zconfig, 'connect') else ''}"
+                     f"; keys {config.service.prefix}/<robot>/{{scan,initialpose,landmarks,pose,status,state,relocalize}}"
+                     + (f"; cluster {cluster_name} as instance {cluster.id}" if cluster else ""))
+                while not stop.wait(0.2):
+                    if cluster is not None and cluster.failed is not None:
+                        raise cluster.failed
+                echo("stopping: finishing the inputs in hand")
+        finally:
+            for s, handler in previous.items():
+                signal.signal(s, handler)
     finally:
-        for s, handler in previous.items():
-            signal.signal(s, handler)
+        if session is not None:
+            session.close()
     echo("stopped")
