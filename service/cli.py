@@ -681,13 +681,14 @@ def bench_service(dataset: Optional[Path] = typer.Option(None, help="Default: $F
                   capacity: bool = typer.Option(False, "--capacity", help="Also find the most robots each stream "
                                                 "holds at --rate (<= 5% dropped, p99 <= 150 ms), from 1 up."),
                   failover: bool = typer.Option(False, "--failover", help="Then a router and --instances `serve "
-                                                "--cluster` instances, 6 robots streaming: a 4th instance joins and "
-                                                "leaves, one instance is SIGKILLed (JSON `failover`)."),
+                                                "--cluster` instances, 6 robots streaming the simulated 10 Hz "
+                                                "stream: a 4th instance joins and leaves, one instance is SIGKILLed "
+                                                "(JSON `failover`)."),
                   instances: int = typer.Option(3, "--instances", min=2, help="Instances of the failover run."),
                   failover_seconds: float = typer.Option(10.0, "--failover-seconds", min=3.0, help="Seconds the "
                                                          "failover run's robots stream on after the kill."),
                   failover_rate: float = typer.Option(10.0, "--failover-rate", min=0.1, help="Scans per second per "
-                                                      "robot of the failover run (2 cores hold about 1.5)."),
+                                                      "robot of the failover run."),
                   config: Optional[Path] = ConfigOption):
     """The service benchmark: `fieldloc serve` in its own process; one robot replaying the odd scans at 10 Hz
     (answers, overhead, accuracy), then 4 robots at 10 Hz over all scans (drops, latency). --viewer OUT.rrd runs

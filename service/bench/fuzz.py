@@ -47,7 +47,7 @@ class Tally:
     hangs."""
 
     def __init__(self):
-        self.inputs, self.decoded, self.hangs = 0, 0, 0
+        self.inputs, self.decoded, self.hangs, self.slowest = 0, 0, 0, (0.0, "", 0)
         self.codes: Counter = Counter()
         self.crashes: Counter = Counter()
         self.examples: dict[str, str] = {}
@@ -64,12 +64,16 @@ class Tally:
             what = f"{topic}: {type(e).__name__}"
             self.crashes[what] += 1
             self.examples.setdefault(what, f"{e} (payload {payload[:64].hex()}..., {len(payload)} bytes)")
-        if time.perf_counter() - t0 > HANG_S:
+        seconds = time.perf_counter() - t0
+        if seconds > self.slowest[0]:
+            self.slowest = (seconds, topic, len(payload))
+        if seconds > HANG_S:
             self.hangs += 1
 
     def summary(self) -> dict:
         return {"inputs": self.inputs, "crashes": sum(self.crashes.values()), "hangs": self.hangs,
                 "decoded": self.decoded, "rejected": dict(self.codes.most_common()),
+                "slowest": {"seconds": self.slowest[0], "topic": self.slowest[1], "bytes": self.slowest[2]},
                 "crash_kinds": dict(self.crashes), "crash_examples": self.examples}
 
 

@@ -182,22 +182,23 @@ def simulated_stream(scans: int, progress: bool = True) -> Path:
 
 
 class Stream:
-    """A stream's dataset and its service: `fieldloc serve` on the map of the dataset's even scans, every scan read;
-    `multi` runs robots over it."""
+    """A stream's dataset and (with `serve`) its service: `fieldloc serve` on the map of the dataset's even scans
+    (`map_file`), every scan read; `multi` runs robots over it."""
 
     def __init__(self, name: str, dataset: Path, config: Config, config_file: Path | None, progress: bool,
-                 echo: Callable):
+                 echo: Callable, serve: bool = True):
         self.name, self.prefix = name, config.service.prefix
         self.ds = open_dataset(dataset)
         if self.ds.poses is None:
             raise FieldlocError("POSES_MISSING", f"{self.ds.root}: bench-service needs poses.txt (ground truth)")
-        map_file = even_scans_map(self.ds, config)
+        self.map_file = map_file = even_scans_map(self.ds, config)
         load_field(map_file, config.field)  # build and cache now, so the service only loads it
         self.points = [self.ds.scan(i) for i in tqdm(range(len(self.ds)), desc=f"reading {name} scans",
                                                      disable=not progress)]
-        self.service = ServiceProcess(map_file, config_file, self.prefix)
-        echo(f"service ({name}): fieldloc serve (pid {self.service.proc.pid}) on {self.service.endpoint}, "
-             f"log {self.service.log.name}")
+        self.service = ServiceProcess(map_file, config_file, self.prefix) if serve else None
+        if serve:
+            echo(f"service ({name}): fieldloc serve (pid {self.service.proc.pid}) on {self.service.endpoint}, "
+                 f"log {self.service.log.name}")
 
     def client(self, name: str) -> Client:
         return Client(self.service.endpoint, robot=name, prefix=self.prefix)
@@ -230,6 +231,8 @@ class Stream:
                 "per_robot_dropped": [p["dropped"] for p in parts]}
 
     def stop(self, echo: Callable) -> int:
+        if self.service is None:
+            return 0
         code = self.service.stop()
         if code != 0:
             echo(f"warning: fieldloc serve ({self.name}) exited with {code}; its log: {self.service.log.name}")
@@ -310,11 +313,12 @@ def run_bench_service(dataset: Path, config: Config, config_file: Path | None = 
         for name, st in streams.items():
             codes[name] = st.stop(echo)
     result["service_exit_code"] = max(codes.values(), key=abs)
-    if failover:
-        ds, points = keyframes.ds, keyframes.points
-        robots_streams = [endless(ds, points, k, failover_rate) for k in range(failover_robots)]
-        result["failover"] = run_failover(keyframes.service.map_file, robots_streams, ds.poses[0], keyframes.prefix,
-                                          config_file, instances, failover_rate, echo, failover_seconds)
+    if failover:  # the simulated 10 Hz stream: a real lidar's motion per scan
+        sim = streams.get("simulated") or Stream("simulated", simulated_stream(len(keyframes.ds), progress), config,
+                                                 config_file, progress, echo, serve=False)
+        robots_streams = [endless(sim.ds, sim.points, k, failover_rate) for k in range(failover_robots)]
+        result["failover"] = run_failover(sim.map_file, robots_streams, sim.ds.poses[0], sim.prefix, config_file,
+                                          instances, failover_rate, echo, failover_seconds)
     return result if drawn is None else result | {"viewer": drawn}
 
 
