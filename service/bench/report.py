@@ -386,6 +386,11 @@ def _readme_block(groups: list[_Matching], landmarks: list[dict], service: list[
                      + ("" if "capacity" not in service[0] else
                         f"; capacity at {m['rate_hz']:g} Hz (<= 5% dropped, p99 <= 150 ms) "
                         + ", ".join(f"{v} robots on the {k} stream" for k, v in service[0]["capacity"].items()))
+                     + ("" if "failover" not in service[0] else
+                        "; failover of {instances} instances with {robots} robots at {rate_hz:g} Hz: the killed one's "
+                        "robots TRACKING again on the others after {resume}, {poses_lost} scans lost, "
+                        "{false_tracking} false TRACKING".format(**service[0]["failover"], resume=_num(
+                            service[0]["failover"]["resume_s"], ".2f", unit=" s")))
                      + ".")
     for r in global_:
         b, m, k = r["global"].get("bnb"), r["global"]["mcl"], r["kidnap"]
