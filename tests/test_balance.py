@@ -25,7 +25,9 @@ def test_a_robot_moves_off_a_process_that_drops_its_scans(street):  # noqa: F811
     at the next check process 0 hands one of them (tracking, with a pose) to process 1: a status "resume" /
     "resumed" and poses on the truth again, from process 1; the other stays."""
     config = Config.model_validate({"service": {"processes": 2, "rebalance_interval": 0.5}})
-    with service(street, config) as (endpoint, server), ExitStack() as stack:
+    # warmed up (as `fieldloc serve` is): with numba's cache still cold, the tracker processes' first scans would
+    # compile the kernels for longer than the waits below
+    with service(street, config, warm_up=True) as (endpoint, server), ExitStack() as stack:
         clients = {n: stack.enter_context(Client(endpoint, robot=n)) for n in ("a", "b", "c")}
         statuses, poses = {n: [] for n in clients}, {n: [] for n in clients}
         for n, c in clients.items():
