@@ -78,20 +78,23 @@ def test_make_localizer_follows_the_config(street, tmp_path):
 
 
 def test_localizer_falls_back_to_constant_velocity_when_kiss_slips(street):
-    """KISS-ICP sees almost no motion along this street (the synthetic corridor); with stamps, the Localizer
-    matches from the track's constant velocity too, keeps the likelier match and restarts the odometry. A dropped
-    scan (a gap of two intervals) is bridged the same way."""
+    """KISS-ICP sees almost no motion along this street (the synthetic corridor). Predicting from its own increment
+    (odometry.predict_from_track off), it slips; with stamps, the Localizer matches from the track's constant
+    velocity too, keeps the likelier match and restarts the odometry. With the default, KISS-ICP is predicted from
+    the track's velocity and does not slip: no restart. A dropped scan (a gap of two intervals) is bridged both
+    ways."""
     field, scans, poses = street
     keep = [0, 1, 2, 4, 5, 6]  # scan 3 dropped
-    for stamps in (True, False):
-        localizer = Localizer(field, Config())
+    own = Config.model_validate({"odometry": {"predict_from_track": False}})
+    for config, stamps, restarts in ((own, True, "some"), (own, False, "none"), (Config(), True, "none")):
+        localizer = Localizer(field, config)
         localizer.reset(poses[0])
         errors = [pose_error(poses[k], localizer.step(scans[k], f"sim{k}", 0.2 * k if stamps else None).T_map_lidar)[0]
                   for k in keep]
         if stamps:
-            assert max(errors) < 0.3 and localizer.odometry_restarts >= 1, errors
-        else:
-            assert localizer.odometry_restarts == 0  # without stamps there is no velocity to fall back on
+            assert max(errors) < 0.3, errors
+        # without stamps there is no velocity to fall back on
+        assert (localizer.odometry_restarts >= 1) if restarts == "some" else localizer.odometry_restarts == 0
 
 
 def test_sightings_moved_into_the_scan_frame():
