@@ -23,6 +23,7 @@ def test_bench_reliability_ci_sized():
     auth, fuzz, soak = result["auth"], result["fuzz"], result["soak"]
     assert auth["cases"] >= 20 and auth["passed"] == auth["cases"], auth["failed"]
     assert fuzz["inputs"] == 2200 and fuzz["crashes"] == 0 and fuzz["hangs"] == 0 and fuzz["service"]["alive"]
+    assert "RATE_LIMITED" not in fuzz["service"]["rejected"]  # every scan of the live run was decoded
     assert not soak["crashed"] and soak["exit_code"] == 0 and soak["memory_growth"] < 0.10
     assert soak["false_tracking"] == 0 and soak["scans_received"] > 0
     if everything:

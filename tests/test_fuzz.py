@@ -49,8 +49,10 @@ def test_a_live_service_answers_every_fuzzed_input_with_a_status(sim_street):
     ds, points, field, _ = sim_street
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     with open_session(zenoh_config("peer", listen=[endpoint])) as session, \
-            Server(session, field, Config(), map_info(points, field), points), \
+            Server(session, field, Config.model_validate({"service": {"max_scan_rate": 0}}), map_info(points, field),
+                   points), \
             open_session(zenoh_config("client", connect=[endpoint])) as robot:
         result = fuzz_service(robot, "fieldloc", 150, echo=lambda _: None)
     assert result["inputs"] == 150 and result["crashes"] == 0 and result["hangs"] == 0, result
     assert result["uncoded"] == 0 and result["alive"] and sum(result["rejected"].values()) > 100
+    assert "RATE_LIMITED" not in result["rejected"]  # every scan reached the decoders

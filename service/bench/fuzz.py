@@ -190,7 +190,8 @@ def fuzz_service(session, prefix: str, count: int, echo: Callable = print, seed:
                  timeout: float = 10.0) -> dict:
     """`count` inputs of generate() put one at a time on robot `fuzz`'s keys of a live service (over `session`),
     each waited for until its status comes (a hang when none comes within `timeout` s). Every rejection must carry
-    a code other than INTERNAL_ERROR (a crash); at the end the service must still answer `<prefix>/map/info`."""
+    a code other than INTERNAL_ERROR (a crash); at the end the service must still answer `<prefix>/map/info`. Run
+    the service with service.max_scan_rate 0, or most scans are RATE_LIMITED before they are decoded."""
     import threading
 
     from fieldloc.service.transport.codecs import decode_json as status_json

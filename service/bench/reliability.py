@@ -33,7 +33,11 @@ def run_bench_reliability(keyframes: Path, config: Config, config_file: Path | N
             result["auth"] = run_auth(sim_map, sim, echo)
         if "fuzz" in parts:
             decoders = fuzz_decoders(fuzz_inputs, echo)
-            service = ServiceProcess(sim_map, config_file, config.service.prefix)
+            # the inputs go one at a time, faster than service.max_scan_rate: off, so every scan is decoded
+            unlimited = Path(tmp) / "fuzz.yaml"
+            unlimited.write_text(config_to_yaml(config.model_copy(update={"service": config.service.model_copy(
+                update={"max_scan_rate": 0.0})})))
+            service = ServiceProcess(sim_map, unlimited, config.service.prefix)
             try:
                 with open_session(zenoh_config("client", connect=[service.endpoint])) as session:
                     live = fuzz_service(session, config.service.prefix, live_inputs, echo)
