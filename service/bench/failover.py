@@ -24,6 +24,17 @@ from fieldloc.service.transport.session import free_port, open_session, zenoh_co
 CLUSTER = "bench"
 
 
+def stop_process(proc: subprocess.Popen) -> int:
+    """SIGTERM a child (if it still runs), its exit status; killed if it has not exited 30 s later."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+    try:
+        return proc.wait(timeout=30)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        return proc.wait()
+
+
 class Process:
     """A fieldloc command as a child process, its output in a log file; `wait_for(text)` until a line has it."""
 
@@ -45,13 +56,7 @@ class Process:
                                                    f"{self.log.name}")
 
     def stop(self) -> int:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-        try:
-            return self.proc.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-            return self.proc.wait()
+        return stop_process(self.proc)
 
 
 def start_instance(map_file: Path, endpoint: str, config_file: Path | None) -> tuple[str, Process]:

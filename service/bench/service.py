@@ -23,7 +23,7 @@ from tqdm import tqdm
 from fieldloc.matching.config import Config, config_to_yaml
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.fieldcache import cache_dir, load_field
-from fieldloc.service.bench.failover import run_failover
+from fieldloc.service.bench.failover import run_failover, stop_process
 from fieldloc.service.datasets.kitti import even_scans_map, open_dataset
 from fieldloc.service.transport.client import Client
 from fieldloc.service.transport.replay import Recorder, replay_robots, summarize
@@ -81,12 +81,7 @@ class ServiceProcess:
         self.proc.wait()
 
     def stop(self) -> int:
-        self.proc.send_signal(signal.SIGTERM)
-        try:
-            return self.proc.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-            return self.proc.wait()
+        return stop_process(self.proc)
 
 
 def tracker_memory(pid: int) -> tuple[list[float], list[float]]:
