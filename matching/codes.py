@@ -30,8 +30,8 @@ class Code(StrEnum):
     SCAN_TIMES = auto(), "NaN/Inf in the time field, or not one time per point"
     STAMP_BACKWARDS = auto(), ("a scan stamp not after the robot's last scan. An initial pose resets this check, so "
                                "a robot can replay from the start.")
-    NO_INITIAL_POSE = auto(), ("a scan before any initial pose, when the service does not relocalise "
-                               "(`recovery.auto: false`, or a map without ground); offline, a step before reset()")
+    NO_INITIAL_POSE = auto(), ("a scan before any initial pose, when the tracker does not relocalise "
+                               "(`recovery.auto: false`, or a map without ground)")
     POSE_INVALID = auto(), "NaN/Inf or a non-unit quaternion in an initial pose"
     POSE_FRAME = auto(), "an initial pose in a frame other than `map`"
     LANDMARKS_INVALID = auto(), "malformed landmark JSON, or not the documented shape"

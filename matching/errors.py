@@ -8,7 +8,7 @@ class FieldlocError(Exception):
     """An error a user can act on: `code` is stable (e.g. MAP_EMPTY), `message` names the file or input."""
 
     def __init__(self, code: str, message: str):
-        if code not in Code._value2member_map_:  # a new code is registered, with its meaning, before it is raised
+        if code not in Code.__members__:  # a new code is registered, with its meaning, before it is raised
             raise ValueError(f"error code {code!r} is not in the registry (fieldloc.matching.codes)")
         super().__init__(f"{code}: {message}")
         self.code = Code(code)
