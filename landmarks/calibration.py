@@ -9,6 +9,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import minimize
 
+from fieldloc.matching.codes import Code
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.motion import motion_model_velocity_vec, normalize_angle, odometry_deltas
 
@@ -18,7 +19,7 @@ def fit_scale(commanded: np.ndarray, true: np.ndarray) -> float:
     commanded, true = np.asarray(commanded, float), np.asarray(true, float)
     denominator = float(commanded @ commanded)
     if not denominator > 0:
-        raise FieldlocError("CALIBRATION_NO_DATA", "no motion to fit a command scale on")
+        raise FieldlocError(Code.CALIBRATION_NO_DATA, "no motion to fit a command scale on")
     return float(commanded @ true) / denominator
 
 
@@ -46,7 +47,7 @@ def fit_odometry_alphas(odo_prev: np.ndarray, odo: np.ndarray, gt_prev: np.ndarr
     |rot2|) is under min_motion are left out; moves shorter than spot_turn_below are turns on the spot."""
     keep = _moving(gt_prev, gt, min_motion)
     if keep.sum() < 10:
-        raise FieldlocError("CALIBRATION_NO_DATA", f"only {int(keep.sum())} moving windows to fit alpha1..4 on")
+        raise FieldlocError(Code.CALIBRATION_NO_DATA, f"only {int(keep.sum())} moving windows to fit alpha1..4 on")
     r1, t, r2 = odometry_deltas(odo_prev[keep], odo[keep], spot_turn_below)
     h1, ht, h2 = odometry_deltas(gt_prev[keep], gt[keep], spot_turn_below)
     dt = np.asarray(dt, float)[keep]
@@ -73,7 +74,7 @@ def fit_velocity_alphas(v: np.ndarray, w: np.ndarray, dt: np.ndarray, gt_prev: n
     windows of dt (N,) s with the (scaled) commands v, w (N,) held over each; still windows left out."""
     keep = _moving(gt_prev, gt, min_motion)
     if keep.sum() < 10:
-        raise FieldlocError("CALIBRATION_NO_DATA", f"only {int(keep.sum())} moving windows to fit alpha1..6 on")
+        raise FieldlocError(Code.CALIBRATION_NO_DATA, f"only {int(keep.sum())} moving windows to fit alpha1..6 on")
     v, w, dt, gt_prev, gt = v[keep], w[keep], dt[keep], gt_prev[keep], gt[keep]
 
     def nll(a):
@@ -104,7 +105,7 @@ def fit_sighting_noise(times: np.ndarray, landmark: np.ndarray, error: np.ndarra
     so that some white noise is always left."""
     times, landmark, error = (np.asarray(a) for a in (times, landmark, error))
     if len(error) < 20:
-        raise FieldlocError("CALIBRATION_NO_DATA", f"only {len(error)} sightings to fit the noise on")
+        raise FieldlocError(Code.CALIBRATION_NO_DATA, f"only {len(error)} sightings to fit the noise on")
     bias = float(np.median(error))
     e = error - bias
     if group is not None:
@@ -153,7 +154,7 @@ def fit_latency(bearing_error: np.ndarray, turn_rate: np.ndarray, max_error: flo
     e, w = np.asarray(bearing_error, float), np.asarray(turn_rate, float)
     keep = np.abs(e) < max_error
     if keep.sum() < 20:
-        raise FieldlocError("CALIBRATION_NO_DATA", f"only {int(keep.sum())} sightings to fit a latency on")
+        raise FieldlocError(Code.CALIBRATION_NO_DATA, f"only {int(keep.sum())} sightings to fit a latency on")
     A = np.column_stack([np.ones(keep.sum()), w[keep]])
     coef, *_ = np.linalg.lstsq(A, e[keep], rcond=None)
     return float(coef[1])
@@ -219,7 +220,7 @@ def fit_range_by_bearing(relative_error: np.ndarray, bearing: np.ndarray, group:
     e, b = np.asarray(relative_error, float), np.asarray(bearing, float)
     keep = np.abs(e) < max_error
     if keep.sum() < 20:
-        raise FieldlocError("CALIBRATION_NO_DATA", f"only {int(keep.sum())} sightings to fit a range model on")
+        raise FieldlocError(Code.CALIBRATION_NO_DATA, f"only {int(keep.sum())} sightings to fit a range model on")
     groups = np.zeros(len(e)) if group is None else np.asarray(group)
     columns = [(groups[keep] == g).astype(float) for g in np.unique(groups[keep])]
     A = np.column_stack(columns + [b[keep], b[keep] ** 2])

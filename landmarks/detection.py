@@ -10,15 +10,16 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from fieldloc.matching.codes import Code
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.motion import normalize_angle, prob_normal_distribution
 
 
 def _check_mixture(z_det: float, z_fp: float, r_max: float) -> None:
     if z_det < 0 or z_fp < 0 or abs(z_det + z_fp - 1.0) > 1e-9:
-        raise FieldlocError("DETECTION_BAD_PARAMS", f"z_det + z_fp must be 1 with both >= 0, got {z_det}, {z_fp}")
+        raise FieldlocError(Code.DETECTION_BAD_PARAMS, f"z_det + z_fp must be 1 with both >= 0, got {z_det}, {z_fp}")
     if not r_max > 0:
-        raise FieldlocError("DETECTION_BAD_PARAMS", f"r_max must be > 0 m, got {r_max}")
+        raise FieldlocError(Code.DETECTION_BAD_PARAMS, f"r_max must be > 0 m, got {r_max}")
 
 
 def landmark_detection_model(
@@ -35,7 +36,7 @@ def landmark_detection_model(
     with_elevation = z.shape == (3,)
     if z.shape not in ((2,), (3,)) or x.shape != (3,) or m.shape not in ((2,), (3,)) or (with_elevation and (
             m.shape != (3,) or eps_elev is None)):
-        raise FieldlocError("DETECTION_BAD_INPUT", f"z {z.shape}, x {x.shape}, m {m.shape}, eps_elev {eps_elev}: "
+        raise FieldlocError(Code.DETECTION_BAD_INPUT, f"z {z.shape}, x {x.shape}, m {m.shape}, eps_elev {eps_elev}: "
                             "z is (2,) or (3,) with m (3,) and eps_elev, x is (3,)")
     d, alpha = z[0], z[1]
     dx, dy = m[0] - x[0], m[1] - x[1]
@@ -58,7 +59,7 @@ def predict_range_bearing(x: np.ndarray, m: np.ndarray) -> np.ndarray:
     m (K, 3), from the planar pose x = (x, y, theta); bearings in [-pi, pi)."""
     x, m = np.asarray(x, dtype=float), np.atleast_2d(np.asarray(m, dtype=float))
     if x.shape != (3,) or m.ndim != 2 or m.shape[1] not in (2, 3):
-        raise FieldlocError("DETECTION_BAD_INPUT", f"x must be (3,) and m (K, 2|3), got {x.shape}, {m.shape}")
+        raise FieldlocError(Code.DETECTION_BAD_INPUT, f"x must be (3,) and m (K, 2|3), got {x.shape}, {m.shape}")
     dx, dy = m[:, 0] - x[0], m[:, 1] - x[1]
     horizontal = np.hypot(dx, dy)
     bearing = normalize_angle(np.arctan2(dy, dx) - x[2])
@@ -101,7 +102,7 @@ def landmark_detection_model_vec(
     m = np.atleast_2d(np.asarray(m, dtype=float))
     D = z.shape[1]
     if z.ndim != 2 or D not in (2, 3) or m.shape[0] != z.shape[0] or (D == 3 and (m.shape[1] != 3 or eps_elev is None)):
-        raise FieldlocError("DETECTION_BAD_INPUT", f"z {z.shape}, m {m.shape}, eps_elev {eps_elev}: z is (K, 2) or "
+        raise FieldlocError(Code.DETECTION_BAD_INPUT, f"z {z.shape}, m {m.shape}, eps_elev {eps_elev}: z is (K, 2) or "
                             "(K, 3) with m (K, 3) and eps_elev")
     z_hat = predict_range_bearing(x, m if D == 3 else m[:, :2])
     d, alpha = z[:, 0], z[:, 1]
@@ -142,12 +143,12 @@ def mahalanobis_distances(
     if S.shape == (D, D):
         S = np.broadcast_to(S, (K, D, D))
     if z.ndim != 2 or z.shape[1] != D or S.shape != (K, D, D):
-        raise FieldlocError("ASSOCIATION_BAD_INPUT", f"z {z.shape}, predicted {predicted.shape}, S {S.shape}: "
+        raise FieldlocError(Code.ASSOCIATION_BAD_INPUT, f"z {z.shape}, predicted {predicted.shape}, S {S.shape}: "
                             "z (M, D), predicted (K, D), S (K, D, D) or (D, D)")
     try:
         L = np.linalg.cholesky(S)
     except np.linalg.LinAlgError:
-        raise FieldlocError("ASSOCIATION_BAD_INPUT", "every innovation covariance S must be positive definite")
+        raise FieldlocError(Code.ASSOCIATION_BAD_INPUT, "every innovation covariance S must be positive definite")
     logdet = 2.0 * np.sum(np.log(np.diagonal(L, axis1=1, axis2=2)), axis=1)
     nu = z[:, None, :] - predicted[None, :, :]
     for k in angle_dims:
@@ -176,7 +177,7 @@ def _associate_row(d2: np.ndarray, logdet: np.ndarray, gate_chi2: float, ambigui
 
 def _check_association(gate_chi2: float, ambiguity_ratio: float) -> None:
     if not gate_chi2 > 0 or not 0 < ambiguity_ratio <= 1:
-        raise FieldlocError("ASSOCIATION_BAD_PARAMS",
+        raise FieldlocError(Code.ASSOCIATION_BAD_PARAMS,
                             f"gate_chi2 must be > 0 and ambiguity_ratio in (0, 1], got {gate_chi2}, {ambiguity_ratio}")
 
 
@@ -192,7 +193,7 @@ def mahalanobis_associate(
     _check_association(gate_chi2, ambiguity_ratio)
     z = np.asarray(z, dtype=float)
     if z.ndim != 1:
-        raise FieldlocError("ASSOCIATION_BAD_INPUT", f"z must be one observation (D,), got {z.shape}")
+        raise FieldlocError(Code.ASSOCIATION_BAD_INPUT, f"z must be one observation (D,), got {z.shape}")
     d2, logdet = mahalanobis_distances(z[None, :], predicted, S, angle_dims)
     return _associate_row(d2[0], logdet, gate_chi2, ambiguity_ratio)
 

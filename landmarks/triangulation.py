@@ -6,6 +6,7 @@ from its heading). Each solves a linear least-squares problem first and refines 
 
 import numpy as np
 
+from fieldloc.matching.codes import Code
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.motion import normalize_angle
 
@@ -15,11 +16,11 @@ _DEGENERATE_RTOL = 1e-8
 def _inputs(landmarks: np.ndarray, values: np.ndarray, name: str, dims: tuple[int, ...]) -> tuple:
     landmarks, values = np.asarray(landmarks, dtype=float), np.asarray(values, dtype=float)
     if landmarks.ndim != 2 or landmarks.shape[1] not in dims or values.shape != (landmarks.shape[0],):
-        raise FieldlocError("TRIANGULATION_BAD_INPUT",
+        raise FieldlocError(Code.TRIANGULATION_BAD_INPUT,
                             f"landmarks must be (K, {'|'.join(map(str, dims))}) and {name} (K,), got "
                             f"{landmarks.shape} and {values.shape}")
     if not (np.all(np.isfinite(landmarks)) and np.all(np.isfinite(values))):
-        raise FieldlocError("TRIANGULATION_BAD_INPUT", f"landmarks and {name} must be finite")
+        raise FieldlocError(Code.TRIANGULATION_BAD_INPUT, f"landmarks and {name} must be finite")
     return landmarks, values
 
 
@@ -33,14 +34,14 @@ def triangulate_distances(
     landmarks, distances = _inputs(landmarks, distances, "distances", (2, 3))
     K, D = landmarks.shape
     if np.any(distances < 0):
-        raise FieldlocError("TRIANGULATION_BAD_INPUT", "distances must be >= 0")
+        raise FieldlocError(Code.TRIANGULATION_BAD_INPUT, "distances must be >= 0")
     if K < D + 1:
-        raise FieldlocError("TRIANGULATION_DEGENERATE", f"{K} landmarks in {D}D; at least {D + 1} are needed")
+        raise FieldlocError(Code.TRIANGULATION_DEGENERATE, f"{K} landmarks in {D}D; at least {D + 1} are needed")
     centroid = landmarks.mean(axis=0)
     m = landmarks - centroid
     sv = np.linalg.svd(m, compute_uv=False)
     if sv[D - 1] <= _DEGENERATE_RTOL * max(sv[0], 1e-300):
-        raise FieldlocError("TRIANGULATION_DEGENERATE",
+        raise FieldlocError(Code.TRIANGULATION_DEGENERATE,
                             f"the {K} landmarks are {'collinear' if D == 2 else 'coplanar'}; the fix is ambiguous")
     # |p - m_i|^2 = d_i^2 minus its mean over i is linear in p: 2 (m_i - mean m) . p = |m_i|^2 - d_i^2 - mean(...)
     sq = np.sum(m**2, axis=1) - distances**2
@@ -73,11 +74,11 @@ def triangulate_bearings(
     landmarks, bearings = _inputs(landmarks, bearings, "bearings", (2,))
     K = landmarks.shape[0]
     if K < 3:
-        raise FieldlocError("TRIANGULATION_DEGENERATE", f"{K} landmarks; at least 3 bearings are needed")
+        raise FieldlocError(Code.TRIANGULATION_DEGENERATE, f"{K} landmarks; at least 3 bearings are needed")
     centroid = landmarks.mean(axis=0)
     scale = np.sqrt(np.mean(np.sum((landmarks - centroid) ** 2, axis=1)))
     if scale == 0:
-        raise FieldlocError("TRIANGULATION_DEGENERATE", "all landmarks are at one point")
+        raise FieldlocError(Code.TRIANGULATION_DEGENERATE, "all landmarks are at one point")
     m = (landmarks - centroid) / scale  # bearings are invariant to translation and scale
     # (m_i - p) x (cos(theta + beta_i), sin(theta + beta_i)) = 0 is linear in (cos theta, sin theta, a, b) with
     # (a, b) = R(theta)^T p:  c (mx sb - my cb) + s (mx cb + my sb) - sb a + cb b = 0
@@ -85,12 +86,12 @@ def triangulate_bearings(
     A = np.stack([m[:, 0] * sb - m[:, 1] * cb, m[:, 0] * cb + m[:, 1] * sb, -sb, cb], axis=1)
     _, sv, Vt = np.linalg.svd(A, full_matrices=True)
     if sv[2] <= _DEGENERATE_RTOL * sv[0] * 1e2:
-        raise FieldlocError("TRIANGULATION_DEGENERATE",
+        raise FieldlocError(Code.TRIANGULATION_DEGENERATE,
                             "the bearings leave the pose undetermined (robot on the landmarks' line or circle)")
     c, s, a, b = Vt[-1]
     norm = np.hypot(c, s)
     if norm <= _DEGENERATE_RTOL:
-        raise FieldlocError("TRIANGULATION_DEGENERATE", "the bearings give no heading")
+        raise FieldlocError(Code.TRIANGULATION_DEGENERATE, "the bearings give no heading")
     candidates = []
     for sign in (1.0, -1.0):  # the cross-product constraint cannot tell a bearing from its opposite
         cs, sn, aa, bb = sign * np.array([c, s, a, b]) / norm

@@ -6,6 +6,7 @@ from pathlib import Path
 import numpy as np
 
 from .atomic import atomic_write
+from .codes import Code
 from .errors import FieldlocError
 
 SUFFIXES = (".las", ".laz", ".pcd", ".ply", ".bin")
@@ -16,9 +17,9 @@ def read_points(path: str | Path) -> np.ndarray:
     path = Path(path)
     suffix = path.suffix.lower()
     if suffix not in SUFFIXES:
-        raise FieldlocError("CLOUD_FORMAT", f"{path}: unknown point-cloud format (use {', '.join(SUFFIXES)})")
+        raise FieldlocError(Code.CLOUD_FORMAT, f"{path}: unknown point-cloud format (use {', '.join(SUFFIXES)})")
     if not path.is_file():
-        raise FieldlocError("CLOUD_UNREADABLE", f"{path}: no such file")
+        raise FieldlocError(Code.CLOUD_UNREADABLE, f"{path}: no such file")
     try:
         if suffix in (".las", ".laz"):
             import laspy
@@ -34,7 +35,7 @@ def read_points(path: str | Path) -> np.ndarray:
     except FieldlocError:
         raise
     except Exception as e:  # laspy and open3d raise many kinds; all mean the same to a user
-        raise FieldlocError("CLOUD_UNREADABLE", f"{path}: {e}") from None
+        raise FieldlocError(Code.CLOUD_UNREADABLE, f"{path}: {e}") from None
     return points
 
 

@@ -6,6 +6,7 @@ from typing import Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from .codes import Code
 from .errors import FieldlocError
 
 
@@ -341,16 +342,16 @@ def load_config(path: str | Path | None = None) -> Config:
     try:
         data = yaml.safe_load(Path(path).read_text()) or {}
     except (OSError, yaml.YAMLError) as e:
-        raise FieldlocError("CONFIG_INVALID", f"{path}: cannot read YAML ({e})") from None
+        raise FieldlocError(Code.CONFIG_INVALID, f"{path}: cannot read YAML ({e})") from None
     if not isinstance(data, dict):
-        raise FieldlocError("CONFIG_INVALID", f"{path}: the top level must be a mapping")
+        raise FieldlocError(Code.CONFIG_INVALID, f"{path}: the top level must be a mapping")
     try:
         return Config.model_validate(data)
     except ValidationError as e:
         err = e.errors()[0]
         key = ".".join(str(p) for p in err["loc"])
         what = "unknown key" if err["type"] == "extra_forbidden" else err["msg"]
-        raise FieldlocError("CONFIG_INVALID", f"{path}: {key}: {what}") from None
+        raise FieldlocError(Code.CONFIG_INVALID, f"{path}: {key}: {what}") from None
 
 
 def config_to_yaml(config: Config) -> str:

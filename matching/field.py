@@ -23,6 +23,7 @@ import numpy as np
 from . import kernels
 from .kernels import FAR, pack
 from .atomic import atomic_write
+from .codes import Code
 from .config import FieldConfig
 from .errors import FieldlocError
 from .npzmap import map_npz
@@ -216,12 +217,12 @@ class LikelihoodField:
     def build(cls, map_points: np.ndarray, config: FieldConfig, key: str = "") -> "LikelihoodField":
         """Build every level of `config` from map points (M, 3) in the map frame."""
         if len(map_points) == 0:
-            raise FieldlocError("MAP_EMPTY", "cannot build a likelihood field from an empty map")
+            raise FieldlocError(Code.MAP_EMPTY, "cannot build a likelihood field from an empty map")
         map_points = np.asarray(map_points, dtype=np.float64)
         bad = ~np.isfinite(map_points).all(axis=1)
         if bad.any():
-            raise FieldlocError("MAP_INVALID", f"map has {int(bad.sum())} non-finite points (first: index "
-                                               f"{int(np.argmax(bad))})")
+            raise FieldlocError(Code.MAP_INVALID, f"map has {int(bad.sum())} non-finite points (first: index "
+                                                  f"{int(np.argmax(bad))})")
         kinds, axes, anchors = surface_shapes(map_points, config)
         shapes = {"plane": int((kinds == PLANE).sum()), "line": int((kinds == LINE).sum())}
         shapes["point"] = len(kinds) - shapes["plane"] - shapes["line"]
@@ -263,5 +264,5 @@ class LikelihoodField:
                         raise ValueError(f"level {i} is inconsistent")
                     levels.append(grid)
         except Exception as e:  # zip, pickle-free npz, JSON and key errors all mean a bad cache
-            raise FieldlocError("FIELD_CACHE_INVALID", f"{path}: {e}") from None
+            raise FieldlocError(Code.FIELD_CACHE_INVALID, f"{path}: {e}") from None
         return cls(levels, meta["key"], meta.get("shapes"))

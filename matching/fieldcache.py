@@ -6,6 +6,7 @@ import os
 import time
 from pathlib import Path
 
+from .codes import Code
 from .config import FieldConfig
 from .errors import FieldlocError
 from .field import LikelihoodField
@@ -53,7 +54,7 @@ def load_field(map_path: str | Path, config: FieldConfig, rebuild: bool = False)
     """
     map_path = Path(map_path)
     if not map_path.is_file():
-        raise FieldlocError("MAP_UNREADABLE", f"{map_path}: no such map file")
+        raise FieldlocError(Code.MAP_UNREADABLE, f"{map_path}: no such map file")
     key = field_key(map_path, config)
     path = field_cache_file(map_path, key)
     t0 = time.perf_counter()

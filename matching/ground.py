@@ -8,6 +8,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .codes import Code
 from .config import GroundConfig
 from .errors import FieldlocError
 from .se3 import rpy_matrix
@@ -31,7 +32,7 @@ class GroundMap:
         points = np.asarray(map_points, dtype=np.float64)
         points = points[np.isfinite(points).all(axis=1)]
         if len(points) == 0:
-            raise FieldlocError("MAP_NO_GROUND", "the map has no points, so no ground")
+            raise FieldlocError(Code.MAP_NO_GROUND, "the map has no points, so no ground")
         c = float(config.cell)
         origin = np.floor(points[:, :2].min(axis=0) / c) * c
         ij = np.floor((points[:, :2] - origin) / c).astype(np.int64)
@@ -69,9 +70,9 @@ class GroundMap:
         height[_steps(height, c, config)] = np.nan
         height = _fill_holes(height, config.fill)
         if not np.isfinite(height).any():
-            raise FieldlocError("MAP_NO_GROUND", f"no ground in the map's {len(points)} points: no {c:g} m cell "
-                                                 f"holds {config.min_points}+ points on a plane within "
-                                                 f"{config.max_slope_deg:g} deg of level")
+            raise FieldlocError(Code.MAP_NO_GROUND, f"no ground in the map's {len(points)} points: no {c:g} m cell "
+                                                    f"holds {config.min_points}+ points on a plane within "
+                                                    f"{config.max_slope_deg:g} deg of level")
 
         # free: ground and (almost) no map point between clearance_low and clearance_high above it
         above = points[:, 2] - height.ravel()[flat]
@@ -114,7 +115,7 @@ class GroundMap:
         """n x/y points (n, 2), uniform over the free cells' area."""
         cells = np.argwhere(self.free)
         if len(cells) == 0:
-            raise FieldlocError("MAP_NO_FREE_SPACE", "the ground map has no free cell to sample")
+            raise FieldlocError(Code.MAP_NO_FREE_SPACE, "the ground map has no free cell to sample")
         pick = cells[rng.integers(0, len(cells), n)]
         return self.origin + (pick + rng.random((n, 2))) * self.cell
 
@@ -172,8 +173,8 @@ def level_scan(points_lidar: np.ndarray, config: GroundConfig) -> tuple[np.ndarr
     r = np.hypot(p[:, 0], p[:, 1])
     p = p[(r >= config.scan_min_range) & (r <= config.scan_max_range)]
     if len(p) == 0:
-        raise FieldlocError("SCAN_NO_GROUND", f"no scan points within {config.scan_min_range:g}-"
-                                              f"{config.scan_max_range:g} m to find the ground in")
+        raise FieldlocError(Code.SCAN_NO_GROUND, f"no scan points within {config.scan_min_range:g}-"
+                                                 f"{config.scan_max_range:g} m to find the ground in")
     # the lowest point of each column
     ij = np.floor(p[:, :2] / config.scan_cell).astype(np.int64)
     key = (ij[:, 0] - ij[:, 0].min()) * (ij[:, 1].max() - ij[:, 1].min() + 1) + ij[:, 1] - ij[:, 1].min()
@@ -193,9 +194,9 @@ def level_scan(points_lidar: np.ndarray, config: GroundConfig) -> tuple[np.ndarr
         keep = np.abs(low @ normal - offset) <= tolerance
     tilt = np.degrees(np.arccos(min(normal[2], 1.0)))
     if keep.sum() < config.scan_min_columns or tilt > config.scan_max_tilt_deg:
-        raise FieldlocError("SCAN_NO_GROUND", f"no ground plane in the scan: {int(keep.sum())} of {len(low)} "
-                                              f"columns on the best plane (need {config.scan_min_columns}), tilted "
-                                              f"{tilt:.1f} deg (at most {config.scan_max_tilt_deg:g})")
+        raise FieldlocError(Code.SCAN_NO_GROUND, f"no ground plane in the scan: {int(keep.sum())} of {len(low)} "
+                                                 f"columns on the best plane (need {config.scan_min_columns}), tilted "
+                                                 f"{tilt:.1f} deg (at most {config.scan_max_tilt_deg:g})")
     pitch, roll = np.arcsin(-normal[0]), np.arctan2(normal[1], normal[2])
     return rpy_matrix(roll, pitch, 0.0), float(-offset)
 
@@ -205,7 +206,7 @@ def pose_on_ground(ground: GroundMap, x: float, y: float, yaw: float, R_level: n
     """T_map_lidar (4, 4) at (x, y) on the map's ground: z = ground z + height (m), rotation Rz(yaw) @ R_level."""
     z = ground.height_at(np.array([[x, y]]))[0]
     if not np.isfinite(z):
-        raise FieldlocError("POSE_OFF_GROUND", f"({x:.2f}, {y:.2f}) is not on the map's ground")
+        raise FieldlocError(Code.POSE_OFF_GROUND, f"({x:.2f}, {y:.2f}) is not on the map's ground")
     T = np.eye(4)
     T[:3, :3] = rpy_matrix(0.0, 0.0, yaw) @ R_level
     T[:3, 3] = (x, y, z + height)

@@ -15,6 +15,7 @@ from scipy.optimize import brentq
 from scipy.special import erfc
 
 from .beam import beam_densities
+from .codes import Code
 from .errors import FieldlocError
 
 BEAM_KEYS = ("z_hit", "z_short", "z_max", "z_rand", "sigma_hit", "lambda_short")
@@ -34,7 +35,7 @@ def learn_intrinsic_parameters(z: np.ndarray, z_star: np.ndarray, max_range: flo
     and `log_likelihood` (mean per beam)."""
     z, z_star = np.asarray(z, dtype=np.float64), np.asarray(z_star, dtype=np.float64)
     if len(z) == 0:
-        raise FieldlocError("CALIBRATION_EMPTY", "no beams to learn the beam model from")
+        raise FieldlocError(Code.CALIBRATION_EMPTY, "no beams to learn the beam model from")
     previous = -np.inf
     for it in range(1, iterations + 1):
         p = beam_densities(z, z_star, sigma_hit, lambda_short, max_range) * [z_hit, z_short, z_max, z_rand]
@@ -99,7 +100,7 @@ def learn_endpoint_parameters(d: np.ndarray, truncation: float, z_max: float, z_
     the truncation is 5 sigma)."""
     d = np.asarray(d, dtype=np.float64)
     if len(d) == 0:
-        raise FieldlocError("CALIBRATION_EMPTY", "no endpoints to learn the endpoint model from")
+        raise FieldlocError(Code.CALIBRATION_EMPTY, "no endpoints to learn the endpoint model from")
     inside = d < truncation
     z_rand = 1.0 - z_hit
     previous = -np.inf

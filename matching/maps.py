@@ -6,6 +6,7 @@ from typing import Iterable
 import numpy as np
 
 from .cloud import read_points
+from .codes import Code
 from .errors import FieldlocError
 from .preprocess import clean_and_crop, voxel_downsample
 from .se3 import transform_points
@@ -19,7 +20,7 @@ def merge_scans(scans: Iterable[tuple[np.ndarray, np.ndarray]], voxel: float, mi
         cropped = clean_and_crop(points, min_range, max_range).points.astype(np.float64)
         parts.append(voxel_downsample(transform_points(T_map_lidar, cropped), voxel))
     if not parts:
-        raise FieldlocError("MAP_EMPTY", "no scans selected for the map")
+        raise FieldlocError(Code.MAP_EMPTY, "no scans selected for the map")
     return voxel_downsample(np.concatenate(parts), voxel)
 
 
@@ -28,5 +29,5 @@ def load_map(path: str | Path) -> np.ndarray:
     points = read_points(path)
     points = points[np.isfinite(points).all(axis=1)]
     if len(points) == 0:
-        raise FieldlocError("MAP_EMPTY", f"{path}: the map has no finite points")
+        raise FieldlocError(Code.MAP_EMPTY, f"{path}: the map has no finite points")
     return points

@@ -10,6 +10,7 @@ from collections.abc import Callable
 
 import numpy as np
 
+from .codes import Code
 from .config import MotionConfig
 from .errors import FieldlocError
 
@@ -28,7 +29,7 @@ def normalize_angle(a: np.ndarray | float) -> np.ndarray | float:
 def _std(b: np.ndarray | float) -> np.ndarray:
     b = np.asarray(b, dtype=float)
     if np.any(b < 0) or not np.all(np.isfinite(b)):
-        raise FieldlocError("MOTION_BAD_INPUT", f"a standard deviation must be finite and >= 0, got {b}")
+        raise FieldlocError(Code.MOTION_BAD_INPUT, f"a standard deviation must be finite and >= 0, got {b}")
     return b
 
 
@@ -90,14 +91,14 @@ def sample_triangular_distribution_vec(b: np.ndarray | float, rng: np.random.Gen
 def _alphas(alpha: np.ndarray, n: int) -> np.ndarray:
     alpha = np.asarray(alpha, dtype=float)
     if alpha.shape != (n,) or np.any(alpha < 0) or not np.all(np.isfinite(alpha)):
-        raise FieldlocError("MOTION_BAD_INPUT", f"alpha must be {n} finite values >= 0, got {alpha}")
+        raise FieldlocError(Code.MOTION_BAD_INPUT, f"alpha must be {n} finite values >= 0, got {alpha}")
     return alpha
 
 
 def _poses(x: np.ndarray, name: str) -> np.ndarray:
     x = np.asarray(x, dtype=float)
     if x.ndim not in (1, 2) or x.shape[-1] != 3 or not np.all(np.isfinite(x)):
-        raise FieldlocError("MOTION_BAD_INPUT", f"{name} must be (3,) or (N, 3) finite (x, y, theta), got {x.shape}")
+        raise FieldlocError(Code.MOTION_BAD_INPUT, f"{name} must be (3,) or (N, 3) finite (x, y, theta), got {x.shape}")
     return x
 
 
@@ -165,7 +166,7 @@ def sample_motion_model_odometry(
     x = np.atleast_2d(_poses(x, "x"))
     if n is not None:
         if x.shape[0] not in (1, n):
-            raise FieldlocError("MOTION_BAD_INPUT", f"n={n} but x holds {x.shape[0]} particles")
+            raise FieldlocError(Code.MOTION_BAD_INPUT, f"n={n} but x holds {x.shape[0]} particles")
         x = np.broadcast_to(x, (n, 3))
     delta_rot1, delta_trans, delta_rot2 = (float(d) for d in odometry_deltas(*u))
     ones = np.ones(x.shape[0])
@@ -212,7 +213,7 @@ def planar_increment_pose3_covariance(
     """
     cov_increment = np.asarray(cov_increment, dtype=float)
     if cov_increment.shape != (3, 3):
-        raise FieldlocError("MOTION_BAD_INPUT", f"cov_increment must be (3, 3), got {cov_increment.shape}")
+        raise FieldlocError(Code.MOTION_BAD_INPUT, f"cov_increment must be (3, 3), got {cov_increment.shape}")
     c, s = math.cos(delta_yaw), math.sin(delta_yaw)
     # rows: tangent (rx, ry, rz, x, y, z); columns: (x, y, yaw, z, roll, pitch)
     J = np.zeros((6, 6))
@@ -259,7 +260,7 @@ def _arc_from_poses(x_prev: np.ndarray, x: np.ndarray, dt: float) -> tuple[np.nd
 
 def _dt(dt: float) -> float:
     if not (np.isfinite(dt) and dt > 0):
-        raise FieldlocError("MOTION_BAD_INPUT", f"dt must be > 0 seconds, got {dt}")
+        raise FieldlocError(Code.MOTION_BAD_INPUT, f"dt must be > 0 seconds, got {dt}")
     return float(dt)
 
 
@@ -285,7 +286,7 @@ def motion_model_velocity_vec(
     v, w = np.asarray(u[0], dtype=float), np.asarray(u[1], dtype=float)
     dt = np.asarray(dt, dtype=float)
     if not np.all(np.isfinite(dt) & (dt > 0)):
-        raise FieldlocError("MOTION_BAD_INPUT", "dt must be > 0 seconds")
+        raise FieldlocError(Code.MOTION_BAD_INPUT, "dt must be > 0 seconds")
     v_hat, w_hat, gamma_hat = _arc_from_poses(x_prev, x, dt)
     sigma_v, sigma_w, sigma_gamma = _velocity_stds(v, w, alpha)
     return np.asarray(prob(v - v_hat, sigma_v) * prob(w - w_hat, sigma_w) * prob(gamma_hat, sigma_gamma))
@@ -304,7 +305,7 @@ def sample_motion_model_velocity(
     x = np.atleast_2d(_poses(x, "x"))
     if n is not None:
         if x.shape[0] not in (1, n):
-            raise FieldlocError("MOTION_BAD_INPUT", f"n={n} but x holds {x.shape[0]} particles")
+            raise FieldlocError(Code.MOTION_BAD_INPUT, f"n={n} but x holds {x.shape[0]} particles")
         x = np.broadcast_to(x, (n, 3))
     v, w = float(u[0]), float(u[1])
     sigma_v, sigma_w, sigma_gamma = _velocity_stds(v, w, alpha)

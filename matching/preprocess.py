@@ -4,6 +4,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .codes import Code
 from .errors import FieldlocError
 from .kernels import nearest_members, voxel_sums
 
@@ -21,13 +22,13 @@ def clean_and_crop(points: np.ndarray, min_range: float, max_range: float, name:
     """Drop non-finite points and those outside [min_range, max_range] m; none left is SCAN_EMPTY."""
     points = np.asarray(points, dtype=np.float32)
     if points.ndim != 2 or points.shape[1] != 3:
-        raise FieldlocError("SCAN_SHAPE", f"{name}: points must be (N, 3), got {points.shape}")
+        raise FieldlocError(Code.SCAN_SHAPE, f"{name}: points must be (N, 3), got {points.shape}")
     finite = np.isfinite(points).all(axis=1)
     r2 = np.einsum("ij,ij->i", points, points)
     keep = finite & (r2 >= min_range**2) & (r2 <= max_range**2)
     if not keep.any():
-        raise FieldlocError("SCAN_EMPTY", f"{name}: no points left within {min_range}-{max_range} m "
-                                          f"({len(points)} raw, {int((~finite).sum())} non-finite)")
+        raise FieldlocError(Code.SCAN_EMPTY, f"{name}: no points left within {min_range}-{max_range} m "
+                                             f"({len(points)} raw, {int((~finite).sum())} non-finite)")
     return Preprocessed(np.ascontiguousarray(points[keep]), int((~finite).sum()), keep)
 
 

@@ -6,6 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .codes import Code
 from .config import Config
 from .field import LikelihoodField
 from .errors import FieldlocError
@@ -82,7 +83,7 @@ class Relocalizer:
                     self.last_search = global_search(self.field, self.ground, cleaned.points, self.matcher, c, near,
                                                      self._bounds, name)
                 except FieldlocError as e:
-                    if e.code not in ("SEARCH_EMPTY", "SCAN_FLAT"):  # no ground near, nothing standing: go on
+                    if e.code not in (Code.SEARCH_EMPTY, Code.SCAN_FLAT):  # no ground near, nothing standing: go on
                         raise
                     continue
                 if self.last_search.accepted:

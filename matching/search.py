@@ -21,6 +21,7 @@ import numba as nb
 import numpy as np
 
 from . import kernels
+from .codes import Code
 from .config import Config
 from .errors import FieldlocError
 from .field import FieldGrid, LikelihoodField
@@ -283,13 +284,13 @@ def global_search(field: LikelihoodField, ground: GroundMap, points_lidar: np.nd
     levelled = voxel_points((cleaned.astype(np.float64) @ R_level.T), c.point_voxel, "nearest")[0]
     levelled = levelled[levelled[:, 2] > c.above_ground - height]  # the ground's points tell no place from another
     if len(levelled) < 10:
-        raise FieldlocError("SCAN_FLAT", f"{name}: {len(levelled)} points stand above the ground; nothing to "
-                                         "search with")
+        raise FieldlocError(Code.SCAN_FLAT, f"{name}: {len(levelled)} points stand above the ground; nothing to "
+                                            "search with")
     levelled = np.ascontiguousarray(levelled[::max(1, -(-len(levelled) // c.max_points))], dtype=np.float64)
     tree = Quadtree(ground, c.leaf, c.heights, c.space == "free", near)
     if not tree.valid[-1].any():
-        raise FieldlocError("SEARCH_EMPTY", f"{name}: no {c.space} ground to search"
-                                            + (f" within {near[1]:g} m of the given pose" if near else ""))
+        raise FieldlocError(Code.SEARCH_EMPTY, f"{name}: no {c.space} ground to search"
+                                               + (f" within {near[1]:g} m of the given pose" if near else ""))
     step = yaw_step(levelled, grid.resolution, c)
     yaws = np.arange(int(math.ceil(2 * math.pi / step))) * (2 * math.pi / math.ceil(2 * math.pi / step))
     rotated = [np.ascontiguousarray(levelled @ rpy_matrix(0.0, 0.0, a).T) for a in yaws]
@@ -329,8 +330,8 @@ def bound_grids(field: LikelihoodField, ground: GroundMap, config: Config) -> Bo
     """The pooled bound grids of the search level for this ground map's leaf size."""
     c = config.relocalize
     if not c.level < len(field.levels) or field.levels[c.level].surface:
-        raise FieldlocError("CONFIG_INVALID", f"relocalize.level {c.level}: the search needs one of the field's "
-                                              f"distance levels (0..{len(field.levels) - 1}, not the surface one)")
+        raise FieldlocError(Code.CONFIG_INVALID, f"relocalize.level {c.level}: the search needs one of the field's "
+                                                 f"distance levels (0..{len(field.levels) - 1}, not the surface one)")
     return BoundGrids(field.levels[c.level], config, c.leaf, c.heights)
 
 

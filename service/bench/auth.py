@@ -12,12 +12,14 @@ from typing import Callable
 
 import numpy as np
 
+from fieldloc.matching.codes import Code
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.service.bench.service import ServiceProcess
 from fieldloc.service.transport.acl import acl_config
 from fieldloc.service.transport.certs import SERVICE, VIEWER, make_certs
 from fieldloc.service.transport.client import Client
 from fieldloc.service.transport.codecs import encode_pose
+from fieldloc.service.transport.contract import Input
 from fieldloc.service.transport.session import free_port, zenoh_config
 
 ROBOTS = ("r1", "r2")
@@ -72,7 +74,7 @@ class Site:
         try:
             self.client(name, config=config, password=password).close()
         except FieldlocError as e:
-            return e.code == "ZENOH_OPEN"
+            return e.code == Code.ZENOH_OPEN
         return False
 
 
@@ -114,14 +116,14 @@ def _cases(site: Site, ds, usrpwd: bool) -> list[tuple[str, bool]]:
         cases.append(("r1 puts its scans and receives its poses", _wait(lambda: len(got["r1"]) >= 2, 20.0)))
         cases.append(("r2 puts its scans and receives its poses", _wait(lambda: len(got["r2"]) >= 2, 20.0)))
         before = len(r2_status)
-        r1.publish_raw("initialpose", encode_pose(np.eye(4), np.eye(6), 9.0), robot="r2")  # moving r2's pose
-        r1.publish_raw("scan", b"\x00\x01\x00\x00", robot="r2")
+        r1.publish_raw(Input.INITIALPOSE, encode_pose(np.eye(4), np.eye(6), 9.0), robot="r2")  # moving r2's pose
+        r1.publish_raw(Input.SCAN, b"\x00\x01\x00\x00", robot="r2")
         time.sleep(1.5)
         cases.append(("r1 cannot put on r2's initialpose or scan", len(r2_status) == before))
         cases.append(("r1 receives none of r2's poses", not got["r1-spy"]))
         cases.append(("the viewer receives r1's and r2's poses",
                       {p.robot for p in got["viewer"]} == {"r1", "r2"}))
-        viewer.publish_raw("initialpose", encode_pose(np.eye(4), np.eye(6), 9.5), robot="r2")
+        viewer.publish_raw(Input.INITIALPOSE, encode_pose(np.eye(4), np.eye(6), 9.5), robot="r2")
         time.sleep(1.0)
         cases.append(("the viewer cannot put on a robot's keys", len(r2_status) == before))
         answered = lambda c, k: any(r.ok is not None for r in c.session.get(k, timeout=3.0))  # noqa: E731

@@ -14,10 +14,13 @@ from typing import Callable, Iterable
 
 import numpy as np
 
+from fieldloc.matching.codes import Code
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.se3 import pose_error
+from fieldloc.matching.states import State
 from fieldloc.service.transport.client import Client
 from fieldloc.service.transport.codecs import decode_json
+from fieldloc.service.transport.contract import Input
 from fieldloc.service.transport.replay import Recorder, replay
 from fieldloc.service.transport.session import free_port, open_session, zenoh_config
 
@@ -52,8 +55,8 @@ class Process:
             if self.proc.poll() is not None:
                 break
             time.sleep(0.2)
-        raise FieldlocError("SERVICE_UNREACHABLE", f"no {text!r} from {' '.join(self.proc.args[3:])}; its log: "
-                                                   f"{self.log.name}")
+        raise FieldlocError(Code.SERVICE_UNREACHABLE, f"no {text!r} from {' '.join(self.proc.args[3:])}; its log: "
+                                                      f"{self.log.name}")
 
     def stop(self) -> int:
         return stop_process(self.proc)
@@ -71,7 +74,7 @@ def owners(session, prefix: str) -> tuple[dict[str, str], set[str]]:
     out, members = {}, set()
     for reply in session.get(f"{prefix}/cluster/{CLUSTER}/*/*", timeout=2.0):
         if reply.ok is not None:
-            info = decode_json(reply.ok.payload.to_bytes(), "REPLY_INVALID", "cluster info")
+            info = decode_json(reply.ok.payload.to_bytes(), Code.REPLY_INVALID, "cluster info")
             out.update({r: info["instance"] for r in info["owned"]})
             members.add(tuple(info["members"]))
     return out, members
@@ -85,8 +88,8 @@ def settled(session, prefix: str, live: set[str], robots: list[str], timeout: fl
         if members == {tuple(sorted(live))} and set(out) == set(robots) and set(out.values()) <= live:
             return out
         time.sleep(0.1)
-    raise FieldlocError("CLUSTER_UNSETTLED", f"cluster {CLUSTER}: instances {sorted(live)} did not agree on "
-                                             f"{len(robots)} robots within {timeout:g} s")
+    raise FieldlocError(Code.CLUSTER_UNSETTLED, f"cluster {CLUSTER}: instances {sorted(live)} did not agree on "
+                                                f"{len(robots)} robots within {timeout:g} s")
 
 
 def _until(stop: threading.Event, items: Iterable):
@@ -165,8 +168,8 @@ def run_failover(map_file: Path, streams: list[Iterable], T0: np.ndarray, prefix
     dead = [r for r in names if back[r] == killed]
     resumed = {}
     for t, s in statuses:
-        if (t > t_kill and s["robot"] in dead and s["robot"] not in resumed and s["input"] == "scan"
-                and s["state"] == "TRACKING" and s.get("instance") != killed):
+        if (t > t_kill and s["robot"] in dead and s["robot"] not in resumed and s["input"] == Input.SCAN
+                and s["state"] == State.TRACKING and s.get("instance") != killed):
             resumed[s["robot"]] = t - t_kill
     answers = [a for r in recorders for a in r.answers.values()]
     lost = 0
@@ -178,7 +181,7 @@ def run_failover(map_file: Path, streams: list[Iterable], T0: np.ndarray, prefix
         lost += min(2, sum(1 for k, (a, ok) in enumerate(zip(sent, answered))
                            if a.sent < t_kill and not ok and not any(answered[k + 1:])))
     errors = [pose_error(a.T_gt, a.pose.T_map_base) for a in answers if a.pose is not None and a.status is not None
-              and a.status["state"] == "TRACKING" and a.T_gt is not None]
+              and a.status["state"] == State.TRACKING and a.T_gt is not None]
     false_tracking = sum(1 for meters, degrees in errors if meters > 1.0 or degrees > 5.0)
     return {"instances": instances, "robots": len(names), "rate_hz": rate, "seconds": round(seconds, 1),
             "robots_moved": sum(back[r] != after_kill[r] for r in names), "killed_robots": len(dead),

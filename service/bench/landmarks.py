@@ -26,6 +26,7 @@ from fieldloc.landmarks.calibration import (
 from fieldloc.landmarks.smoother import Fusion, planar
 from fieldloc.landmarks.landmark_map import LandmarkMap
 from fieldloc.landmarks.observations import Observation
+from fieldloc.matching.codes import Code
 from fieldloc.matching.config import Config
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.motion import increment_covariance, integrate_velocity, normalize_angle, odometry_deltas
@@ -50,7 +51,7 @@ def fit_leave_one_out(log: MrclamLog, robot: int, config: Config) -> Config:
     (the prior of the offset state the estimator learns online) and the camera's latency."""
     others = [n for n in log.robots if n != robot]
     if not others:
-        raise FieldlocError("CALIBRATION_NO_DATA", f"{log.root}: no robot other than {robot} to fit on")
+        raise FieldlocError(Code.CALIBRATION_NO_DATA, f"{log.root}: no robot other than {robot} to fit on")
     raw = [motion_windows(log.robots[n]) for n in others]
     deltas = [(odometry_deltas(w.odo_prev, w.odo), odometry_deltas(w.gt_prev, w.gt)) for w in raw]
     k_v = fit_scale(np.concatenate([c[1] for c, _ in deltas]), np.concatenate([g[1] for _, g in deltas]))
@@ -244,7 +245,7 @@ def swapped_map(landmarks: LandmarkMap, pair: tuple[str, str] = SWAPPED) -> Land
 def run_bench_landmarks(root: Path, robot: int, config: Config, plot: Path | None = None, echo=print) -> dict:
     log = open_mrclam(root)
     if robot not in log.robots:
-        raise FieldlocError("ROBOT_UNKNOWN", f"{root}: no robot {robot} (have {sorted(log.robots)})")
+        raise FieldlocError(Code.ROBOT_UNKNOWN, f"{root}: no robot {robot} (have {sorted(log.robots)})")
     tick = time.perf_counter()
     fitted = fit_leave_one_out(log, robot, config)
     lm = fitted.landmarks

@@ -12,6 +12,7 @@ from typing import Protocol
 
 import numpy as np
 
+from fieldloc.matching.codes import Code
 from fieldloc.matching.errors import FieldlocError
 
 MAX_CORRESPONDENCE_DISTANCE = 1.0  # m
@@ -238,7 +239,7 @@ def make_peers(names: list[str] | None = None, threads: int = 2) -> tuple[list[P
     names = list(PEER_NAMES) if names is None else list(names)
     unknown = [n for n in names if n not in _CLASSES]
     if unknown:
-        raise FieldlocError("PEER_UNKNOWN", f"--peers: unknown peer(s) {unknown}; known: {list(PEER_NAMES)}")
+        raise FieldlocError(Code.PEER_UNKNOWN, f"--peers: unknown peer(s) {unknown}; known: {list(PEER_NAMES)}")
     peers: list[Peer] = []
     skipped: dict[str, str] = {}
     for name in names:

@@ -2,6 +2,7 @@
 
 from pathlib import Path
 
+from fieldloc.matching.codes import Code
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.service.bench.matching import DIVERGED_M, SUCCESS_DEG, SUCCESS_M
 
@@ -47,8 +48,8 @@ class MatchingRuns:
     def add(self, result: dict, path: Path) -> None:
         slot = "hard" if result["hard"] else "normal"
         if getattr(self, slot) is not None:
-            raise FieldlocError("REPORT_INVALID", f"{path}: a second {'--hard ' if result['hard'] else ''}bench of "
-                                                  f"{dataset_label(result)}")
+            raise FieldlocError(Code.REPORT_INVALID, f"{path}: a second {'--hard ' if result['hard'] else ''}bench of "
+                                                     f"{dataset_label(result)}")
         setattr(self, slot, result)
 
     @property

@@ -36,6 +36,7 @@ from rosbags.serde import SerdeError
 from rosbags.typesys import Stores, get_typestore
 from scipy.spatial.transform import Rotation
 
+from fieldloc.matching.codes import Code
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.service.datasets.kitti import read_kitti_poses
 
@@ -54,7 +55,7 @@ def _bag_errors(name: str) -> Iterator[None]:
     try:
         yield
     except READ_ERRORS as e:
-        raise FieldlocError("BAG_INVALID", f"{name}: unreadable bag ({str(e) or type(e).__name__})") from None
+        raise FieldlocError(Code.BAG_INVALID, f"{name}: unreadable bag ({str(e) or type(e).__name__})") from None
 
 
 def is_bag(path: Path) -> bool:
@@ -74,12 +75,13 @@ def cloud_points(msg, name: str) -> tuple[np.ndarray, np.ndarray | None]:
     (None without a time field, or when all are equal)."""
     names = [f.name for f in msg.fields]
     if not {"x", "y", "z"} <= set(names):
-        raise FieldlocError("BAG_INVALID", f"{name}: PointCloud2 fields {names}, expected x, y and z")
+        raise FieldlocError(Code.BAG_INVALID, f"{name}: PointCloud2 fields {names}, expected x, y and z")
     time_field = next((n for n in names if n in TIME_FIELDS), None)
     try:
         cloud = read_points(msg, ["x", "y", "z"] + ([time_field] if time_field else []))
     except (ValueError, TypeError, AssertionError) as e:
-        raise FieldlocError("BAG_INVALID", f"{name}: undecodable PointCloud2 ({str(e) or type(e).__name__})") from None
+        raise FieldlocError(Code.BAG_INVALID,
+                            f"{name}: undecodable PointCloud2 ({str(e) or type(e).__name__})") from None
     points = np.column_stack([cloud["x"], cloud["y"], cloud["z"]]).astype(np.float32)
     if time_field is None or len(points) == 0:
         return points, None
@@ -149,7 +151,7 @@ class BagDataset:
             for k, (connection, _, raw) in enumerate(same_time):
                 if k == self.ordinal[i]:
                     return reader.deserialize(raw, connection.msgtype)
-        raise FieldlocError("BAG_INVALID", f"{self.name(i)}: message not found at receive time {t} ns")
+        raise FieldlocError(Code.BAG_INVALID, f"{self.name(i)}: message not found at receive time {t} ns")
 
 
 def open_bag(path: str | Path, topic: str | None = None, groundtruth: str | Path | None = None) -> BagDataset:
@@ -157,7 +159,7 @@ def open_bag(path: str | Path, topic: str | None = None, groundtruth: str | Path
     `groundtruth` file when given; see the module docstring for the rules."""
     path = Path(path)
     if not path.exists():
-        raise FieldlocError("BAG_INVALID", f"{path}: no such bag file or folder")
+        raise FieldlocError(Code.BAG_INVALID, f"{path}: no such bag file or folder")
     reader = _open_reader(path)
     try:
         topic = _choose_topic(path, reader, topic)
@@ -173,7 +175,7 @@ def open_bag(path: str | Path, topic: str | None = None, groundtruth: str | Path
         raise
     if not stamps:
         reader.close()
-        raise FieldlocError("DATASET_EMPTY", f"{path}: topic {topic} has no messages")
+        raise FieldlocError(Code.DATASET_EMPTY, f"{path}: topic {topic} has no messages")
     receive_ns = np.array(receive, dtype=np.int64)  # in receive-time order, as rosbags yields them
     times = np.where(np.array(stamps) == 0.0, 1e-9 * receive_ns, np.array(stamps))
     ordinal = np.arange(len(receive_ns)) - np.searchsorted(receive_ns, receive_ns)
@@ -197,11 +199,11 @@ def _choose_topic(path: Path, reader: AnyReader, topic: str | None) -> str:
             return clouds[0]
         if not clouds:
             others = ", ".join(sorted(reader.topics)) or "none"
-            raise FieldlocError("BAG_TOPIC", f"{path}: no {POINTCLOUD2} topic (topics: {others})")
-        raise FieldlocError("BAG_TOPIC", f"{path}: several {POINTCLOUD2} topics, name one: {listed}")
+            raise FieldlocError(Code.BAG_TOPIC, f"{path}: no {POINTCLOUD2} topic (topics: {others})")
+        raise FieldlocError(Code.BAG_TOPIC, f"{path}: several {POINTCLOUD2} topics, name one: {listed}")
     if topic not in clouds:
         what = f"is {reader.topics[topic].msgtype}" if topic in reader.topics else "does not exist"
-        raise FieldlocError("BAG_TOPIC", f"{path}: topic {topic} {what}; {POINTCLOUD2} topics: {listed}")
+        raise FieldlocError(Code.BAG_TOPIC, f"{path}: topic {topic} {what}; {POINTCLOUD2} topics: {listed}")
     return topic
 
 
@@ -217,15 +219,15 @@ def read_tum(path: Path, lines: list[str]) -> tuple[np.ndarray, np.ndarray]:
     try:
         rows = np.loadtxt(lines, dtype=np.float64, ndmin=2)
     except ValueError as e:
-        raise FieldlocError("GROUNDTRUTH_INVALID", f"{path}: {e}") from None
+        raise FieldlocError(Code.GROUNDTRUTH_INVALID, f"{path}: {e}") from None
     if rows.shape[1] != 8 or not np.isfinite(rows).all():
-        raise FieldlocError("GROUNDTRUTH_INVALID", f"{path}: expected 8 finite numbers a line "
-                                                   "(stamp x y z qx qy qz qw)")
+        raise FieldlocError(Code.GROUNDTRUTH_INVALID, f"{path}: expected 8 finite numbers a line "
+                                                      "(stamp x y z qx qy qz qw)")
     norms = np.linalg.norm(rows[:, 4:], axis=1)
     bad = np.flatnonzero(np.abs(norms - 1.0) > 1e-3)
     if len(bad):
-        raise FieldlocError("GROUNDTRUTH_INVALID", f"{path}: quaternion norm {norms[bad[0]]:.6g} at stamp "
-                                                   f"{rows[bad[0], 0]:.6f}, expected 1")
+        raise FieldlocError(Code.GROUNDTRUTH_INVALID, f"{path}: quaternion norm {norms[bad[0]]:.6g} at stamp "
+                                                      f"{rows[bad[0], 0]:.6f}, expected 1")
     rows = rows[np.argsort(rows[:, 0], kind="stable")]
     poses = np.tile(np.eye(4), (len(rows), 1, 1))
     poses[:, :3, :3] = Rotation.from_quat(rows[:, 4:]).as_matrix()  # TUM and scipy both order qx qy qz qw
@@ -240,24 +242,24 @@ def read_groundtruth(path: str | Path, stamps: np.ndarray, tolerance: float = TU
     try:
         text = path.read_text()
     except (OSError, UnicodeDecodeError) as e:
-        raise FieldlocError("GROUNDTRUTH_INVALID", f"{path}: {e}") from None
+        raise FieldlocError(Code.GROUNDTRUTH_INVALID, f"{path}: {e}") from None
     lines = [line for line in text.splitlines() if line.strip() and not line.lstrip().startswith("#")]
     if not lines:
-        raise FieldlocError("GROUNDTRUTH_INVALID", f"{path}: no poses")
+        raise FieldlocError(Code.GROUNDTRUTH_INVALID, f"{path}: no poses")
     columns = len(lines[0].split())
     if columns == 12:
         poses = read_kitti_poses(path)
         if len(poses) != len(stamps):
-            raise FieldlocError("POSES_MISMATCH", f"{path}: {len(poses)} poses for {len(stamps)} scans")
+            raise FieldlocError(Code.POSES_MISMATCH, f"{path}: {len(poses)} poses for {len(stamps)} scans")
         return poses
     if columns != 8:
-        raise FieldlocError("GROUNDTRUTH_INVALID", f"{path}: {columns} columns, expected 8 (TUM) or 12 (KITTI)")
+        raise FieldlocError(Code.GROUNDTRUTH_INVALID, f"{path}: {columns} columns, expected 8 (TUM) or 12 (KITTI)")
     reference, poses = read_tum(path, lines)
     nearest = nearest_stamps(reference, stamps)
     unmatched = np.flatnonzero(np.abs(reference[nearest] - stamps) > tolerance)
     if len(unmatched):
         k = unmatched[0]
-        raise FieldlocError("GROUNDTRUTH_UNMATCHED", f"{path}: no pose within {tolerance} s of scan {k} (stamp "
+        raise FieldlocError(Code.GROUNDTRUTH_UNMATCHED, f"{path}: no pose within {tolerance} s of scan {k} (stamp "
                             f"{stamps[k]:.6f}; {len(unmatched)} of {len(stamps)} scans unmatched; TUM stamps "
                             f"{reference[0]:.6f}..{reference[-1]:.6f})")
     return list(poses[nearest])

@@ -12,6 +12,7 @@ import yaml
 from tqdm import tqdm
 
 from fieldloc.matching.cloud import SUFFIXES, read_points, write_pcd
+from fieldloc.matching.codes import Code
 from fieldloc.matching.config import Config
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.fieldcache import generated_map_file
@@ -69,7 +70,7 @@ def read_kitti_poses(path: Path) -> list[np.ndarray]:
         except ValueError:
             values = []
         if len(values) != 12 or not np.all(np.isfinite(values)):
-            raise FieldlocError("POSES_INVALID", f"{path}:{n}: expected 12 finite numbers")
+            raise FieldlocError(Code.POSES_INVALID, f"{path}:{n}: expected 12 finite numbers")
         T = np.eye(4)
         T[:3, :] = np.reshape(values, (3, 4))
         poses.append(T)
@@ -85,7 +86,7 @@ def read_groundtruth_noise(path: Path) -> tuple[float, float]:
     per-axis standard deviations of the ground-truth poses' noise. Both keys, no others, finite numbers >= 0;
     anything else (unreadable, not YAML, not a mapping) is a FieldlocError GROUNDTRUTH_INVALID naming the file."""
     def bad(why: str) -> FieldlocError:
-        return FieldlocError("GROUNDTRUTH_INVALID", f"{path}: {why}")
+        return FieldlocError(Code.GROUNDTRUTH_INVALID, f"{path}: {why}")
 
     try:
         data = yaml.safe_load(path.read_text())
@@ -133,7 +134,7 @@ def read_kitti_calib_tr(path: Path) -> np.ndarray:
                 T[:3, :] = np.reshape(values, (3, 4))
                 return T
             break
-    raise FieldlocError("CALIB_INVALID", f"{path}: no line 'Tr:' with 12 finite numbers")
+    raise FieldlocError(Code.CALIB_INVALID, f"{path}: no line 'Tr:' with 12 finite numbers")
 
 
 def _kitti_odometry_poses(root: Path, path: Path) -> list[np.ndarray] | None:
@@ -143,7 +144,7 @@ def _kitti_odometry_poses(root: Path, path: Path) -> list[np.ndarray] | None:
         return None
     calib = root / "calib.txt"
     if not calib.is_file():
-        raise FieldlocError("CALIB_INVALID", f"{calib}: needed to move {path} to the velodyne frame")
+        raise FieldlocError(Code.CALIB_INVALID, f"{calib}: needed to move {path} to the velodyne frame")
     Tr = read_kitti_calib_tr(calib)
     Tr_inv = np.linalg.inv(Tr)
     return [Tr_inv @ T @ Tr for T in read_kitti_poses(path)]
@@ -167,15 +168,15 @@ def open_dataset(root: str | Path, topic: str | None = None,
     if is_bag(root):
         return open_bag(root, topic, groundtruth)
     if topic is not None or groundtruth is not None:
-        raise FieldlocError("DATASET_OPTION", f"{root}: a topic and a groundtruth file apply to bags only "
-                                              "(a folder's ground truth is its poses.txt)")
+        raise FieldlocError(Code.DATASET_OPTION, f"{root}: a topic and a groundtruth file apply to bags only "
+                                                 "(a folder's ground truth is its poses.txt)")
     odometry_layout = (root / "velodyne").is_dir() and not (root / "scans").is_dir()
     scan_dir = root / ("velodyne" if odometry_layout else "scans")
     if not scan_dir.is_dir():
-        raise FieldlocError("DATASET_INVALID", f"{root}: no scans/ folder (or velodyne/ of a KITTI sequence)")
+        raise FieldlocError(Code.DATASET_INVALID, f"{root}: no scans/ folder (or velodyne/ of a KITTI sequence)")
     files = sorted(p for p in scan_dir.iterdir() if p.suffix.lower() in SUFFIXES)
     if not files:
-        raise FieldlocError("DATASET_EMPTY", f"{scan_dir}: no scan files ({', '.join(SUFFIXES)})")
+        raise FieldlocError(Code.DATASET_EMPTY, f"{scan_dir}: no scan files ({', '.join(SUFFIXES)})")
     if odometry_layout:
         poses_file = root.parent.parent / "poses" / f"{root.name}.txt"
         poses = _kitti_odometry_poses(root, poses_file)
@@ -183,15 +184,16 @@ def open_dataset(root: str | Path, topic: str | None = None,
         poses_file = root / "poses.txt"
         poses = read_kitti_poses(poses_file) if poses_file.is_file() else None
     if poses is not None and len(poses) != len(files):
-        raise FieldlocError("POSES_MISMATCH", f"{poses_file}: {len(poses)} poses for {len(files)} scans")
+        raise FieldlocError(Code.POSES_MISMATCH, f"{poses_file}: {len(poses)} poses for {len(files)} scans")
     times = None
     if (root / "times.txt").is_file():
         try:
             times = np.loadtxt(root / "times.txt", dtype=np.float64, ndmin=1)
         except ValueError as e:
-            raise FieldlocError("TIMES_INVALID", f"{root / 'times.txt'}: {e}") from None
+            raise FieldlocError(Code.TIMES_INVALID, f"{root / 'times.txt'}: {e}") from None
         if len(times) != len(files):
-            raise FieldlocError("TIMES_MISMATCH", f"{root / 'times.txt'}: {len(times)} stamps for {len(files)} scans")
+            raise FieldlocError(Code.TIMES_MISMATCH,
+                                f"{root / 'times.txt'}: {len(times)} stamps for {len(files)} scans")
     unscored = set()
     if (root / "unscored.txt").is_file():
         unscored = {int(v) for v in (root / "unscored.txt").read_text().split()}
@@ -204,7 +206,7 @@ def dataset_map(ds: "Dataset | BagDataset", indices: range, voxel: float, min_ra
                 progress: bool = True) -> np.ndarray:
     """Merge the scans `indices` of a dataset with their poses, each cropped to [min_range, max_range] m, voxelised."""
     if ds.poses is None:
-        raise FieldlocError("POSES_MISSING", f"{ds.root}: a map needs poses (poses.txt; a bag's groundtruth file)")
+        raise FieldlocError(Code.POSES_MISSING, f"{ds.root}: a map needs poses (poses.txt; a bag's groundtruth file)")
     scans = ((ds.scan(i), ds.poses[i]) for i in tqdm(indices, desc="merging scans", disable=not progress))
     return merge_scans(scans, voxel, min_range, max_range)
 

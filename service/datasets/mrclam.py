@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from fieldloc.landmarks.landmark_map import LandmarkMap, make_landmark_map
+from fieldloc.matching.codes import Code
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.motion import integrate_velocity, normalize_angle
 
@@ -52,19 +53,19 @@ def _read_files(root: Path) -> dict[str, str]:
                         if _NAMES.search(name) and name not in texts:
                             texts[name] = z.read(info).decode()
             except zipfile.BadZipFile as e:
-                raise FieldlocError("DATASET_INVALID", f"{path}: not a readable zip ({e})") from None
+                raise FieldlocError(Code.DATASET_INVALID, f"{path}: not a readable zip ({e})") from None
     return texts
 
 
 def _table(texts: dict[str, str], name: str, root: Path, columns: tuple[int, ...]) -> np.ndarray:
     if name not in texts:
-        raise FieldlocError("DATASET_INVALID", f"{root}: {name} not found (folder or .zip inside it)")
+        raise FieldlocError(Code.DATASET_INVALID, f"{root}: {name} not found (folder or .zip inside it)")
     try:
         table = np.loadtxt(io.StringIO(texts[name]), comments="#", ndmin=2)
     except ValueError as e:
-        raise FieldlocError("DATASET_INVALID", f"{root}/{name}: {e}") from None
+        raise FieldlocError(Code.DATASET_INVALID, f"{root}/{name}: {e}") from None
     if table.shape[1] not in columns:
-        raise FieldlocError("DATASET_INVALID", f"{root}/{name}: {table.shape[1]} columns, expected {columns}")
+        raise FieldlocError(Code.DATASET_INVALID, f"{root}/{name}: {table.shape[1]} columns, expected {columns}")
     return table
 
 
@@ -72,7 +73,7 @@ def open_mrclam(root: str | Path) -> MrclamLog:
     """Read a whole MRCLAM log; a missing or malformed file is a DATASET_INVALID error naming it."""
     root = Path(root)
     if not root.is_dir():
-        raise FieldlocError("DATASET_INVALID", f"{root}: not a folder")
+        raise FieldlocError(Code.DATASET_INVALID, f"{root}: not a folder")
     texts = _read_files(root)
     barcodes = {int(b): int(s) for s, b in _table(texts, "Barcodes.dat", root, (2,))}
     marks = _table(texts, "Landmark_Groundtruth.dat", root, (3, 5))
@@ -89,9 +90,9 @@ def open_mrclam(root: str | Path) -> MrclamLog:
         for what, table in (("Odometry", robots[n].odometry), ("Measurement", robots[n].measurements),
                             ("Groundtruth", gt)):
             if len(table) == 0 or np.any(np.diff(table[:, 0]) < 0):
-                raise FieldlocError("DATASET_INVALID", f"{root}/Robot{n}_{what}.dat: empty or times not sorted")
+                raise FieldlocError(Code.DATASET_INVALID, f"{root}/Robot{n}_{what}.dat: empty or times not sorted")
     if not robots:
-        raise FieldlocError("DATASET_INVALID", f"{root}: no RobotN_Odometry.dat found")
+        raise FieldlocError(Code.DATASET_INVALID, f"{root}: no RobotN_Odometry.dat found")
     return MrclamLog(root, barcodes, landmarks, robots)
 
 

@@ -15,6 +15,7 @@ from typing import Callable, Iterable
 import numpy as np
 
 from fieldloc.matching.atomic import atomic_write, atomic_write_text
+from fieldloc.matching.codes import Code
 from fieldloc.matching.errors import FieldlocError
 
 LAZ_SCALE = 1e-4  # m: quantisation (at most 0.05 mm an axis) far below the range noise
@@ -26,7 +27,7 @@ def check_arguments(directory: Path, scans: int, spacing: float, speed: float, n
     """SIMULATE_INVALID naming the first bad argument: scans < 2, spacing or speed <= 0, noise < 0, a non-finite
     value, a negative seed, or DIR existing and not an empty folder."""
     def bad(message: str):
-        raise FieldlocError("SIMULATE_INVALID", message)
+        raise FieldlocError(Code.SIMULATE_INVALID, message)
 
     for name, value in (("--spacing", spacing), ("--speed", speed), ("--noise", noise), ("--yaw", yaw)):
         if not math.isfinite(value):
@@ -53,9 +54,9 @@ def simulated_arguments(root: Path) -> dict | None:
     try:
         arguments = json.loads(path.read_text())
     except (ValueError, UnicodeDecodeError) as e:
-        raise FieldlocError("DATASET_INVALID", f"{path}: not JSON ({e})") from None
+        raise FieldlocError(Code.DATASET_INVALID, f"{path}: not JSON ({e})") from None
     if not isinstance(arguments, dict):
-        raise FieldlocError("DATASET_INVALID", f"{path}: expected an object of simulate's arguments")
+        raise FieldlocError(Code.DATASET_INVALID, f"{path}: expected an object of simulate's arguments")
     return arguments
 
 

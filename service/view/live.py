@@ -10,9 +10,11 @@ import time
 import numpy as np
 import zenoh
 
+from fieldloc.matching.codes import Code
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.service.transport.client import Client, PoseUpdate
 from fieldloc.service.transport.codecs import decode_json, decode_scan
+from fieldloc.service.transport.contract import Input, Status
 from fieldloc.service.view.recording import Recording
 
 log = logging.getLogger("fieldloc")
@@ -33,14 +35,14 @@ class ServiceView:
                 break
             except FieldlocError as e:
                 if time.monotonic() >= end:
-                    raise FieldlocError("SERVICE_UNREACHABLE", f"{where}: nothing to connect to within {wait:g} s "
-                                                               f"({e.message})") from None
+                    raise FieldlocError(Code.SERVICE_UNREACHABLE, f"{where}: nothing to connect to within {wait:g} s "
+                                                                  f"({e.message})") from None
                 time.sleep(0.5)
         try:
             info = self.client.wait_for_service(max(0.5, end - time.monotonic()))
         except FieldlocError as e:
             self.client.close()
-            raise FieldlocError("SERVICE_UNREACHABLE", f"{where}: {e.message}") from None
+            raise FieldlocError(Code.SERVICE_UNREACHABLE, f"{where}: {e.message}") from None
         self.info = info
         self.counts = {"poses": 0, "scans": 0, "statuses": 0, "sightings": 0}
         self._queue: queue.Queue = queue.Queue()
@@ -51,9 +53,10 @@ class ServiceView:
         self.client.on_pose(lambda p: self._queue.put(("pose", p)))
         self.client.on_status(lambda s: self._queue.put(("status", s)))
         session = self.client.session
-        self._subscribers = [
-            session.declare_subscriber(f"{prefix}/*/debug/scan", lambda s: self._queue.put(("scan", _sample(s)))),
-            session.declare_subscriber(f"{prefix}/*/landmarks", lambda s: self._queue.put(("landmarks", _sample(s))))]
+        self._subscribers = [  # the debug scans (a robot's scan as matched) and the robots' landmark sightings
+            session.declare_subscriber(f"{prefix}/*/debug/scan", lambda s: self._queue.put((Input.SCAN, _sample(s)))),
+            session.declare_subscriber(f"{prefix}/*/landmarks",
+                                       lambda s: self._queue.put((Input.LANDMARKS, _sample(s))))]
         self._draw_map()
 
     def _draw_map(self) -> None:
@@ -93,23 +96,24 @@ class ServiceView:
                 _keep(self._pending.setdefault(item.robot, {}), _key(item.stamp), item)
         elif kind == "status":
             self.counts["statuses"] += 1
-            robot, stamp = item["robot"], item.get("stamp")
-            if item.get("input") == "scan" and stamp is not None:
+            status = Status.from_json(item)
+            robot, stamp = status.robot, status.stamp
+            if status.input == Input.SCAN and stamp is not None:
                 pose = self._pending.setdefault(robot, {}).pop(_key(stamp), None)
                 if pose is not None:
-                    self._draw_pose(pose, item["state"])
+                    self._draw_pose(pose, status.state)
                 else:
-                    _keep(self._states.setdefault(robot, {}), _key(stamp), item["state"])
-            self.recording.log_status(robot, stamp if stamp is not None else 0.0, item)
-        elif kind == "scan":
+                    _keep(self._states.setdefault(robot, {}), _key(stamp), status.state)
+            self.recording.log_status(robot, stamp if stamp is not None else 0.0, status)
+        elif kind == Input.SCAN:
             key, payload = item
             scan = decode_scan(payload, key, max_points=1 << 31)
             self.recording.log_scan(key.split("/")[-3], scan.stamp, scan.points)
             self.counts["scans"] += 1
-        elif kind == "landmarks":
+        elif kind == Input.LANDMARKS:
             key, payload = item
             robot = key.split("/")[-2]
-            message = decode_json(payload, "LANDMARKS_INVALID", key)
+            message = decode_json(payload, Code.LANDMARKS_INVALID, key)
             pose = self._poses.get(robot)
             if pose is not None:
                 self.recording.log_sightings(robot, message["stamp"], pose.T_map_base, message["observations"])

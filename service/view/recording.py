@@ -7,14 +7,17 @@ from pathlib import Path
 
 import numpy as np
 
+from fieldloc.matching.codes import Code
 from fieldloc.matching.errors import FieldlocError
+from fieldloc.matching.states import State
+from fieldloc.service.transport.contract import Status
 
 INSTALL_HINT = "pip install 'fieldloc[view]' (in a checkout: .venv/bin/pip install '.[view]')"
-STATE_COLORS = {"TRACKING": (40, 200, 80), "LOST": (230, 40, 40), "RELOCALISING": (250, 160, 20),
-                "WAITING_FOR_POSE": (150, 150, 150)}
+STATE_COLORS = {State.TRACKING: (40, 200, 80), State.LOST: (230, 40, 40), State.RELOCALISING: (250, 160, 20),
+                State.WAITING_FOR_POSE: (150, 150, 150)}
 OTHER_COLOR = (90, 90, 255)  # a state the view does not know
-SERIES = ("scans_received", "scans_processed", "scans_dropped", "scans_rejected", "latency_ms", "step_ms", "score",
-          "inlier_fraction")
+COUNTER_SERIES = ("scans_received", "scans_processed", "scans_dropped", "scans_rejected")  # of a status's counts
+FIGURE_SERIES = ("latency_ms", "step_ms", "score", "inlier_fraction")  # a status's own figures
 TRAIL_POSES = 1000  # a robot's trail: its last poses at most
 MAP_POINTS = 200_000  # the map is drawn with at most this many points
 SCAN_POINTS = 5000  # an offline run's scans likewise
@@ -27,7 +30,7 @@ def rerun_sdk():
     try:
         import rerun
     except ImportError:
-        raise FieldlocError("VIEW_NOT_INSTALLED", f"the view needs rerun-sdk: {INSTALL_HINT}") from None
+        raise FieldlocError(Code.VIEW_NOT_INSTALLED, f"the view needs rerun-sdk: {INSTALL_HINT}") from None
     return rerun
 
 
@@ -58,8 +61,8 @@ def check_port(port: int, option: str) -> None:
         try:
             s.bind(("127.0.0.1", port))
         except OSError:
-            raise FieldlocError("PORT_IN_USE", f"port {port} on 127.0.0.1 is in use (another viewer?); choose "
-                                               f"another with {option} PORT") from None
+            raise FieldlocError(Code.PORT_IN_USE, f"port {port} on 127.0.0.1 is in use (another viewer?); choose "
+                                                  f"another with {option} PORT") from None
 
 
 class Recording:
@@ -148,17 +151,19 @@ class Recording:
         points = stride(np.asarray(points_map, dtype=np.float32), SCAN_POINTS)
         self.stream.log(f"robots/{robot}/scan", self.rr.Points3D(points, colors=(255, 80, 40), radii=0.08))
 
-    def log_status(self, robot: str, stamp: float, status: dict) -> None:
+    def log_status(self, robot: str, stamp: float, status: Status) -> None:
         """The status counters and times (ms) as time series, and each change of state (with its reason) as text."""
         self._time(stamp)
-        for name in SERIES:
-            if status.get(name) is not None:
-                self.stream.log(f"status/{robot}/{name}", self.rr.Scalars(float(status[name])))
-        state = status.get("state")
+        series = {**{name: status.counts.get(name) for name in COUNTER_SERIES},
+                  **{name: getattr(status, name) for name in FIGURE_SERIES}}
+        for name, value in series.items():
+            if value is not None:
+                self.stream.log(f"status/{robot}/{name}", self.rr.Scalars(float(value)))
+        state = status.state
         if state != self._states.get(robot):
             self._states[robot] = state
-            self.stream.log(f"robots/{robot}/state", self.rr.TextLog(f"{state}: {status.get('reason') or ''}",
-                                                                     level="WARN" if state != "TRACKING" else "INFO"))
+            self.stream.log(f"robots/{robot}/state", self.rr.TextLog(
+                f"{state}: {status.reason or ''}", level="WARN" if state != State.TRACKING else "INFO"))
 
     def log_sightings(self, robot: str, stamp: float, T_map_base: np.ndarray, observations: list[dict]) -> None:
         """Landmark sightings {"id", "range", "bearing", "elevation"?} (base frame) as rays from T_map_base."""
@@ -193,5 +198,5 @@ def log_estimate(recording: Recording, robot: str, stamp: float, est, points_lid
     recording.log_pose(robot, stamp, T, covariance_to_ros(T[:3, :3], est.covariance), est.state)
     points = stride(np.asarray(points_lidar, dtype=np.float32), SCAN_POINTS)
     recording.log_scan(robot, stamp, points @ T[:3, :3].T.astype(np.float32) + T[:3, 3].astype(np.float32))
-    recording.log_status(robot, stamp, {"state": est.state, "step_ms": est.step_ms, "score": est.match.score,
-                                        "inlier_fraction": est.match.inlier_fraction})
+    recording.log_status(robot, stamp, Status(robot, est.state, step_ms=est.step_ms, score=est.match.score,
+                                              inlier_fraction=est.match.inlier_fraction))
