@@ -76,10 +76,22 @@ def _splat(points, kinds, axes, radius, origin, resolution, truncation, block_in
     squared distance of the nodes in its truncation cube. uint32 `out`: the packed vector to each node from its
     nearest point's surface (`surface_vector`), FAR where no point reaches; uint16: the distance to the nearest
     point as a fraction of the truncation (saturated there)."""
-    B = out.shape[1]
+    d2, nearest = _nearest_points(points, origin, resolution, truncation, block_index, out.shape, first, bx0, bx1)
+    if out.itemsize == 2:
+        _quantise_distances(d2, truncation, out)
+    else:
+        _pack_surface_vectors(points, kinds, axes, radius, origin, resolution, truncation, block_index, nearest,
+                              out, first, bx0, bx1)
+
+
+@nb.njit(cache=True, nogil=True)
+def _nearest_points(points, origin, resolution, truncation, block_index, shape, first, bx0, bx1):
+    """(d2, nearest) of shape `shape` (blocks of the slab [bx0, bx1), B, B, B): each node's squared distance to its
+    nearest point (truncation² where none is within the truncation) and that point's index (-1 where none)."""
+    B = shape[1]
     t2 = truncation * truncation
-    d2 = np.full(out.shape, t2)
-    nearest = np.full(out.shape, -1, dtype=np.int32)
+    d2 = np.full(shape, t2)
+    nearest = np.full(shape, -1, dtype=np.int32)
     inv = 1.0 / resolution
     ox, oy, oz = origin[0], origin[1], origin[2]
     dz2 = np.empty(int(2 * truncation * inv) + 3)
@@ -111,13 +123,24 @@ def _splat(points, kinds, axes, radius, origin, resolution, truncation, block_in
                                 if e < row[iz - bz * B]:
                                     row[iz - bz * B] = e
                                     nrow[iz - bz * B] = k
-    if out.itemsize == 2:
-        q = 65535.0 / truncation
-        flat, flat_out = d2.ravel(), out.ravel()
-        for i in range(flat.size):
-            flat_out[i] = np.uint16(np.rint(math.sqrt(flat[i]) * q))
-        return
-    # each node's vector from its nearest point's surface, packed
+    return d2, nearest
+
+
+@nb.njit(cache=True, nogil=True)
+def _quantise_distances(d2, truncation, out):
+    """uint16 `out`: each node's distance sqrt(d2) as a fraction of the truncation, 65535 at the truncation."""
+    q = 65535.0 / truncation
+    flat, flat_out = d2.ravel(), out.ravel()
+    for i in range(flat.size):
+        flat_out[i] = np.uint16(np.rint(math.sqrt(flat[i]) * q))
+
+
+@nb.njit(cache=True, nogil=True)
+def _pack_surface_vectors(points, kinds, axes, radius, origin, resolution, truncation, block_index, nearest, out,
+                          first, bx0, bx1):
+    """uint32 `out`: each node's vector from its nearest point's surface, packed; FAR where no point reaches."""
+    B = out.shape[1]
+    ox, oy, oz = origin[0], origin[1], origin[2]
     for bx in range(bx0, bx1):
         for by in range(block_index.shape[1]):
             for bz in range(block_index.shape[2]):

@@ -6,6 +6,7 @@ import numpy as np
 
 from . import kernels
 from .config import MatcherConfig, ModelConfig, RecoveryConfig
+from .correlation import correlated_scale
 from .field import FieldGrid, LikelihoodField
 from .learn import bin_index, incidence_deg
 
@@ -91,7 +92,7 @@ class ScanMatcher:
 
     def covariance_scale(self, grid: FieldGrid, points_lidar: np.ndarray, weights: np.ndarray,
                          T_map_lidar: np.ndarray) -> float:
-        """The factor on H^-1 that the residuals at T_map_lidar call for (`kernels.correlated_scale`): each
+        """The factor on H^-1 that the residuals at T_map_lidar call for (`correlated_scale`): each
         point's residual vector (distance times the field's gradient, map frame) weighed by its IRLS weight, and
         the residuals of points within about matcher.residual_correlation_m counted as correlated."""
         points_map = points_lidar @ T_map_lidar[:3, :3].T + T_map_lidar[:3, 3]
@@ -99,8 +100,8 @@ class ScanMatcher:
         sigma, model = grid.sigma_hit, self.model
         hit = model.z_hit * np.exp(-0.5 * (d / sigma) ** 2) / (sigma * np.sqrt(2 * np.pi))
         w = weights * hit / (hit + model.z_rand / model.z_max)
-        return float(kernels.correlated_scale(points_map, d[:, None] * g, w, sigma,
-                                              self.config.residual_correlation_m, self.config.correlation_cell))
+        return float(correlated_scale(points_map, d[:, None] * g, w, sigma, self.config.residual_correlation_m,
+                                      self.config.correlation_cell))
 
 
 def match_failure(match: MatchResult, c: RecoveryConfig) -> str | None:

@@ -6,7 +6,7 @@ import numpy as np
 
 from .codes import Code
 from .errors import FieldlocError
-from .kernels import nearest_members, voxel_sums
+from .voxels import nearest_members, voxel_sums
 
 
 @dataclass(frozen=True)

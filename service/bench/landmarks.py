@@ -52,16 +52,7 @@ def fit_leave_one_out(log: MrclamLog, robot: int, config: Config) -> Config:
     others = [n for n in log.robots if n != robot]
     if not others:
         raise FieldlocError(Code.CALIBRATION_NO_DATA, f"{log.root}: no robot other than {robot} to fit on")
-    raw = [motion_windows(log.robots[n]) for n in others]
-    deltas = [(odometry_deltas(w.odo_prev, w.odo), odometry_deltas(w.gt_prev, w.gt)) for w in raw]
-    k_v = fit_scale(np.concatenate([c[1] for c, _ in deltas]), np.concatenate([g[1] for _, g in deltas]))
-    turn = [(normalize_angle(w.odo[:, 2] - w.odo_prev[:, 2]), normalize_angle(w.gt[:, 2] - w.gt_prev[:, 2]))
-            for w in raw]
-    k_w = fit_scale(np.concatenate([c for c, _ in turn]), np.concatenate([g for _, g in turn]))
-    scaled = [motion_windows(log.robots[n], scale=(k_v, k_w)) for n in others]
-    alpha, floor_xy, floor_yaw = fit_odometry_alphas(
-        *(np.concatenate([getattr(w, k) for w in scaled]) for k in ("odo_prev", "odo", "gt_prev", "gt", "dt")),
-        spot_turn_below=config.motion.spot_turn_below)
+    motion = _fit_motion(log, others, config)
     errors = [sighting_errors(log, n) for n in others]
     times = np.concatenate([e[0] for e in errors])
     ids = np.concatenate([e[1] + 100 * n for e, n in zip(errors, others)])  # a landmark per robot
@@ -84,37 +75,63 @@ def fit_leave_one_out(log: MrclamLog, robot: int, config: Config) -> Config:
                                  group=robots if offset else None)
         noise[name] = config.landmarks.range.model_copy(update=fit.__dict__)
     if config.landmarks.common_state:
-        common = [fit_common_mode(times, ids, values[name], robots) for name in ("range", "bearing")]
-        noise["common_sigma"] = [c[0] for c in common]
-        noise["common_tau"] = [c[1] for c in common]
-        for name, (sigma, _) in zip(("range", "bearing"), common):  # the landmark's own part is what is left
-            own = noise[name].sigma_correlated
-            noise[name] = noise[name].model_copy(update={
-                "sigma_correlated": float(np.sqrt(max(own**2 - sigma**2, (0.3 * own) ** 2)))})
-        if config.landmarks.common_fast_fit:
-            # the part shared by the landmarks of one instant beyond the slow common error (white in time); the
-            # white sigma is left as fitted (taking this part out of it scored worse on MRCLAM robots 2-5)
-            fast = []
-            for name, (sigma, _) in zip(("range", "bearing"), common):
-                instant = fit_common_instant(times, ids, values[name], robots)
-                fast.append(float(np.sqrt(max(instant**2 - sigma**2, 0.0))))
-            noise["common_fast_sigma"] = fast
+        noise.update(_fit_common(times, ids, values, robots, noise, config.landmarks.common_fast_fit))
     if offset:
         noise["offset_sigma"] = [fit_group_offsets(values[name], robots, floor=1e-3) for name in ("range", "bearing")]
-    motion = config.motion.model_copy(update={"velocity_scale": [k_v, k_w], "odometry_alpha": alpha.tolist(),
-                                              "floor_sigma_xy": floor_xy, "floor_sigma_yaw": floor_yaw})
     if config.landmarks.latency_fit:
-        rates = []
-        for e, n in zip(errors, others):
-            a, _ = groundtruth_at(log.robots[n].groundtruth, e[0] - 0.05)
-            b, _ = groundtruth_at(log.robots[n].groundtruth, e[0] + 0.05)
-            rates.append(normalize_angle(b[:, 2] - a[:, 2]) / 0.1)
-        noise["latency"] = fit_latency(np.concatenate([e[3] for e in errors]), np.concatenate(rates))
+        noise["latency"] = _fit_latency(log, others, errors)
     noise["range_relative"] = relative
     noise["lever_sigma"] = config.landmarks.lever_sigma or LEVER_PRIOR_M
     noise["range_slope_sigma"] = config.landmarks.range_slope_sigma or RANGE_SLOPE_PRIOR
     landmarks = config.landmarks.model_copy(update=noise)
     return config.model_copy(update={"motion": motion, "landmarks": landmarks})
+
+
+def _fit_motion(log: MrclamLog, others: list[int], config: Config):
+    """config.motion with the command scales (v, w) and the odometry alphas fitted on the robots `others`."""
+    raw = [motion_windows(log.robots[n]) for n in others]
+    deltas = [(odometry_deltas(w.odo_prev, w.odo), odometry_deltas(w.gt_prev, w.gt)) for w in raw]
+    k_v = fit_scale(np.concatenate([c[1] for c, _ in deltas]), np.concatenate([g[1] for _, g in deltas]))
+    turn = [(normalize_angle(w.odo[:, 2] - w.odo_prev[:, 2]), normalize_angle(w.gt[:, 2] - w.gt_prev[:, 2]))
+            for w in raw]
+    k_w = fit_scale(np.concatenate([c for c, _ in turn]), np.concatenate([g for _, g in turn]))
+    scaled = [motion_windows(log.robots[n], scale=(k_v, k_w)) for n in others]
+    alpha, floor_xy, floor_yaw = fit_odometry_alphas(
+        *(np.concatenate([getattr(w, k) for w in scaled]) for k in ("odo_prev", "odo", "gt_prev", "gt", "dt")),
+        spot_turn_below=config.motion.spot_turn_below)
+    return config.motion.model_copy(update={"velocity_scale": [k_v, k_w], "odometry_alpha": alpha.tolist(),
+                                            "floor_sigma_xy": floor_xy, "floor_sigma_yaw": floor_yaw})
+
+
+def _fit_common(times: np.ndarray, ids: np.ndarray, values: dict, robots: np.ndarray, noise: dict,
+                fast_fit: bool) -> dict:
+    """The error common to all landmarks (sigma, tau per range and bearing), the landmarks' own correlated parts
+    (noise's, less the common one) and, with `fast_fit`, the part shared by one instant's sightings."""
+    common = [fit_common_mode(times, ids, values[name], robots) for name in ("range", "bearing")]
+    out = {"common_sigma": [c[0] for c in common], "common_tau": [c[1] for c in common]}
+    for name, (sigma, _) in zip(("range", "bearing"), common):  # the landmark's own part is what is left
+        own = noise[name].sigma_correlated
+        out[name] = noise[name].model_copy(update={
+            "sigma_correlated": float(np.sqrt(max(own**2 - sigma**2, (0.3 * own) ** 2)))})
+    if fast_fit:
+        # the part shared by the landmarks of one instant beyond the slow common error (white in time); the
+        # white sigma is left as fitted (taking this part out of it scored worse on MRCLAM robots 2-5)
+        fast = []
+        for name, (sigma, _) in zip(("range", "bearing"), common):
+            instant = fit_common_instant(times, ids, values[name], robots)
+            fast.append(float(np.sqrt(max(instant**2 - sigma**2, 0.0))))
+        out["common_fast_sigma"] = fast
+    return out
+
+
+def _fit_latency(log: MrclamLog, others: list[int], errors: list) -> float:
+    """The camera's latency (s), fitted from the bearing errors against the true turn rates at the sightings."""
+    rates = []
+    for e, n in zip(errors, others):
+        a, _ = groundtruth_at(log.robots[n].groundtruth, e[0] - 0.05)
+        b, _ = groundtruth_at(log.robots[n].groundtruth, e[0] + 0.05)
+        rates.append(normalize_angle(b[:, 2] - a[:, 2]) / 0.1)
+    return fit_latency(np.concatenate([e[3] for e in errors]), np.concatenate(rates))
 
 
 def _epochs(log: MrclamLog, robot: int):

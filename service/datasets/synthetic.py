@@ -218,64 +218,96 @@ def street_world(seed: int = 0, length: float = DEFAULT_PATH_LENGTH, yaw: float 
     street = Street(seed, length)
     samples = street.samples()
     tree = cKDTree(samples)
+
+    def clear(c, half, h, margin):  # a footprint clear of every piece's road and sidewalks
+        return _clear(c, half, h, tree, samples, margin)
+
     parts = _ground_parts(street)
-    kerb = street.kerb
-    for index, (s0, n, _, _, curv) in enumerate(street.pieces):
+    for index, (_, _, _, _, curv) in enumerate(street.pieces):
         if curv != 0.0:
             continue
-        rng = np.random.default_rng([seed, 3, index])
+        rng = np.random.default_rng([seed, 3, index])  # one stream a piece, drawn in this order
         for side in (1.0, -1.0):
-            # facades with alleys, running on past the piece's ends (outer corners); those that would stand in a
-            # road or on a sidewalk of any piece are left out
-            u = -20.0 + rng.uniform(0.0, 5.0)
-            while u < n + 20.0:
-                size = (rng.uniform(7.0, 22.0), rng.uniform(8.0, 14.0), rng.uniform(5.0, 22.0))
-                setback = rng.uniform(6.5, 10.5)
-                off = rng.normal(0.0, np.deg2rad(4.0)) if rng.random() < 0.4 else 0.0
-                c, h, _ = _frame(street, index, u + 0.5 * size[0], side * (setback + 0.5 * size[1]))
-                zs = street.z(np.clip(s0 + np.array([u, u + size[0]]), s0, s0 + n))
-                if _clear(c, (0.5 * size[0], 0.5 * size[1]), h + off, tree, samples, 6.0):
-                    parts.append(_box(c, size, h + off, float(zs.min()) + kerb - 0.5))
-                u += size[0] + (rng.uniform(3.0, 9.0) if rng.random() < 0.35 else 0.0)
-            # lamp poles (an arm over the road) and trees on the sidewalk, bushes in front of the facades
-            u = rng.uniform(2.0, 8.0)
-            while u < n - 2.0:
-                c, h, z = _frame(street, index, u, side * rng.uniform(5.2, 5.8))
-                w, tall = rng.uniform(0.2, 0.35), rng.uniform(4.5, 8.0)
-                if _clear(c, (w, w), h, tree, samples, 5.0):
-                    parts.append(_box(c, (w, w, tall), rng.uniform(0.0, np.pi), z + kerb - 0.1))
-                    arm = c - side * 0.9 * np.array([-np.sin(h), np.cos(h)])
-                    parts.append(_box(arm, (0.15, 1.8, 0.15), h, z + kerb + tall - 0.4))
-                u += rng.uniform(8.0, 16.0)
-            u = rng.uniform(0.0, 10.0)
-            while u < n:
-                if rng.random() < 0.6:
-                    c, h, z = _frame(street, index, u, side * rng.uniform(5.6, 6.3))
-                    if _clear(c, (0.2, 0.2), h, tree, samples, 5.2):
-                        trunk, r = rng.uniform(2.5, 4.0), rng.uniform(1.5, 2.5)
-                        parts.append(_box(c, (0.25, 0.25, trunk + 0.5), rng.uniform(0.0, np.pi), z + kerb - 0.1))
-                        parts.append(_blob(rng, [c[0], c[1], z + kerb + trunk + 0.8 * r], (r, r, 0.8 * r),
-                                           int(rng.integers(150, 300)), 0.35))
-                else:
-                    c, h, z = _frame(street, index, u, side * rng.uniform(6.8, 9.0))
-                    r = rng.uniform(0.5, 1.2)
-                    if _clear(c, (r, r), h, tree, samples, 5.5):
-                        parts.append(_blob(rng, [c[0], c[1], z + kerb + 0.6 * r], (r, r, 0.7 * r),
-                                           int(rng.integers(40, 120)), 0.25))
-                u += rng.uniform(6.0, 18.0)
-        # parked cars along the kerbs, clear of the piece's ends; pitched with the road
-        for u in np.sort(rng.uniform(8.0, max(8.0, n - 10.0), size=int(n // 10))):
-            side = rng.choice([-1.0, 1.0])
-            size = (rng.uniform(3.9, 4.8), rng.uniform(1.7, 1.95), rng.uniform(1.4, 1.9))
-            c, h, z = _frame(street, index, u, side * rng.uniform(3.3, 3.9))
-            h += rng.normal(0.0, 0.03)
-            if _clear(c, (0.5 * size[0], 0.5 * size[1]), h, tree, samples, 2.0):
-                parts.append(_box(c, size, h, z + 0.15, -float(np.arctan(street.slope(s0 + u)))))
+            parts += _facades(street, index, side, rng, clear)
+            parts += _poles(street, index, side, rng, clear)
+            parts += _plants(street, index, side, rng, clear)
+        parts += _parked_cars(street, index, rng, clear)
     mesh = _mesh(parts)
     if yaw:
         v = mesh.vertex.positions.numpy().astype(np.float64) @ _rot_z(yaw).T
         mesh.vertex.positions = o3d.core.Tensor(v.astype(np.float32))
     return mesh
+
+
+def _facades(street: Street, index: int, side: float, rng: np.random.Generator, clear) -> list:
+    """Facades with alleys on one side of straight piece `index`, running on past the piece's ends (outer corners);
+    those that would stand in a road or on a sidewalk of any piece are left out."""
+    s0, n = street.pieces[index][0], street.pieces[index][1]
+    parts = []
+    u = -20.0 + rng.uniform(0.0, 5.0)
+    while u < n + 20.0:
+        size = (rng.uniform(7.0, 22.0), rng.uniform(8.0, 14.0), rng.uniform(5.0, 22.0))
+        setback = rng.uniform(6.5, 10.5)
+        off = rng.normal(0.0, np.deg2rad(4.0)) if rng.random() < 0.4 else 0.0
+        c, h, _ = _frame(street, index, u + 0.5 * size[0], side * (setback + 0.5 * size[1]))
+        zs = street.z(np.clip(s0 + np.array([u, u + size[0]]), s0, s0 + n))
+        if clear(c, (0.5 * size[0], 0.5 * size[1]), h + off, 6.0):
+            parts.append(_box(c, size, h + off, float(zs.min()) + street.kerb - 0.5))
+        u += size[0] + (rng.uniform(3.0, 9.0) if rng.random() < 0.35 else 0.0)
+    return parts
+
+
+def _poles(street: Street, index: int, side: float, rng: np.random.Generator, clear) -> list:
+    """Lamp poles on one sidewalk of piece `index`, each with an arm over the road."""
+    n, kerb = street.pieces[index][1], street.kerb
+    parts = []
+    u = rng.uniform(2.0, 8.0)
+    while u < n - 2.0:
+        c, h, z = _frame(street, index, u, side * rng.uniform(5.2, 5.8))
+        w, tall = rng.uniform(0.2, 0.35), rng.uniform(4.5, 8.0)
+        if clear(c, (w, w), h, 5.0):
+            parts.append(_box(c, (w, w, tall), rng.uniform(0.0, np.pi), z + kerb - 0.1))
+            arm = c - side * 0.9 * np.array([-np.sin(h), np.cos(h)])
+            parts.append(_box(arm, (0.15, 1.8, 0.15), h, z + kerb + tall - 0.4))
+        u += rng.uniform(8.0, 16.0)
+    return parts
+
+
+def _plants(street: Street, index: int, side: float, rng: np.random.Generator, clear) -> list:
+    """Trees on one sidewalk of piece `index` and bushes in front of its facades."""
+    n, kerb = street.pieces[index][1], street.kerb
+    parts = []
+    u = rng.uniform(0.0, 10.0)
+    while u < n:
+        if rng.random() < 0.6:
+            c, h, z = _frame(street, index, u, side * rng.uniform(5.6, 6.3))
+            if clear(c, (0.2, 0.2), h, 5.2):
+                trunk, r = rng.uniform(2.5, 4.0), rng.uniform(1.5, 2.5)
+                parts.append(_box(c, (0.25, 0.25, trunk + 0.5), rng.uniform(0.0, np.pi), z + kerb - 0.1))
+                parts.append(_blob(rng, [c[0], c[1], z + kerb + trunk + 0.8 * r], (r, r, 0.8 * r),
+                                   int(rng.integers(150, 300)), 0.35))
+        else:
+            c, h, z = _frame(street, index, u, side * rng.uniform(6.8, 9.0))
+            r = rng.uniform(0.5, 1.2)
+            if clear(c, (r, r), h, 5.5):
+                parts.append(_blob(rng, [c[0], c[1], z + kerb + 0.6 * r], (r, r, 0.7 * r),
+                                   int(rng.integers(40, 120)), 0.25))
+        u += rng.uniform(6.0, 18.0)
+    return parts
+
+
+def _parked_cars(street: Street, index: int, rng: np.random.Generator, clear) -> list:
+    """Cars parked along both kerbs of piece `index`, clear of its ends; pitched with the road."""
+    s0, n = street.pieces[index][0], street.pieces[index][1]
+    parts = []
+    for u in np.sort(rng.uniform(8.0, max(8.0, n - 10.0), size=int(n // 10))):
+        side = rng.choice([-1.0, 1.0])
+        size = (rng.uniform(3.9, 4.8), rng.uniform(1.7, 1.95), rng.uniform(1.4, 1.9))
+        c, h, z = _frame(street, index, u, side * rng.uniform(3.3, 3.9))
+        h += rng.normal(0.0, 0.03)
+        if clear(c, (0.5 * size[0], 0.5 * size[1]), h, 2.0):
+            parts.append(_box(c, size, h, z + 0.15, -float(np.arctan(street.slope(s0 + u)))))
+    return parts
 
 
 def raycasting_scene(mesh: "o3d.t.geometry.TriangleMesh") -> "o3d.t.geometry.RaycastingScene":

@@ -1,0 +1,68 @@
+"""The voxel grouping of a scan's points, compiled (numba): a hash table of the voxels and each voxel's point
+nearest its centre. Plain array arguments only."""
+
+import math
+
+import numba as nb
+import numpy as np
+
+
+@nb.njit(cache=True)
+def voxel_sums(points, voxel):
+    """Group points (N, 3) by the voxel of edge `voxel` they fall in, with an open-addressing hash table: returns
+    the voxels' linear keys (M,) (x-major over the points' bounding box) in first-seen order, the per-voxel
+    coordinate sums (M, 3) float64, counts (M,) and each point's voxel (N,) (an index into those)."""
+    n = points.shape[0]
+    cells = np.empty((n, 3), dtype=np.int64)
+    low = np.full(3, np.iinfo(np.int64).max)
+    high = np.full(3, np.iinfo(np.int64).min)
+    for i in range(n):
+        for c in range(3):
+            v = np.int64(math.floor(points[i, c] / voxel))
+            cells[i, c] = v
+            low[c] = min(low[c], v)
+            high[c] = max(high[c], v)
+    span1, span2 = high[1] - low[1] + 1, high[2] - low[2] + 1
+    size = 1
+    while size < 2 * n + 1:
+        size *= 2
+    mask = size - 1
+    table = np.full(size, -1, dtype=np.int64)
+    slot = np.empty(size, dtype=np.int64)
+    unique = np.empty(n, dtype=np.int64)
+    sums = np.zeros((n, 3))
+    counts = np.zeros(n, dtype=np.int64)
+    member = np.empty(n, dtype=np.int64)
+    m = 0
+    for i in range(n):
+        k = ((cells[i, 0] - low[0]) * span1 + cells[i, 1] - low[1]) * span2 + cells[i, 2] - low[2]
+        h = (k * 2654435761) & mask
+        while table[h] != -1 and table[h] != k:
+            h = (h + 1) & mask
+        if table[h] == -1:
+            table[h] = k
+            slot[h] = m
+            unique[m] = k
+            m += 1
+        j = slot[h]
+        member[i] = j
+        counts[j] += 1
+        for c in range(3):
+            sums[j, c] += points[i, c]
+    return unique[:m], sums[:m], counts[:m], member
+
+
+@nb.njit(cache=True)
+def nearest_members(points, member, centres):
+    """For each group j of `member` (N,), the index of the point (N, 3) nearest its centre centres[j] (M, 3)."""
+    best = np.full(centres.shape[0], np.inf)
+    index = np.zeros(centres.shape[0], dtype=np.int64)
+    for i in range(points.shape[0]):
+        j = member[i]
+        d = 0.0
+        for c in range(3):
+            d += (points[i, c] - centres[j, c]) ** 2
+        if d < best[j]:
+            best[j] = d
+            index[j] = i
+    return index
