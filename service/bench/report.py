@@ -158,8 +158,8 @@ def _readme_block(groups: list[MatchingRuns], landmarks: list[dict], service: li
     for r in global_:
         b, m, k = r["global"].get("bnb"), r["global"]["mcl"], r["kidnap"]
         bnb = "" if b is None else f"branch and bound {pct(b['success_rate'])} in {b['median_s']:.2f} s (median), "
-        lines.append(f"Global localisation on {dataset_label(r)} (`fieldloc bench-global`): {bnb}MCL {pct(m['success_rate'])} "
-                     f"in {num(m['median_scans'], '.0f')} scans; {k['recovered']} of {k['kidnaps']} kidnaps recovered "
+        lines.append(f"Global localisation on {dataset_label(r)} (`fieldloc bench-global`): {bnb}MCL "
+                     f"{pct(m['success_rate'])} in {num(m['median_scans'], '.0f')} scans; {k['recovered']} of {k['kidnaps']} kidnaps recovered "
                      f"in {num(k['median_scans_to_recover'], '.0f')} scans (median), {k['false_tracking']} wrong poses "
                      "published as TRACKING.")
     for r in reliability:

@@ -244,8 +244,8 @@ def reliability_lines(result: dict) -> list[str]:
                      f"dropped, {t['final_state']} at the end.")
     if "router_restart" in result:
         r = result["router_restart"]
-        lines.append(f"router restart: `fieldloc router` SIGKILLed, back after {r['outage_s']:g} s; poses flowing again "
-                     f"{num(r['reconnect_s'], '.2f', unit=' s')} after it listened.")
+        lines.append(f"router restart: `fieldloc router` SIGKILLed, back after {r['outage_s']:g} s; poses flowing "
+                     f"again {num(r['reconnect_s'], '.2f', unit=' s')} after it listened.")
     if "soak" in result:
         k = result["soak"]
         lines.append(f"soak: {k['robots']} robots at {k['rate_hz']:g} Hz for {k['minutes']:g} min, "
