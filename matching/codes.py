@@ -34,12 +34,13 @@ class Code(StrEnum):
                                "(`recovery.auto: false`, or a map without ground)")
     POSE_INVALID = auto(), "NaN/Inf or a non-unit quaternion in an initial pose"
     POSE_FRAME = auto(), "an initial pose in a frame other than `map`"
-    LANDMARKS_INVALID = auto(), "malformed landmark JSON, or not the documented shape"
+    LANDMARKS_INVALID = auto(), "malformed landmark JSON, or not the documented shape (a sightings CSV likewise)"
     LANDMARKS_UNUSED = auto(), "landmarks while the tracker is not the fused one (`fusion.enabled: false`)"
     OBSERVATION_INVALID = auto(), ("one sighting of a landmark message not of the documented shape (not an object, "
                                    "an unknown key, a bad id, a missing, non-finite or negative value); it is "
                                    "turned down and the message's others are used")
-    OUT_OF_ORDER = auto(), "landmarks or a scan stamped before the last one the fused tracker or smoother used"
+    OUT_OF_ORDER = auto(), ("a scan or sightings stamped before the last ones used (by the fused tracker or the "
+                            "smoother, or a sightings CSV's earlier rows)")
     STAMP_MISSING = auto(), "a scan without a stamp given to the fused tracker, which orders scans and sightings by it"
     INTERNAL_ERROR = auto(), ("an unexpected exception in the tracker. It is logged with its traceback, and the robot "
                               "continues.")
@@ -80,7 +81,7 @@ class Code(StrEnum):
     STATUS_INVALID = auto(), "a status message that is not the service's JSON"
     REPLY_INVALID = auto(), "a reply to a query that is not the service's JSON"
     ZENOH_CONFIG = auto(), "an unknown `--mode`, or a Zenoh config file that cannot be read or parsed"
-    ZENOH_OPEN = auto(), "the Zenoh session cannot be opened (an endpoint that refuses, a credential rejected)"
+    ZENOH_OPEN = auto(), "the Zenoh session cannot be opened (the message gives zenoh's reason)"
     CERTS_DIR_NOT_EMPTY = auto(), "`fieldloc certs` into a folder that exists and is not empty"
     CRYPTOGRAPHY_MISSING = auto(), "`fieldloc certs` without the cryptography package (the security extra)"
     VIEW_NOT_INSTALLED = auto(), "the view without rerun-sdk (the view extra)"
@@ -135,7 +136,8 @@ class Code(StrEnum):
     CALIBRATION_EMPTY = auto(), "no beams or endpoints to learn the sensor model from"
     CALIBRATION_NO_POSES = auto(), "sensor calibration on a dataset without poses"
     CALIBRATION_SCANS = auto(), "a calibration scan range not A-B, or with no odd scans in the dataset"
-    CALIBRATION_NO_DATA = auto(), "too few motion windows or sightings (or no other robot) to fit a landmark model on"
+    CALIBRATION_NO_DATA = auto(), ("too few moving windows or sightings (or no other robot) to fit the motion or "
+                                   "sighting models on")
     # the models' and searches' own checks
     MOTION_BAD_INPUT = auto(), "a motion model given arrays of the wrong shape, non-finite values or a dt <= 0"
     DETECTION_BAD_INPUT = auto(), "the detection model given arrays of the wrong shape"
