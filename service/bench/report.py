@@ -159,9 +159,9 @@ def _readme_block(groups: list[MatchingRuns], landmarks: list[dict], service: li
         b, m, k = r["global"].get("bnb"), r["global"]["mcl"], r["kidnap"]
         bnb = "" if b is None else f"branch and bound {pct(b['success_rate'])} in {b['median_s']:.2f} s (median), "
         lines.append(f"Global localisation on {dataset_label(r)} (`fieldloc bench-global`): {bnb}MCL "
-                     f"{pct(m['success_rate'])} in {num(m['median_scans'], '.0f')} scans; {k['recovered']} of {k['kidnaps']} kidnaps recovered "
-                     f"in {num(k['median_scans_to_recover'], '.0f')} scans (median), {k['false_tracking']} wrong poses "
-                     "published as TRACKING.")
+                     f"{pct(m['success_rate'])} in {num(m['median_scans'], '.0f')} scans; {k['recovered']} of "
+                     f"{k['kidnaps']} kidnaps recovered in {num(k['median_scans_to_recover'], '.0f')} scans (median), "
+                     f"{k['false_tracking']} wrong poses published as TRACKING.")
     for r in reliability:
         command = r.get("command", "fieldloc bench-reliability").split(" --json")[0]
         lines.append(f"Reliability (`{command}`): " + " ".join(reliability_lines(r)))
