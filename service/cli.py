@@ -449,7 +449,7 @@ def serve(map_file: Path = typer.Option(..., "--map", help="Prior map (.pcd/.ply
     Example: fieldloc serve --map map.pcd --mode router --listen tcp/0.0.0.0:7447
     Example: fieldloc serve --map map.pcd --cluster site --connect tcp/router:7447
     """
-    from fieldloc.service.transport.server import serve as run_serve
+    from fieldloc.service.server import serve as run_serve
     from fieldloc.service.transport.session import zenoh_config
 
     if cluster is not None and mode is None and zenoh_config_file is None:

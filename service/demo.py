@@ -17,7 +17,7 @@ from fieldloc.matching.se3 import pose_error
 from fieldloc.service.datasets.kitti import even_scans_map, open_dataset
 from fieldloc.service.transport.client import Client
 from fieldloc.service.transport.replay import Answer, Recorder, replay_robots, summarize
-from fieldloc.service.transport.server import Server, map_info
+from fieldloc.service.server import Server, map_info
 from fieldloc.service.transport.session import free_port, open_session, zenoh_config
 
 

@@ -11,7 +11,7 @@ from test_service import wait_for
 from fieldloc.matching.config import Config
 from fieldloc.service.transport.client import Client
 from fieldloc.service.transport.cluster import Cluster
-from fieldloc.service.transport.server import Server, map_info
+from fieldloc.service.server import Server, map_info
 from fieldloc.service.transport.session import free_port, open_session, zenoh_config
 
 OLDER = "0000000000001-other-1"  # an id older than any real instance's

@@ -8,7 +8,7 @@ from fieldloc.matching.config import Config
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.service.bench.fuzz import Tally, fuzz_decoders, fuzz_service, mutations
 from fieldloc.service.transport.codecs import decode_json, decode_pose
-from fieldloc.service.transport.server import Server, map_info
+from fieldloc.service.server import Server, map_info
 from fieldloc.service.transport.session import free_port, open_session, zenoh_config
 
 import numpy as np

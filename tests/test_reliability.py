@@ -21,7 +21,7 @@ from fieldloc.matching.se3 import pose_error
 from fieldloc.service.transport.client import Client
 from fieldloc.service.transport.codecs import decode_pose, encode_pose
 from fieldloc.service.transport.journal import Journal, read_trajectory
-from fieldloc.service.transport.server import Server, map_info
+from fieldloc.service.server import Server, map_info
 from fieldloc.service.transport.session import free_port, open_session, zenoh_config
 
 

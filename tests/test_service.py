@@ -28,7 +28,7 @@ from fieldloc.service.datasets.synthetic import simulate_dataset
 from fieldloc.service.transport.client import Client
 from fieldloc.service.transport.codecs import encode_landmarks, encode_pose, encode_scan
 from fieldloc.service.transport.replay import Recorder, replay
-from fieldloc.service.transport.server import Server, map_info
+from fieldloc.service.server import Server, map_info
 from fieldloc.service.transport.session import free_port, open_session, zenoh_config
 
 ts = get_typestore(Stores.ROS2_HUMBLE)

@@ -12,7 +12,7 @@ from fieldloc.matching.config import Config
 from fieldloc.matching.se3 import pose_error
 from fieldloc.service.transport.client import Client
 from fieldloc.service.transport.codecs import decode_pose, encode_pose
-from fieldloc.service.transport.server import Server, map_info
+from fieldloc.service.server import Server, map_info
 from fieldloc.service.transport.session import free_port, open_session, zenoh_config
 
 

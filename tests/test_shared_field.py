@@ -15,7 +15,7 @@ import pytest
 from conftest import plane_points
 from test_service import service, street  # noqa: F401 (a fixture)
 
-from fieldloc.service.transport import server as server_module
+from fieldloc.service.server import launch as server_module
 from fieldloc.service.transport.session import free_port, open_session, zenoh_config
 
 from fieldloc.matching.config import Config

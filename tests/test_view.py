@@ -25,7 +25,7 @@ from fieldloc.matching.maps import merge_scans
 from fieldloc.service.datasets.synthetic import simulate_dataset
 from fieldloc.service.transport.client import Client
 from fieldloc.service.transport.codecs import decode_scan, encode_pose, encode_scan
-from fieldloc.service.transport.server import Server, debug_replies, map_info
+from fieldloc.service.server import Server, debug_replies, map_info
 from fieldloc.service.transport.session import free_port, open_session, zenoh_config
 from fieldloc.service.transport.track import Track
 

@@ -10,7 +10,7 @@ import socket
 import time
 from collections import Counter
 from pathlib import Path
-from typing import Callable, Iterable
+from typing import Iterable, Protocol
 
 import zenoh
 
@@ -54,6 +54,19 @@ def assign(robots: Iterable[str], instances: Iterable[str]) -> dict[str, str]:
     return owner
 
 
+class ClusterEvents(Protocol):
+    """What a Cluster asks of its server: the robots it knows and serves and the poses it kept (for the info
+    reply), and `membership_changed()` on every change of the live instances."""
+
+    def robots(self) -> list[str]: ...
+
+    def owned_robots(self) -> list[str]: ...
+
+    def poses(self) -> dict[str, tuple[float, bytes]]: ...
+
+    def membership_changed(self) -> None: ...
+
+
 def instance_id() -> str:
     """This instance's id: start time (ms since the epoch, 13 digits, so ids sort by age), host and pid."""
     host = re.sub(r"[^A-Za-z0-9]", "", socket.gethostname())[:32] or "host"
@@ -68,10 +81,10 @@ def map_digest(map_file: Path) -> str:
 class Cluster:
     """This instance's membership of cluster `name`: a liveliness token and an info queryable at
     `<prefix>/cluster/<name>/<instance id>/<map digest>`, and a liveliness subscriber on the others' tokens.
-    `members` is the live instances with this map (this one included); `on_change()` is called on every change.
-    An instance with another map is left out; the younger of two such instances fails with
-    CLUSTER_MAP_MISMATCH (`failed`, for serve to stop on). `robots()` gives the robot ids this instance knows,
-    replied in the info so a joining instance starts with the same set."""
+    `members` is the live instances with this map (this one included); from `join(events)` on, `events` hears of
+    every change and gives the info reply the robots this instance knows (so a joining instance starts with the
+    same set). An instance with another map is left out; the younger of two such instances fails with
+    CLUSTER_MAP_MISMATCH (`failed`, for serve to stop on)."""
 
     def __init__(self, session: zenoh.Session, zconfig: zenoh.Config, prefix: str, name: str, map_file: Path,
                  connect_timeout: float):
@@ -83,10 +96,7 @@ class Cluster:
         self.key = f"{self.base}/{self.id}/{self.digest}"
         self.members = {self.id}
         self.failed: FieldlocError | None = None
-        self.robots: Callable[[], list[str]] = list
-        self.poses: Callable[[], dict[str, tuple[float, bytes]]] = dict
-        self.owned: Callable[[], list[str]] = list
-        self.on_change: Callable[[], None] = lambda: None
+        self.events: ClusterEvents | None = None  # given by join
         self._declared: list = []
         self._wait_for_router(zconfig, connect_timeout)
 
@@ -106,8 +116,8 @@ class Cluster:
         """The info reply: this instance's id and map, the live instances it sees, the robots it knows, the ones it
         serves, and the last pose of each robot (stamp, CDR as hex)."""
         return {"instance": self.id, "map": self.map_file, "map_digest": self.digest, "members": sorted(self.members),
-                "robots": self.robots(), "owned": self.owned(),
-                "poses": {r: [stamp, pose.hex()] for r, (stamp, pose) in self.poses().items()}}
+                "robots": self.events.robots(), "owned": self.events.owned_robots(),
+                "poses": {r: [stamp, pose.hex()] for r, (stamp, pose) in self.events.poses().items()}}
 
     def peers(self, timeout: float = 2.0) -> list[dict]:
         """The info of the other instances under this cluster name (any map)."""
@@ -134,9 +144,11 @@ class Cluster:
                                                      f"{other['map']} (sha256 {other['map_digest']}), this one "
                                                      f"{self.map_file} (sha256 {self.digest})")
 
-    def join(self) -> None:
+    def join(self, events: ClusterEvents) -> None:
         """Declare the token and the info queryable, watch the other tokens, and take the live ones now (a query of
-        the tokens, so the first assignment already counts them; the subscriber's history brings them too)."""
+        the tokens, so the first assignment already counts them; the subscriber's history brings them too); tell
+        `events` of every change from now on."""
+        self.events = events
         self._declared = [self.session.declare_queryable(self.key, self._reply_info),
                           self.session.liveliness().declare_token(self.key)]
         self._declared.append(self.session.liveliness().declare_subscriber(f"{self.base}/*/*", self._on_token,
@@ -167,7 +179,7 @@ class Cluster:
         else:
             self.members.discard(instance)
             log.info("cluster %s: instance %s left (%d live)", self.name, instance, len(self.members))
-        self.on_change()
+        self.events.membership_changed()
 
     def _other_map(self, instance: str, digest: str) -> None:
         """An instance with another map (two started at once, past each other's check): left out; the younger of
@@ -178,7 +190,7 @@ class Cluster:
             return
         self.failed = self._mismatch({"instance": instance, "map": "a map", "map_digest": digest})
         log.error("%s", self.failed)
-        self.on_change()
+        self.events.membership_changed()
 
 
 def describe(owners: dict[str, str]) -> str:

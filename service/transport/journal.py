@@ -17,10 +17,10 @@ from scipy.spatial.transform import Rotation
 
 from fieldloc.matching.atomic import atomic_write_text
 from fieldloc.matching.errors import FieldlocError
+from fieldloc.matching.states import State
 from fieldloc.service.transport.codecs import decode_pose
 
 log = logging.getLogger("fieldloc")
-TRACKING = "TRACKING"
 
 
 def read_trajectory(path: str | Path) -> list[tuple[float, np.ndarray, str]]:
@@ -114,7 +114,7 @@ class Journal:
             self._drop(entry)
             raise FieldlocError("STATE_LOG_FAILED", f"{entry.path}: {e.strerror or e}") from None
         entry.unsynced = True
-        if state == TRACKING:
+        if state == State.TRACKING:
             entry.good = (time.time(), pose)
         if time.monotonic() - entry.synced >= self.sync_s:
             self._sync(robot, entry)

@@ -19,24 +19,25 @@ from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.field import LikelihoodField
 from fieldloc.matching.fieldcache import cache_dir
 from fieldloc.matching.ground import GroundMap
-from fieldloc.matching.localizer import WAITING_FOR_POSE
+from fieldloc.matching.states import State
 from fieldloc.service.transport.track import Outcome, Track, warm_up
 
 log = logging.getLogger("fieldloc")
+FORGET = "forget"  # what a lane is told beside a robot's inputs: drop the robot's track
 
 
 class LocalTracks:
-    """The tracks of this process, one per robot, made on the robot's first input; the input "forget" frees one."""
+    """The tracks of this process, one per robot, made on the robot's first input; FORGET frees one."""
 
     def __init__(self, field: LikelihoodField, config: Config, ground: GroundMap | None = None):
         self.field, self.config, self.ground = field, config, ground
         self._tracks: dict[str, Track] = {}
 
     def handle(self, robot: str, kind: str, payload: bytes) -> Outcome:
-        """Answer one input of a robot; "forget" drops its track (the robot is stale, or moved to another lane)."""
-        if kind == "forget":
+        """Answer one input of a robot; FORGET drops its track (the robot is stale, or moved to another lane)."""
+        if kind == FORGET:
             self._tracks.pop(robot, None)
-            return Outcome(WAITING_FOR_POSE, "freed")
+            return Outcome(State.WAITING_FOR_POSE, "freed")
         track = self._tracks.get(robot)
         if track is None:
             track = self._tracks[robot] = Track(robot, self.field, self.config, self.ground)
@@ -129,7 +130,7 @@ class TrackerProcess:
     is one copy each way). If the child dies, the
     input in hand is answered TRACKER_DIED and a fresh child starts, waited for by this lane's next input: its robots'
     tracks are gone, and the server moves them to the other lanes, resuming the TRACKING ones from their last poses
-    (Server.resume_lane)."""
+    (server.scheduler.Scheduler.resume_lane)."""
 
     _context = multiprocessing.get_context("spawn")  # numba's, open3d's and zenoh's threads do not survive fork
 
@@ -186,11 +187,12 @@ class TrackerProcess:
                 log.error("%s", e)
                 self._conn.close()
                 self._start()
-                return Outcome(WAITING_FOR_POSE, error={"code": e.code, "message": f"{robot}/{kind}: {e.message}"})
+                return Outcome(State.WAITING_FOR_POSE,
+                               error={"code": e.code, "message": f"{robot}/{kind}: {e.message}"})
         shm = self._block(len(payload))
         shm.buf[:len(payload)] = payload
         try:
-            self._conn.send((robot, kind, shm.name, len(payload)))
+            self._conn.send((robot, str(kind), shm.name, len(payload)))  # a plain str: the child imports no enum
             return self._conn.recv()
         except (EOFError, OSError):
             self._proc.join(5.0)
@@ -199,7 +201,7 @@ class TrackerProcess:
             log.error(message)
             self._conn.close()
             self._start()  # not waited for here: the server moves this lane's robots to the others meanwhile
-            return Outcome(WAITING_FOR_POSE, error={"code": "TRACKER_DIED", "message": message})
+            return Outcome(State.WAITING_FOR_POSE, error={"code": "TRACKER_DIED", "message": message})
 
     def close(self) -> None:
         try:
