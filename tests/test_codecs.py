@@ -16,6 +16,8 @@ from fieldloc.service.transport.codecs import (
     decode_scan,
     encode_pose,
     encode_scan,
+    matrix_from_quat,
+    quat_from_matrix,
 )
 from fieldloc.service.transport.track import lidar_to_base
 
@@ -197,3 +199,18 @@ def test_json_and_robot_ids():
         with pytest.raises(FieldlocError) as e:
             check_robot_id(robot)
         assert e.value.code == "ROBOT_ID_INVALID"
+
+
+def test_quaternions_are_scipys_bit_for_bit():
+    """The codecs' numpy quaternion conversion gives scipy Rotation's numbers exactly (the wire's bytes as before):
+    random rotations, nearly orthogonal matrices (scipy's nearest rotation), each of Markley's four cases."""
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(7)
+    matrices = [Rotation.random(random_state=k).as_matrix() for k in range(500)]
+    matrices += [R + rng.normal(0, 1e-7, (3, 3)) for R in matrices[:100]]
+    matrices += [np.eye(3), np.diag([1.0, -1, -1]), np.diag([-1.0, 1, -1]), np.diag([-1.0, -1, 1])]
+    for R in matrices:
+        assert np.array_equal(quat_from_matrix(R), Rotation.from_matrix(R).as_quat()), R
+    for q in rng.normal(size=(500, 4)) * rng.uniform(0.5, 2.0, (500, 1)):
+        assert np.array_equal(matrix_from_quat(q), Rotation.from_quat(q).as_matrix()), q

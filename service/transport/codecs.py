@@ -9,7 +9,6 @@ from dataclasses import dataclass
 
 import numpy as np
 from rosbags.typesys import Stores, get_typestore
-from scipy.spatial.transform import Rotation
 
 from fieldloc.matching.errors import FieldlocError
 
@@ -184,11 +183,46 @@ class Pose(_Stamped):
     frame_id: str
 
 
+def quat_from_matrix(R: np.ndarray) -> np.ndarray:
+    """(x, y, z, w) of the rotation matrix R (3, 3), unit norm: scipy's Rotation.from_matrix (Markley's method, a
+    matrix not orthogonal within 1e-12 first replaced by its nearest rotation), in numpy so the client needs no
+    scipy."""
+    R = np.asarray(R, dtype=np.float64)
+    if np.linalg.det(R) <= 0:
+        raise ValueError(f"non-positive determinant (not a rotation): {R}")
+    if not np.allclose(R @ R.T, np.eye(3), rtol=1e-5, atol=1e-12):
+        U, _, Vt = np.linalg.svd(R)
+        R = U @ Vt
+    trace = R[0, 0] + R[1, 1] + R[2, 2]
+    choice = int(np.argmax([R[0, 0], R[1, 1], R[2, 2], trace]))
+    q = np.empty(4)
+    if choice == 3:
+        q[:] = R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1], 1 + trace
+    else:
+        i, j, k = choice, (choice + 1) % 3, (choice + 2) % 3
+        q[i] = 1 - trace + 2 * R[i, i]
+        q[j] = R[j, i] + R[i, j]
+        q[k] = R[k, i] + R[i, k]
+        q[3] = R[k, j] - R[j, k]
+    return q / np.linalg.norm(q)
+
+
+def matrix_from_quat(quat: np.ndarray) -> np.ndarray:
+    """The rotation matrix (3, 3) of the quaternion (x, y, z, w), normalised first: scipy's Rotation.from_quat
+    followed by as_matrix."""
+    x, y, z, w = np.asarray(quat, dtype=np.float64) / np.linalg.norm(quat)
+    x2, y2, z2, w2 = x * x, y * y, z * z, w * w
+    xy, zw, xz, yw, yz, xw = x * y, z * w, x * z, y * w, y * z, x * w
+    return np.array([[x2 - y2 - z2 + w2, 2 * (xy - zw), 2 * (xz + yw)],
+                     [2 * (xy + zw), -x2 + y2 - z2 + w2, 2 * (yz - xw)],
+                     [2 * (xz - yw), 2 * (yz + xw), -x2 - y2 + z2 + w2]])
+
+
 def encode_pose(T_map_base: np.ndarray, covariance_ros: np.ndarray, stamp: float | tuple[int, int],
                 frame_id: str = "map") -> bytes:
     """CDR of a PoseWithCovarianceStamped; covariance_ros (6, 6) is written row-major in ROS order."""
     T = np.asarray(T_map_base, dtype=np.float64)
-    qx, qy, qz, qw = Rotation.from_matrix(T[:3, :3]).as_quat()
+    qx, qy, qz, qw = quat_from_matrix(T[:3, :3])
     sec, nanosec = stamp if isinstance(stamp, tuple) else stamp_to_time(stamp)
     pose = _T["geometry_msgs/msg/Pose"](_T["geometry_msgs/msg/Point"](*T[:3, 3]),
                                          _T["geometry_msgs/msg/Quaternion"](qx, qy, qz, qw))
@@ -210,7 +244,7 @@ def decode_pose(payload: bytes, name: str = "pose") -> Pose:
     if abs(norm - 1.0) > 1e-3:
         raise FieldlocError("POSE_INVALID", f"{name}: quaternion norm {norm:.6g}, expected 1")
     T = np.eye(4)
-    T[:3, :3] = Rotation.from_quat(quat).as_matrix()
+    T[:3, :3] = matrix_from_quat(quat)
     T[:3, 3] = xyz
     return Pose(T, covariance, msg.header.stamp.sec, msg.header.stamp.nanosec, msg.header.frame_id)
 

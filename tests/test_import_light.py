@@ -1,0 +1,37 @@
+"""The robot-side import: the client module (class Client) and the codecs load numpy, zenoh and the CDR codec only,
+none of the heavy modules of the localiser, in under 0.5 s."""
+
+import json
+import statistics
+import subprocess
+import sys
+
+HEAVY = ("open3d", "gtsam", "numba", "dask", "distributed")
+PROBE = """
+import json, sys, time
+t = time.perf_counter()
+import fieldloc.service.transport.client, fieldloc.service.transport.codecs
+seconds = time.perf_counter() - t
+print(json.dumps({"seconds": seconds, "heavy": sorted({m.split(".")[0] for m in sys.modules} & set(%r))}))
+""" % (HEAVY,)
+
+
+def _import_once() -> dict:
+    """A fresh interpreter importing the client and the codecs: the seconds it took and the heavy modules loaded."""
+    out = subprocess.run([sys.executable, "-c", PROBE], capture_output=True, text=True, check=True)
+    return json.loads(out.stdout)
+
+
+def test_client_and_codecs_import_without_heavy_modules_in_under_half_a_second():
+    runs = [_import_once() for _ in range(3)]
+    assert all(r["heavy"] == [] for r in runs), runs
+    median = statistics.median(r["seconds"] for r in runs)
+    print(f"client + codecs import: median {median:.3f} s of {[round(r['seconds'], 3) for r in runs]}")
+    assert median < 0.5
+
+
+def test_matching_exports_still_import_by_name():
+    from fieldloc.matching import FieldlocError, Localizer, ScanMatcher, kernels
+
+    assert Localizer.__module__ == "fieldloc.matching.localizer" and ScanMatcher.__name__ == "ScanMatcher"
+    assert FieldlocError.__module__ == "fieldloc.matching.errors" and kernels.__name__ == "fieldloc.matching.kernels"
