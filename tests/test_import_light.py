@@ -9,10 +9,10 @@ import sys
 HEAVY = ("open3d", "gtsam", "numba", "dask", "distributed")
 PROBE = """
 import json, sys, time
-t = time.perf_counter()
+wall, cpu = time.perf_counter(), time.process_time()
 import fieldloc.service.transport.client, fieldloc.service.transport.codecs
-seconds = time.perf_counter() - t
-print(json.dumps({"seconds": seconds, "heavy": sorted({m.split(".")[0] for m in sys.modules} & set(%r))}))
+wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
+print(json.dumps({"wall": wall, "cpu": cpu, "heavy": sorted({m.split(".")[0] for m in sys.modules} & set(%r))}))
 """ % (HEAVY,)
 
 
@@ -25,9 +25,10 @@ def _import_once() -> dict:
 def test_client_and_codecs_import_without_heavy_modules_in_under_half_a_second():
     runs = [_import_once() for _ in range(3)]
     assert all(r["heavy"] == [] for r in runs), runs
-    median = statistics.median(r["seconds"] for r in runs)
-    print(f"client + codecs import: median {median:.3f} s of {[round(r['seconds'], 3) for r in runs]}")
-    assert median < 0.5
+    cpu, wall = (statistics.median(r[k] for r in runs) for k in ("cpu", "wall"))
+    print(f"client + codecs import: median {cpu:.3f} s CPU, {wall:.3f} s wall")
+    # the importing process's own seconds: on a shared machine the wall clock also counts other processes' turns
+    assert cpu < 0.5
 
 
 def test_matching_exports_still_import_by_name():

@@ -40,6 +40,6 @@ def test_imports_run_one_way():
 
 def test_service_parts_are_folders_and_only_the_cli_and_demo_sit_at_the_top():
     top = sorted(p.name for p in (ROOT / "service").glob("*.py"))
-    assert top == ["__init__.py", "cli.py", "demo.py"]
-    for part in ("transport", "datasets", "view", "bench", "evaluation"):
+    assert top == ["__init__.py", "demo.py"]
+    for part in ("cli", "transport", "datasets", "view", "bench", "evaluation"):
         assert (ROOT / "service" / part / "__init__.py").is_file()

@@ -10,6 +10,7 @@ from typing import Sequence
 
 from fieldloc.matching.atomic import atomic_write
 from fieldloc.matching.errors import FieldlocError
+from fieldloc.matching.extras import require
 from fieldloc.service.transport.codecs import check_robot_id
 
 SERVICE, VIEWER = "service", "viewer"  # the common names of the service's and the viewer's certificates
@@ -38,14 +39,11 @@ def make_certs(directory: Path, robots: Sequence[str], hosts: Sequence[str] = ("
     """Write DIR/ca.pem and DIR/ca.key (the CA, P-256, `days` valid), and DIR/<name>/{ca.pem, cert.pem, key.pem}
     for `service` (its names: `hosts`, which clients dial), every robot and `viewer`; returns the identities.
     DIR must be new or empty (CERTS_DIR_NOT_EMPTY); keys are written 0600."""
-    try:
-        from cryptography import x509
-        from cryptography.hazmat.primitives import hashes, serialization
-        from cryptography.hazmat.primitives.asymmetric import ec
-        from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
-    except ImportError:
-        raise FieldlocError("CRYPTOGRAPHY_MISSING", "fieldloc certs needs the cryptography package: "
-                                                    "pip install 'fieldloc[security]'") from None
+    require("cryptography")
+    from cryptography import x509
+    from cryptography.hazmat.primitives import hashes, serialization
+    from cryptography.hazmat.primitives.asymmetric import ec
+    from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
     directory = Path(directory)
     if directory.exists() and (not directory.is_dir() or any(directory.iterdir())):

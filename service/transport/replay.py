@@ -188,3 +188,14 @@ def summarize(answers: list[Answer], before: dict, after: dict, unscored: set[in
         out |= {"ate_rmse_m": float(np.sqrt(np.mean(e[:, 0] ** 2))), "max_err_m": float(e[:, 0].max()),
                 "mean_rot_deg": float(e[:, 1].mean()), "scored": len(e)}
     return out
+
+
+def format_summary(robot: str, result: dict) -> str:
+    """One line of a replay's summary (summarize()): sent, answered, rejected, dropped, latency and, with ground
+    truth, the accuracy."""
+    fmt = lambda v, f: "-" if v is None else format(v, f)  # noqa: E731
+    return (f"{robot}: {result['scans_sent']} sent, {result['poses']} poses, {result['rejected']} rejected "
+            f"{result['errors'] or ''}, {result['dropped']} dropped, {result['unanswered']} unanswered; latency "
+            f"p50 {fmt(result['latency_p50_ms'], '.1f')} ms, p99 {fmt(result['latency_p99_ms'], '.1f')} ms"
+            + (f"; ATE RMSE {result['ate_rmse_m']:.3f} m, max {result['max_err_m']:.3f} m over "
+               f"{result['scored']} scored scans" if "ate_rmse_m" in result else ""))

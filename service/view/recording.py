@@ -8,8 +8,8 @@ from pathlib import Path
 import numpy as np
 
 from fieldloc.matching.errors import FieldlocError
+from fieldloc.matching.extras import require
 
-INSTALL_HINT = "pip install 'fieldloc[view]' (in a checkout: .venv/bin/pip install '.[view]')"
 STATE_COLORS = {"TRACKING": (40, 200, 80), "LOST": (230, 40, 40), "RELOCALISING": (250, 160, 20),
                 "WAITING_FOR_POSE": (150, 150, 150)}
 OTHER_COLOR = (90, 90, 255)  # a state the view does not know
@@ -24,11 +24,7 @@ TIMELINE = "stamp"  # s, the scans' stamps
 
 def rerun_sdk():
     """The rerun module, or VIEW_NOT_INSTALLED with the pip command that installs it."""
-    try:
-        import rerun
-    except ImportError:
-        raise FieldlocError("VIEW_NOT_INSTALLED", f"the view needs rerun-sdk: {INSTALL_HINT}") from None
-    return rerun
+    return require("rerun")
 
 
 def height_colors(z: np.ndarray) -> np.ndarray:

@@ -1,0 +1,140 @@
+"""`fieldloc localize` (a dataset's scans tracked against a map, offline) and `fieldloc relocalize` (scans found
+in the map with no prior)."""
+
+from dataclasses import asdict
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+import typer
+from tqdm import tqdm
+
+from fieldloc.landmarks.fused import make_localizer
+from fieldloc.landmarks.observations import load_observations
+from fieldloc.matching.config import load_config
+from fieldloc.matching.errors import FieldlocError
+from fieldloc.matching.fieldcache import load_field
+from fieldloc.matching.se3 import pose_error
+from fieldloc.service.cli.common import (ConfigOption, GrpcPortOption, GroundtruthOption, SaveOption, TopicOption,
+                                         WebPortOption, parse_initial_pose)
+from fieldloc.service.cli.common import hold_view as _hold_view  # the names these bodies have always called
+from fieldloc.service.cli.common import open_view as _open_view
+from fieldloc.service.cli.common import selection as _selection
+from fieldloc.service.datasets.kitti import open_dataset, write_kitti_poses
+
+
+def localize(dataset: Path, map_file: Path = typer.Option(..., "--map", help="Prior map (.pcd/.ply/.laz)."),
+             output: Path = typer.Option(..., "-o", "--output", help="KITTI poses file to write."),
+             every: int = typer.Option(1, help="Localise every N-th scan."), offset: int = typer.Option(0),
+             initial_pose: Optional[str] = typer.Option(None, help='"x y z roll pitch yaw" (m, deg) of the first scan.'),
+             landmarks: Optional[Path] = typer.Option(None, help="Landmark sightings (CSV) to fuse; needs "
+                                                                 "fusion.enabled and landmarks.map in the config."),
+             topic: Optional[str] = TopicOption, groundtruth: Optional[Path] = GroundtruthOption,
+             view: bool = typer.Option(False, "--view", help="Show the run in Rerun's web viewer (the view extra)."),
+             save: Optional[Path] = SaveOption, web_port: int = WebPortOption, grpc_port: int = GrpcPortOption,
+             config: Optional[Path] = ConfigOption):
+    """Localise the scans of DATASET against a map; writes one KITTI pose line per localised scan. With
+    fusion.enabled in the config the GTSAM smoother tracks (odometry, matches and --landmarks sightings). --view
+    shows the map, the poses, their covariance and the aligned scans in Rerun's web viewer; --save OUT.rrd records
+    them.
+
+    Example: fieldloc localize ../shared/data/kitti00-keyframes --map map.pcd --every 2 --offset 1 -o traj.txt --view
+    """
+    cfg = load_config(config)
+    ds, selected, T0 = _selection(dataset, every, offset, initial_pose, topic, groundtruth)
+    messages = load_observations(landmarks) if landmarks is not None else []
+    recording = _open_view(view, save, "localize", web_port, grpc_port)
+    field, _ = load_field(map_file, cfg.field)
+    localizer = make_localizer(field, cfg)
+    if messages and not hasattr(localizer, "add_landmarks"):
+        raise FieldlocError("LANDMARKS_UNUSED", f"{landmarks}: sightings need fusion.enabled in the config")
+    if recording is not None:
+        from fieldloc.matching.maps import load_map
+        from fieldloc.service.view.recording import log_estimate
+
+        recording.log_map(load_map(map_file))
+        if cfg.fusion.enabled and cfg.landmarks.map:
+            from fieldloc.landmarks.landmark_map import load_landmark_map
+
+            lm = load_landmark_map(cfg.landmarks.map)
+            recording.log_landmark_map(list(lm.ids), lm.positions)
+    localizer.reset(T0)
+    poses, errors = [], []
+    for k, i in enumerate(tqdm(selected, desc="localising")):
+        seen = []
+        while messages and messages[0].stamp <= ds.stamp(i):
+            seen.append(messages[0])
+            localizer.add_landmarks(messages.pop(0))
+        points = ds.scan(i)
+        est = localizer.step(points, name=ds.name(i), stamp=ds.stamp(i), times=ds.scan_times(i))
+        poses.append(est.T_map_lidar)
+        if recording is not None:
+            stamp = ds.stamp(i) if ds.stamp(i) is not None else float(k)
+            log_estimate(recording, "robot", stamp, est, points)
+            for m in seen:
+                recording.log_sightings("robot", m.stamp, est.T_map_lidar, [asdict(o) for o in m.observations])
+        if ds.poses is not None and i not in ds.unscored:
+            errors.append(pose_error(ds.poses[i], est.T_map_lidar))
+    write_kitti_poses(output, poses)
+    msg = f"{output}: {len(poses)} poses"
+    if errors:
+        e = np.array(errors)
+        msg += f"; against the ground truth: ATE RMSE {np.sqrt(np.mean(e[:, 0] ** 2)):.3f} m, max {e[:, 0].max():.3f} m"
+    typer.echo(msg)
+    _hold_view(recording)
+
+
+def relocalize(dataset: Path, map_file: Path = typer.Option(..., "--map", help="Prior map (.pcd/.ply/.laz)."),
+               scan: list[int] = typer.Option(..., "--scan", help="Index of a scan to localise (repeatable)."),
+               near: Optional[str] = typer.Option(None, "--near", help='"x y z roll pitch yaw" (m, deg): search '
+                                                                       "only within --radius of this pose."),
+               radius: Optional[float] = typer.Option(None, "--radius", help="Metres around --near (needs it)."),
+               config: Optional[Path] = ConfigOption):
+    """Find scan K of DATASET in the map with no prior: branch and bound over x, y and yaw on the map's ground,
+    the best distinct places refined by the matcher; prints the candidates (with their error when the dataset has
+    poses) and whether the best is accepted (exit status 0 either way). Several --scan: each, then a summary
+    (success within 0.5 m and 2 deg, median and p95 seconds).
+
+    Example: fieldloc relocalize ../shared/data/kitti00-keyframes --map map.pcd --scan 11
+    """
+    from fieldloc.matching.ground import GroundMap
+    from fieldloc.matching.maps import load_map
+    from fieldloc.matching.matcher import ScanMatcher
+    from fieldloc.matching.se3 import xyzrpy
+    from fieldloc.matching.search import bound_grids, global_search
+
+    cfg = load_config(config)
+    if (near is None) != (radius is None) or (radius is not None and not radius > 0):
+        raise FieldlocError("NEAR_INVALID", "--near and --radius go together, the radius > 0 m")
+    prior = (parse_initial_pose(near, "--near"), radius) if near is not None else None
+    ds = open_dataset(dataset)
+    for k in scan:
+        if not 0 <= k < len(ds):
+            raise FieldlocError("SCAN_INDEX", f"{ds.root}: --scan {k} is out of range (0..{len(ds) - 1})")
+    field, _ = load_field(map_file, cfg.field)
+    ground = GroundMap.from_points(load_map(map_file), cfg.ground)
+    bounds, matcher = bound_grids(field, ground, cfg), ScanMatcher(field, cfg.matcher, cfg.model)
+    seconds, successes = [], []
+    for k in scan:
+        result = global_search(field, ground, ds.scan(k), matcher, cfg, prior, bounds, name=ds.name(k))
+        truth = ds.poses[k] if ds.poses is not None else None
+        typer.echo(f"scan {k}\nrank         x         y        z    roll   pitch     yaw   score  coarse"
+                   + ("   err_m  err_deg" if truth is not None else ""))
+        for rank, c in enumerate(result.candidates, 1):
+            x, y, z, roll, pitch, yaw = xyzrpy(c.T_map_lidar)
+            line = (f"{rank:4d} {x:9.2f} {y:9.2f} {z:8.2f} {np.degrees(roll):7.2f} {np.degrees(pitch):7.2f} "
+                    f"{np.degrees(yaw):7.2f} {c.score:7.3f} {c.coarse_score:7.3f}")
+            if truth is not None:
+                meters, degrees = pose_error(truth, c.T_map_lidar)
+                line += f" {meters:7.2f} {degrees:8.2f}"
+            typer.echo(line)
+        typer.echo(f"{'accepted' if result.accepted else 'not accepted'}: {result.reason} ({result.seconds:.2f} s, "
+                   f"{result.nodes} nodes)")
+        seconds.append(result.seconds)
+        if truth is not None and result.candidates:
+            meters, degrees = pose_error(truth, result.candidates[0].T_map_lidar)
+            successes.append(result.accepted and meters < 0.5 and degrees < 2.0)
+    if len(scan) > 1:
+        typer.echo(f"{len(scan)} scans: median {np.median(seconds):.2f} s, p95 {np.percentile(seconds, 95):.2f} s"
+                   + (f"; accepted within 0.5 m and 2 deg: {sum(successes)} of {len(scan)}" if ds.poses is not None
+                      else ""))
