@@ -1,7 +1,6 @@
 import os
 import shutil
 import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -26,10 +25,16 @@ def plane_points(n: int = 2000, seed: int = 0) -> np.ndarray:
     return np.concatenate([np.c_[zeros, uv], np.c_[uv[:, 0], zeros, uv[:, 1]], np.c_[uv, zeros]])
 
 
-def fieldloc(*args, cwd=ROOT):
-    """Run the CLI as a user would (a fresh process); returns the CompletedProcess."""
-    return subprocess.run([sys.executable, "-c", "from fieldloc.service.cli import main; main()", *map(str, args)],
-                          capture_output=True, text=True, cwd=cwd)
+def fieldloc(*args, cwd=ROOT, without=()):
+    """Run the CLI as a user would (a fresh process); returns the CompletedProcess. `without`: modules it cannot
+    import, as if their extra were not installed."""
+    from fieldloc.service.bench.children import child_env, command
+
+    argv = command(*args)
+    if without:  # the same module run, after the modules are blocked (an import of a None entry fails)
+        argv[1:3] = ["-c", f"import runpy, sys; sys.modules.update(dict.fromkeys({list(without)!r})); "
+                           "runpy.run_module('fieldloc.service.cli', run_name='__main__')"]
+    return subprocess.run(argv, capture_output=True, text=True, cwd=cwd, env=child_env())
 
 
 @pytest.fixture(scope="session")

@@ -5,7 +5,6 @@ wrong pose published as TRACKING; the bad inputs (another map under the same nam
 import os
 import signal
 import subprocess
-import sys
 import threading
 import time
 from collections import defaultdict
@@ -19,14 +18,11 @@ from fieldloc.matching.cloud import write_pcd
 from fieldloc.matching.config import Config
 from fieldloc.matching.fieldcache import load_field
 from fieldloc.matching.se3 import pose_error
+from fieldloc.service.bench.children import command
 from fieldloc.service.transport.client import Client
 from fieldloc.service.transport.session import free_port
 
 ROBOTS = [f"r{k}" for k in range(4)]
-
-
-def command(*args):
-    return [sys.executable, "-c", "from fieldloc.service.cli import main; main()", *map(str, args)]
 
 
 class Proc:

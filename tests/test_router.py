@@ -2,17 +2,17 @@
 
 import signal
 import subprocess
-import sys
 import threading
 import time
 
+from fieldloc.service.bench.children import command
 from fieldloc.service.transport.session import free_port, open_session, zenoh_config
 
 
 def test_router_routes_between_clients_and_stops_on_sigterm():
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    proc = subprocess.Popen([sys.executable, "-c", "from fieldloc.service.cli import main; main()", "router",
-                             "--listen", endpoint], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    proc = subprocess.Popen(command("router", "--listen", endpoint), stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
     try:
         line = proc.stdout.readline()
         assert f"listening on {endpoint}" in line, line

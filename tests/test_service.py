@@ -6,7 +6,6 @@ import json
 import os
 import signal
 import subprocess
-import sys
 import threading
 import time
 from contextlib import ExitStack, contextmanager
@@ -23,6 +22,7 @@ from fieldloc.matching.cloud import write_pcd
 from fieldloc.matching.config import Config
 from fieldloc.matching.field import LikelihoodField
 from fieldloc.matching.maps import merge_scans
+from fieldloc.service.bench.children import command
 from fieldloc.service.datasets.kitti import write_kitti_poses
 from fieldloc.service.datasets.synthetic import simulate_dataset
 from fieldloc.service.transport.client import Client
@@ -287,7 +287,7 @@ def test_tracker_processes_and_one_dying(street):
 
 
 def fieldloc(*args):
-    return [sys.executable, "-c", "from fieldloc.service.cli import main; main()", *map(str, args)]
+    return command(*args)
 
 
 def start_serve(street):

@@ -8,7 +8,6 @@ import shutil
 import signal
 import socket
 import subprocess
-import sys
 import threading
 import time
 from collections import Counter
@@ -22,6 +21,7 @@ from conftest import ROOT, fieldloc
 from fieldloc.matching.config import Config
 from fieldloc.matching.field import LikelihoodField
 from fieldloc.matching.maps import merge_scans
+from fieldloc.service.bench.children import command
 from fieldloc.service.datasets.synthetic import simulate_dataset
 from fieldloc.service.transport.client import Client
 from fieldloc.service.transport.codecs import decode_scan, encode_pose, encode_scan
@@ -33,7 +33,6 @@ rerun = pytest.importorskip("rerun", reason="the view extra (rerun-sdk) is part 
 from rerun.chunk import RrdReader  # noqa: E402
 
 CHROMIUM = Path("/usr/bin/chromium-headless-shell")
-CLI = "from fieldloc.service.cli import main; main()"
 
 
 @pytest.fixture(scope="module")
@@ -104,8 +103,8 @@ def test_view_of_a_service_records_map_poses_scans_and_counters(street, tmp_path
     config = debug_config(rate=100.0)
     with open_session(zenoh_config("peer", listen=[endpoint])) as session, \
             Server(session, street.field, config, map_info(street.map_points, street.field), street.map_points):
-        view = subprocess.Popen([sys.executable, "-c", CLI, "view", "--connect", endpoint, "--save", out,
-                                 "--seconds", "6"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        view = subprocess.Popen(command("view", "--connect", endpoint, "--save", out,
+                                        "--seconds", "6"), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                                 cwd=ROOT)
         assert "recording to" in view.stdout.readline()  # connected and subscribed
         time.sleep(0.5)
@@ -181,9 +180,8 @@ def test_bad_input_is_one_line_naming_the_fix(tmp_path):
         assert "--web-port PORT" in r.stderr
         r = fieldloc("demo", "--view", "--web-port", free_port(), "--grpc-port", taken)
         assert r.returncode == 2 and "--grpc-port PORT" in r.stderr
-    without = "import sys; sys.modules['rerun'] = None; " + CLI  # as if the extra were not installed
     for args in (["view"], ["demo", "--view"], ["eval", "configs/eval/kitti00-shared.yaml", "--record"]):
-        r = subprocess.run([sys.executable, "-c", without, *args], capture_output=True, text=True, cwd=ROOT)
+        r = fieldloc(*args, without=["rerun"])  # as if the extra were not installed
         assert r.returncode == 2 and r.stderr.strip() == ("fieldloc: error: VIEW_NOT_INSTALLED: the view needs "
                                                           "rerun-sdk: pip install 'fieldloc[view]' (in a checkout: "
                                                           ".venv/bin/pip install '.[view]')"), (args, r.stderr)
@@ -209,8 +207,8 @@ def test_web_viewer_in_a_real_browser_shows_the_demo(tmp_path):
     from playwright.sync_api import sync_playwright
 
     web, grpc = free_port(), free_port()
-    demo = subprocess.Popen([sys.executable, "-c", CLI, "demo", "--scans", "12", "--view", "--web-port", str(web),
-                             "--grpc-port", str(grpc)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+    demo = subprocess.Popen(command("demo", "--scans", "12", "--view", "--web-port", str(web),
+                                    "--grpc-port", str(grpc)), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                             cwd=ROOT)
     deadline = threading.Timer(400, demo.kill)  # a hung demo fails the test (its output ends) instead of hanging it
     deadline.start()

@@ -4,9 +4,6 @@ then one of the K is SIGKILLed: how many robots move, how long until its robots 
 the scans lost, and the poses published as TRACKING more than 1 m or 5 deg off the truth."""
 
 import signal
-import subprocess
-import sys
-import tempfile
 import threading
 import time
 from pathlib import Path
@@ -16,6 +13,7 @@ import numpy as np
 
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.se3 import pose_error
+from fieldloc.service.bench.children import Child
 from fieldloc.service.transport.client import Client
 from fieldloc.service.transport.codecs import decode_json
 from fieldloc.service.transport.replay import Recorder, replay
@@ -24,44 +22,9 @@ from fieldloc.service.transport.session import free_port, open_session, zenoh_co
 CLUSTER = "bench"
 
 
-def stop_process(proc: subprocess.Popen) -> int:
-    """SIGTERM a child (if it still runs), its exit status; killed if it has not exited 30 s later."""
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGTERM)
-    try:
-        return proc.wait(timeout=30)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        return proc.wait()
-
-
-class Process:
-    """A fieldloc command as a child process, its output in a log file; `wait_for(text)` until a line has it."""
-
-    def __init__(self, args: list[str]):
-        self.log = tempfile.NamedTemporaryFile("w+", prefix="fieldloc-failover-", suffix=".log", delete=False)
-        self.proc = subprocess.Popen([sys.executable, "-c", "from fieldloc.service.cli import main; main()", *args],
-                                     stdout=self.log, stderr=subprocess.STDOUT)
-
-    def wait_for(self, text: str, timeout: float = 180.0) -> str:
-        end = time.monotonic() + timeout
-        while time.monotonic() < end:
-            for line in Path(self.log.name).read_text().splitlines():
-                if text in line:
-                    return line
-            if self.proc.poll() is not None:
-                break
-            time.sleep(0.2)
-        raise FieldlocError("SERVICE_UNREACHABLE", f"no {text!r} from {' '.join(self.proc.args[3:])}; its log: "
-                                                   f"{self.log.name}")
-
-    def stop(self) -> int:
-        return stop_process(self.proc)
-
-
-def start_instance(map_file: Path, endpoint: str, config_file: Path | None) -> tuple[str, Process]:
+def start_instance(map_file: Path, endpoint: str, config_file: Path | None) -> tuple[str, Child]:
     args = ["serve", "--map", str(map_file), "--cluster", CLUSTER, "--connect", endpoint]
-    proc = Process(args + (["--config", str(config_file)] if config_file else []))
+    proc = Child(args + (["--config", str(config_file)] if config_file else []), name="fieldloc-failover")
     line = proc.wait_for(f"cluster {CLUSTER} as instance")
     return line.split("as instance ")[1].split()[0], proc
 
@@ -102,9 +65,9 @@ def run_failover(map_file: Path, streams: list[Iterable], T0: np.ndarray, prefix
     in, an instance joins, then leaves (SIGTERM); 2 s later the instance with the most robots is SIGKILLed; the
     robots stream on for `stream_on` s after the others agree on the new owners. Returns the `failover` JSON."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    router = Process(["router", "--listen", endpoint])
+    router = Child(["router", "--listen", endpoint], name="fieldloc-failover")
     router.wait_for("listening on")
-    procs: dict[str, Process] = {}
+    procs: dict[str, Child] = {}
     names = [f"fail{k}" for k in range(len(streams))]
     stop = threading.Event()
     try:

@@ -6,15 +6,14 @@
 - router_restart: the service and the robots are clients of a `fieldloc router`, which is SIGKILLed and started
   again on its port: how long until every robot's poses flow again."""
 
-import signal
 import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
 from typing import Callable
 
 from fieldloc.matching.se3 import pose_error
+from fieldloc.service.bench.children import Child
 from fieldloc.service.bench.service import ServiceProcess, back_and_forth
 from fieldloc.service.bench.starvation import FALSE_DEG, FALSE_M
 from fieldloc.service.transport.client import Client
@@ -158,24 +157,16 @@ def run_restart(map_file: Path, ds, state_dir: Path, config_file: Path, robots: 
             **tracker}
 
 
-class RouterProcess:
+class RouterProcess(Child):
     """`fieldloc router` on `endpoint`; kill() and start() again on the same port."""
 
     def __init__(self, endpoint: str):
         self.endpoint = endpoint
-        self.start()
+        super().__init__(["router", "--listen", endpoint], name="fieldloc-router")
 
     def start(self) -> None:
-        self.proc = subprocess.Popen([sys.executable, "-c", "from fieldloc.service.cli import main; main()",
-                                      "router", "--listen", self.endpoint], stdout=subprocess.PIPE,
-                                     stderr=subprocess.STDOUT, text=True)
-        line = self.proc.stdout.readline()
-        if "listening on" not in line:
-            raise RuntimeError(f"fieldloc router did not start: {line}")
-
-    def kill(self) -> None:
-        self.proc.send_signal(signal.SIGKILL)
-        self.proc.wait()
+        super().start()
+        self.wait_for("listening on")
 
 
 def run_router_restart(map_file: Path, ds, config_file: Path | None, robots: int = 2, outage_s: float = 4.0,

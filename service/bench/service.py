@@ -10,10 +10,7 @@ import json
 import os
 import re
 import signal
-import subprocess
-import sys
 import tempfile
-import time
 from pathlib import Path
 from typing import Callable, Iterator
 
@@ -23,7 +20,8 @@ from tqdm import tqdm
 from fieldloc.matching.config import Config, config_to_yaml
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.fieldcache import cache_dir, load_field
-from fieldloc.service.bench.failover import run_failover, stop_process
+from fieldloc.service.bench.children import Child
+from fieldloc.service.bench.failover import run_failover
 from fieldloc.service.datasets.kitti import even_scans_map, open_dataset
 from fieldloc.service.transport.client import Client
 from fieldloc.service.transport.replay import Recorder, replay_robots, summarize
@@ -39,7 +37,7 @@ def default_dataset() -> Path:
     return Path(os.environ.get("FIELDLOC_DATA", "../shared/data")) / "kitti00-keyframes"
 
 
-class ServiceProcess:
+class ServiceProcess(Child):
     """`fieldloc serve` as a child process listening on a free local port (or `endpoint`; with `listen` False it
     listens on nothing, `extra` says where it connects), run in `cwd` with `extra` arguments; up when a Client
     (`probe()`, default a plain Zenoh client of `endpoint`) finds it; stopped with SIGTERM (or `kill()`ed), its log
@@ -49,39 +47,26 @@ class ServiceProcess:
                  cwd: Path | None = None, extra: list[str] = (), probe: Callable[[], Client] | None = None,
                  listen: bool = True):
         self.endpoint = endpoint or f"tcp/127.0.0.1:{free_port()}"
-        self.map_file, self.config_file, self.prefix, self.cwd = map_file, config_file, prefix, cwd
-        self.extra = (["--listen", self.endpoint] if listen else []) + list(extra)
         self.probe = probe or (lambda: Client(self.endpoint, prefix=prefix))
-        self.start()
+        args = ["serve", "--map", str(map_file), *(["--listen", self.endpoint] if listen else []), *extra]
+        super().__init__(args + (["--config", str(config_file)] if config_file is not None else []), cwd,
+                         "fieldloc-serve")
 
     def start(self) -> None:
         """Start it (again, after a kill, on the same endpoint) and wait until it answers."""
-        self.log = tempfile.NamedTemporaryFile("w+", prefix="fieldloc-serve-", suffix=".log", delete=False)
-        args = ["serve", "--map", str(self.map_file), *self.extra]
-        if self.config_file is not None:
-            args += ["--config", str(self.config_file)]
-        self.proc = subprocess.Popen([sys.executable, "-c", "from fieldloc.service.cli import main; main()", *args],
-                                     stdout=self.log, stderr=subprocess.STDOUT, cwd=self.cwd)
-        end = time.monotonic() + 120.0
-        while True:  # a Zenoh client cannot open before the service listens
-            try:
-                with self.probe() as client:
-                    client.wait_for_service(timeout=10.0)
-                return
-            except FieldlocError:
-                if self.proc.poll() is not None or time.monotonic() > end:
-                    self.stop()
-                    raise FieldlocError("SERVICE_UNREACHABLE", f"fieldloc serve did not come up on {self.endpoint}; "
-                                                               f"its log: {self.log.name}") from None
-                time.sleep(0.5)
+        super().start()
+        if not self.wait_until(self._answers, timeout=120.0, interval=0.5):
+            self.stop()
+            raise FieldlocError("SERVICE_UNREACHABLE", f"fieldloc serve did not come up on {self.endpoint}; "
+                                                       f"its log: {self.log.name}")
 
-    def kill(self) -> None:
-        """SIGKILL: no chance to finish or flush anything."""
-        self.proc.kill()
-        self.proc.wait()
-
-    def stop(self) -> int:
-        return stop_process(self.proc)
+    def _answers(self) -> bool:
+        try:  # a Zenoh client cannot open before the service listens
+            with self.probe() as client:
+                client.wait_for_service(timeout=10.0)
+            return True
+        except FieldlocError:
+            return False
 
 
 def tracker_memory(pid: int) -> tuple[list[float], list[float]]:
@@ -125,20 +110,17 @@ def endless(ds, points: list, k: int, rate: float) -> Iterator[tuple[int, np.nda
         yield i, points[i], 1000.0 * (k + 1) + j / rate, ds.poses[i]
 
 
-class ViewerProcess:
+class ViewerProcess(Child):
     """`fieldloc view --connect ENDPOINT --save OUT.rrd` attached to the service for the benchmark's runs."""
 
     def __init__(self, endpoint: str, out: Path, prefix_config: Path | None):
         args = ["view", "--connect", endpoint, "--save", str(out)]
-        if prefix_config is not None:
-            args += ["--config", str(prefix_config)]
+        super().__init__(args + (["--config", str(prefix_config)] if prefix_config is not None else []),
+                         name="fieldloc-view")
         self.out = out
-        self.proc = subprocess.Popen([sys.executable, "-c", "from fieldloc.service.cli import main; main()", *args],
-                                     stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        line = self.proc.stdout.readline()
-        if "recording to" not in line:
-            self.proc.kill()
-            raise FieldlocError("VIEWER_FAILED", f"fieldloc view did not start: {line}{self.proc.stderr.read()}")
+        if not self.wait_until(lambda: "recording to" in self.output(), timeout=60.0):
+            self.kill()
+            raise FieldlocError("VIEWER_FAILED", f"fieldloc view did not start: {self.output()}")
 
     def stop(self) -> dict:
         """Stop it; what it drew ({"poses", "scans", "statuses", "sightings"}), its CPU seconds and the recording's
@@ -147,11 +129,10 @@ class ViewerProcess:
 
         cpu = psutil.Process(self.proc.pid).cpu_times()
         self.proc.send_signal(signal.SIGINT)
-        out, err = self.proc.communicate(timeout=60)
-        if self.proc.returncode != 0:
-            raise FieldlocError("VIEWER_FAILED", f"fieldloc view exited with {self.proc.returncode}: {err}")
-        words = out.strip().splitlines()[-1].removeprefix("view: ").split(", ")
-        drawn = {w.split()[1]: int(w.split()[0]) for w in words}
+        if self.proc.wait(timeout=60) != 0:
+            raise FieldlocError("VIEWER_FAILED", f"fieldloc view exited with {self.proc.returncode}: {self.output()}")
+        last = [line for line in self.output().splitlines() if line.startswith("view: ")][-1]
+        drawn = {w.split()[1]: int(w.split()[0]) for w in last.removeprefix("view: ").split(", ")}
         return {**drawn, "cpu_s": cpu.user + cpu.system, "recording": str(self.out),
                 "recording_bytes": self.out.stat().st_size}
 
