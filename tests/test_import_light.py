@@ -6,6 +6,8 @@ import statistics
 import subprocess
 import sys
 
+import pytest
+
 HEAVY = ("open3d", "gtsam", "numba", "dask", "distributed")
 PROBE = """
 import json, sys, time
@@ -22,6 +24,7 @@ def _import_once() -> dict:
     return json.loads(out.stdout)
 
 
+@pytest.mark.slow  # fresh interpreters
 def test_client_and_codecs_import_without_heavy_modules_in_under_half_a_second():
     runs = [_import_once() for _ in range(3)]
     assert all(r["heavy"] == [] for r in runs), runs
