@@ -13,9 +13,11 @@ import numpy as np
 
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.se3 import pose_error
+from fieldloc.matching.states import State
 from fieldloc.service.bench.children import Child
 from fieldloc.service.transport.client import Client
 from fieldloc.service.transport.codecs import decode_json
+from fieldloc.service.transport.contract import Input
 from fieldloc.service.transport.replay import Recorder, replay
 from fieldloc.service.transport.session import free_port, open_session, zenoh_config
 
@@ -128,8 +130,8 @@ def run_failover(map_file: Path, streams: list[Iterable], T0: np.ndarray, prefix
     dead = [r for r in names if back[r] == killed]
     resumed = {}
     for t, s in statuses:
-        if (t > t_kill and s["robot"] in dead and s["robot"] not in resumed and s["input"] == "scan"
-                and s["state"] == "TRACKING" and s.get("instance") != killed):
+        if (t > t_kill and s["robot"] in dead and s["robot"] not in resumed and s["input"] == Input.SCAN
+                and s["state"] == State.TRACKING and s.get("instance") != killed):
             resumed[s["robot"]] = t - t_kill
     answers = [a for r in recorders for a in r.answers.values()]
     lost = 0
@@ -141,7 +143,7 @@ def run_failover(map_file: Path, streams: list[Iterable], T0: np.ndarray, prefix
         lost += min(2, sum(1 for k, (a, ok) in enumerate(zip(sent, answered))
                            if a.sent < t_kill and not ok and not any(answered[k + 1:])))
     errors = [pose_error(a.T_gt, a.pose.T_map_base) for a in answers if a.pose is not None and a.status is not None
-              and a.status["state"] == "TRACKING" and a.T_gt is not None]
+              and a.status["state"] == State.TRACKING and a.T_gt is not None]
     false_tracking = sum(1 for meters, degrees in errors if meters > 1.0 or degrees > 5.0)
     return {"instances": instances, "robots": len(names), "rate_hz": rate, "seconds": round(seconds, 1),
             "robots_moved": sum(back[r] != after_kill[r] for r in names), "killed_robots": len(dead),

@@ -13,10 +13,12 @@ from pathlib import Path
 from typing import Callable
 
 from fieldloc.matching.se3 import pose_error
+from fieldloc.matching.states import State
 from fieldloc.service.bench.children import Child
 from fieldloc.service.bench.service import ServiceProcess, back_and_forth
 from fieldloc.service.bench.starvation import FALSE_DEG, FALSE_M
 from fieldloc.service.transport.client import Client
+from fieldloc.service.transport.contract import Input
 from fieldloc.service.transport.journal import read_trajectory
 from fieldloc.service.transport.session import free_port
 
@@ -77,8 +79,8 @@ class Fleet:
 
     def tracking_after(self, robot: str, t: float) -> float | None:
         """When the robot's first TRACKING status of a scan arrived after monotonic time t."""
-        return next((at for at, s in self.statuses[robot] if at > t and s["input"] == "scan"
-                     and s["state"] == "TRACKING"), None)
+        return next((at for at, s in self.statuses[robot] if at > t and s["input"] == Input.SCAN
+                     and s["state"] == State.TRACKING), None)
 
     def first_status_after(self, t: float) -> float | None:
         return min((at for r in self.robots for at, _ in self.statuses[r] if at > t), default=None)
@@ -88,7 +90,7 @@ class Fleet:
         count = 0
         for r in self.robots:
             tracking = {round(s["stamp"], 6) for _, s in self.statuses[r]
-                        if s["input"] == "scan" and s["state"] == "TRACKING"}
+                        if s["input"] == Input.SCAN and s["state"] == State.TRACKING}
             for _, p in self.poses[r]:
                 index, _ = self.sent[r].get(round(p.stamp, 6), (None, None))
                 if index is not None and round(p.stamp, 6) in tracking:

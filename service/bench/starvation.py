@@ -12,6 +12,7 @@ from fieldloc.matching.config import Config
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.fieldcache import load_field
 from fieldloc.matching.se3 import pose_error
+from fieldloc.matching.states import State
 from fieldloc.service.bench.service import ServiceProcess, _run_robots
 from fieldloc.service.datasets.kitti import even_scans_map, open_dataset
 from fieldloc.service.transport.client import Client
@@ -45,7 +46,7 @@ def false_tracking(answers, unscored=frozenset()) -> list[tuple[int, float, floa
     """(scan index, m, deg) of every pose published with a TRACKING status more than 1 m or 5 deg off its truth."""
     out = []
     for a in answers:
-        if a.pose is None or a.T_gt is None or a.status is None or a.status["state"] != "TRACKING":
+        if a.pose is None or a.T_gt is None or a.status is None or a.status["state"] != State.TRACKING:
             continue
         meters, degrees = pose_error(a.T_gt, a.pose.T_map_base)
         if meters > FALSE_M or degrees > FALSE_DEG:
@@ -58,7 +59,7 @@ def tracking_ate(answers, unscored=frozenset()) -> float | None:
     import numpy as np
 
     e = [pose_error(a.T_gt, a.pose.T_map_base)[0] for a in answers if a.pose is not None and a.T_gt is not None
-         and a.status is not None and a.status["state"] == "TRACKING" and a.index not in unscored]
+         and a.status is not None and a.status["state"] == State.TRACKING and a.index not in unscored]
     return float(np.sqrt(np.mean(np.square(e)))) if e else None
 
 
@@ -89,7 +90,7 @@ def run_starvation(dataset: Path, config: Config, config_file: Path | None, rate
     states = [a.status["state"] for a in sorted(answers, key=lambda a: a.index) if a.status is not None]
     return {"ate_rmse_m": tracking_ate(answers, ds.unscored), "false_tracking": len(false),
             "false_tracking_scans": [f[0] for f in false], "scans_sent": s["scans_sent"], "dropped": s["dropped"],
-            "poses": s["poses"], "tracking": states.count("TRACKING"), "lost": states.count("LOST"),
+            "poses": s["poses"], "tracking": states.count(State.TRACKING), "lost": states.count(State.LOST),
             "relocalising": states.count("RELOCALISING"), "ate_all_poses_m": s.get("ate_rmse_m"),
             "max_err_m": s.get("max_err_m"), "latency_p99_ms": s["latency_p99_ms"],
             "final_state": states[-1] if states else None}

@@ -13,6 +13,7 @@ from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.se3 import pose_error
 from fieldloc.service.transport.client import Client, PoseUpdate
 from fieldloc.service.transport.codecs import stamp_to_time, time_to_stamp
+from fieldloc.service.transport.contract import ErrorRecord, Input
 
 COUNTERS = ("scans_received", "scans_processed", "scans_dropped", "scans_rejected")
 
@@ -68,7 +69,7 @@ class Recorder:
         with self._cond:
             self.statuses[status["robot"]] = status
             answer = None
-            if status.get("input") == "scan" and status["stamp"] is not None:
+            if status.get("input") == Input.SCAN and status["stamp"] is not None:
                 answer = self.answers.get((status["robot"], status["stamp"]))
                 if answer is not None:
                     answer.status = status
@@ -97,9 +98,10 @@ class Recorder:
         with self._cond:
             while time.monotonic() < end:
                 status = self.statuses.get(robot)
-                if status is not None and status.get("input") == "initialpose":
-                    if status["last_error"] is not None:
-                        raise FieldlocError(status["last_error"]["code"], status["last_error"]["message"])
+                if status is not None and status.get("input") == Input.INITIALPOSE:
+                    error = ErrorRecord.from_json(status["last_error"])
+                    if error is not None:
+                        raise FieldlocError(error.code, error.message)
                     return status
                 self._cond.wait(end - time.monotonic())
         raise FieldlocError("SERVICE_TIMEOUT", f"robot {robot}: no status for its initial pose within {timeout:.0f} s")
