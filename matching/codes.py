@@ -85,6 +85,7 @@ class Code(StrEnum):
     CERTS_DIR_NOT_EMPTY = auto(), "`fieldloc certs` into a folder that exists and is not empty"
     CRYPTOGRAPHY_MISSING = auto(), "`fieldloc certs` without the cryptography package (the security extra)"
     VIEW_NOT_INSTALLED = auto(), "the view without rerun-sdk (the view extra)"
+    HYPOTHESIS_MISSING = auto(), "`fieldloc bench-reliability` without hypothesis (the test extra)"
     VIEW_OPTIONS = auto(), "`fieldloc view` with neither or both of `--web` and `--save`"
     PORT_IN_USE = auto(), "the view's port on 127.0.0.1 is taken"
     VIEWER_FAILED = auto(), "the bench's `fieldloc view` did not start, or exited with an error"

@@ -13,6 +13,7 @@ from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.se3 import pose_error
 from fieldloc.service.transport.client import Client, PoseUpdate
 from fieldloc.service.transport.codecs import stamp_to_time, time_to_stamp
+from fieldloc.service.transport.contract import ErrorRecord, Input
 
 COUNTERS = ("scans_received", "scans_processed", "scans_dropped", "scans_rejected")
 
@@ -68,7 +69,7 @@ class Recorder:
         with self._cond:
             self.statuses[status["robot"]] = status
             answer = None
-            if status.get("input") == "scan" and status["stamp"] is not None:
+            if status.get("input") == Input.SCAN and status["stamp"] is not None:
                 answer = self.answers.get((status["robot"], status["stamp"]))
                 if answer is not None:
                     answer.status = status
@@ -97,9 +98,10 @@ class Recorder:
         with self._cond:
             while time.monotonic() < end:
                 status = self.statuses.get(robot)
-                if status is not None and status.get("input") == "initialpose":
-                    if status["last_error"] is not None:
-                        raise FieldlocError(status["last_error"]["code"], status["last_error"]["message"])
+                if status is not None and status.get("input") == Input.INITIALPOSE:
+                    error = ErrorRecord.from_json(status["last_error"])
+                    if error is not None:
+                        raise FieldlocError(error.code, error.message)
                     return status
                 self._cond.wait(end - time.monotonic())
         raise FieldlocError("SERVICE_TIMEOUT", f"robot {robot}: no status for its initial pose within {timeout:.0f} s")
@@ -188,3 +190,14 @@ def summarize(answers: list[Answer], before: dict, after: dict, unscored: set[in
         out |= {"ate_rmse_m": float(np.sqrt(np.mean(e[:, 0] ** 2))), "max_err_m": float(e[:, 0].max()),
                 "mean_rot_deg": float(e[:, 1].mean()), "scored": len(e)}
     return out
+
+
+def format_summary(robot: str, result: dict) -> str:
+    """One line of a replay's summary (summarize()): sent, answered, rejected, dropped, latency and, with ground
+    truth, the accuracy."""
+    fmt = lambda v, f: "-" if v is None else format(v, f)  # noqa: E731
+    return (f"{robot}: {result['scans_sent']} sent, {result['poses']} poses, {result['rejected']} rejected "
+            f"{result['errors'] or ''}, {result['dropped']} dropped, {result['unanswered']} unanswered; latency "
+            f"p50 {fmt(result['latency_p50_ms'], '.1f')} ms, p99 {fmt(result['latency_p99_ms'], '.1f')} ms"
+            + (f"; ATE RMSE {result['ate_rmse_m']:.3f} m, max {result['max_err_m']:.3f} m over "
+               f"{result['scored']} scored scans" if "ate_rmse_m" in result else ""))

@@ -9,10 +9,10 @@ import numpy as np
 
 from fieldloc.matching.codes import Code
 from fieldloc.matching.errors import FieldlocError
+from fieldloc.matching.extras import require
 from fieldloc.matching.states import State
 from fieldloc.service.transport.contract import Status
 
-INSTALL_HINT = "pip install 'fieldloc[view]' (in a checkout: .venv/bin/pip install '.[view]')"
 STATE_COLORS = {State.TRACKING: (40, 200, 80), State.LOST: (230, 40, 40), State.RELOCALISING: (250, 160, 20),
                 State.WAITING_FOR_POSE: (150, 150, 150)}
 OTHER_COLOR = (90, 90, 255)  # a state the view does not know
@@ -27,11 +27,7 @@ TIMELINE = "stamp"  # s, the scans' stamps
 
 def rerun_sdk():
     """The rerun module, or VIEW_NOT_INSTALLED with the pip command that installs it."""
-    try:
-        import rerun
-    except ImportError:
-        raise FieldlocError(Code.VIEW_NOT_INSTALLED, f"the view needs rerun-sdk: {INSTALL_HINT}") from None
-    return rerun
+    return require("rerun")
 
 
 def height_colors(z: np.ndarray) -> np.ndarray:
