@@ -3,7 +3,7 @@ import ast
 from conftest import ROOT
 
 # A module may import only from its own rank or a lower one: matching <- landmarks <- service's parts <- the CLI.
-RANKS = {"matching": 0, "landmarks": 1, "service.transport": 2, "service.datasets": 2, "service.view": 3,
+RANKS = {"matching": 0, "landmarks": 1, "service.transport": 2, "service.datasets": 2, "service.server": 3, "service.view": 3,
          "service.bench": 4, "service.evaluation": 5, "service": 6}
 
 
