@@ -203,9 +203,10 @@ class Robot:
         """The status; all but the state and counters describe the input it answers (`input`, `stamp`)."""
         with self.context.lock:
             counts, rejected = dict(self.inbox.counts), dict(self.inbox.rejected)
-        status = Status(self.robot, self.state, self.reason, self.transitions, kind, stamp, _number(score),
-                        _number(inlier_fraction), _number(latency_ms), _number(step_ms), _number(wait_ms), counts,
-                        error, self.state_log, rejected, self.context.instance,
-                        dict(self.landmarks_rejected)).to_json()
+        status = Status(self.robot, self.state, self.reason, self.transitions, input=kind, stamp=stamp,
+                        score=_number(score), inlier_fraction=_number(inlier_fraction),
+                        latency_ms=_number(latency_ms), step_ms=_number(step_ms), wait_ms=_number(wait_ms),
+                        counts=counts, last_error=error, state_log=self.state_log, rejected=rejected,
+                        instance=self.context.instance, landmarks_rejected=dict(self.landmarks_rejected)).to_json()
         self.last_status = status
         self._publishers.status(status)

@@ -71,7 +71,7 @@ class Server:
         if cluster is not None:
             self._join(cluster)
         self.endpoints.queryables({"map/info": self._reply_map_info, "*/state": self._reply_state,
-                                   "robots": self._reply_robots, "*/relocalize": self._relocalize})
+                                   "robots": self._reply_robots, f"*/{Input.RELOCALIZE}": self._relocalize})
         if service.debug:  # the view's keys (docs/service.md); off by default
             self.endpoints.fixed_replies(debug_replies(warm_up_points, config))
             log.info("debug keys on (service.debug): %s/map/{cloud,landmarks}, %s/<robot>/debug/scan at %g Hz",
