@@ -46,9 +46,10 @@ def _root(_: bool = typer.Option(False, "--version", callback=_version, is_eager
 
 
 def main() -> None:
-    """Console entry point: FieldlocError becomes one line on stderr and exit status 2."""
+    """Console entry point: FieldlocError becomes one line on stderr and exit status 2. Named `fieldloc` in its
+    usage lines however it was started (the console script, or `python -m fieldloc.service.cli` for children)."""
     try:
-        app()
+        app(prog_name="fieldloc")
     except FieldlocError as e:
         print(f"fieldloc: error: {e}", file=sys.stderr)
         sys.exit(2)
