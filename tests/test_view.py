@@ -103,9 +103,8 @@ def test_view_of_a_service_records_map_poses_scans_and_counters(street, tmp_path
     config = debug_config(rate=100.0)
     with open_session(zenoh_config("peer", listen=[endpoint])) as session, \
             Server(session, street.field, config, map_info(street.map_points, street.field), street.map_points):
-        view = subprocess.Popen(command("view", "--connect", endpoint, "--save", out,
-                                        "--seconds", "6"), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                                cwd=ROOT)
+        view = subprocess.Popen(command("view", "--connect", endpoint, "--save", out, "--seconds", "6"),
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
         assert "recording to" in view.stdout.readline()  # connected and subscribed
         time.sleep(0.5)
         with Client(endpoint, robot="r1") as client:
@@ -207,9 +206,8 @@ def test_web_viewer_in_a_real_browser_shows_the_demo(tmp_path):
     from playwright.sync_api import sync_playwright
 
     web, grpc = free_port(), free_port()
-    demo = subprocess.Popen(command("demo", "--scans", "12", "--view", "--web-port", str(web),
-                                    "--grpc-port", str(grpc)), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                            cwd=ROOT)
+    demo = subprocess.Popen(command("demo", "--scans", "12", "--view", "--web-port", web, "--grpc-port", grpc),
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT)
     deadline = threading.Timer(400, demo.kill)  # a hung demo fails the test (its output ends) instead of hanging it
     deadline.start()
     try:
