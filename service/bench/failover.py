@@ -127,6 +127,15 @@ def run_failover(map_file: Path, streams: list[Iterable], T0: np.ndarray, prefix
             proc.stop()
         router.stop()
 
+    return {"instances": instances, "robots": len(names), "rate_hz": rate, "seconds": round(seconds, 1),
+            **_kill_figures(names, back, after_kill, killed, t_kill, statuses, recorders,
+                            {"join_moved": join_moved, "leave_moved": leave_moved})}
+
+
+def _kill_figures(names: list[str], back: dict[str, str], after_kill: dict[str, str], killed: str, t_kill: float,
+                  statuses: list[tuple[float, dict]], recorders: list[Recorder], moves: dict) -> dict:
+    """The failover JSON's figures of the kill, from the owners before (`back`) and after it, every status received
+    and every scan sent (`moves`, the join's and leave's, go in their place among them)."""
     dead = [r for r in names if back[r] == killed]
     resumed = {}
     for t, s in statuses:
@@ -145,11 +154,9 @@ def run_failover(map_file: Path, streams: list[Iterable], T0: np.ndarray, prefix
     errors = [pose_error(a.T_gt, a.pose.T_map_base) for a in answers if a.pose is not None and a.status is not None
               and a.status["state"] == State.TRACKING and a.T_gt is not None]
     false_tracking = sum(1 for meters, degrees in errors if meters > 1.0 or degrees > 5.0)
-    return {"instances": instances, "robots": len(names), "rate_hz": rate, "seconds": round(seconds, 1),
-            "robots_moved": sum(back[r] != after_kill[r] for r in names), "killed_robots": len(dead),
+    return {"robots_moved": sum(back[r] != after_kill[r] for r in names), "killed_robots": len(dead),
             "resume_s": max(resumed.values()) if len(resumed) == len(dead) else None,
             "resume_s_per_robot": [round(v, 3) for v in sorted(resumed.values())],
-            "poses_lost": lost, "false_tracking": false_tracking,
-            "join_moved": join_moved, "leave_moved": leave_moved,
+            "poses_lost": lost, "false_tracking": false_tracking, **moves,
             "scans_sent": len(answers), "poses": sum(a.pose is not None for a in answers),
             "unanswered_before_kill": sum(1 for a in answers if a.sent < t_kill and a.pose is None and a.status is None)}

@@ -234,6 +234,16 @@ def capacity_search(run: Callable[[int], dict], limit: int) -> tuple[int, list[d
     return limit, runs
 
 
+def _with_debug(config: Config) -> tuple[Config, Path]:
+    """The config with the service's debug keys on (the view's), everything else as configured, and the temporary
+    file it is written to for the child processes."""
+    config = config.model_copy(update={"service": config.service.model_copy(update={"debug": True})})
+    debug = tempfile.NamedTemporaryFile("w", prefix="fieldloc-view-", suffix=".yaml", delete=False)
+    debug.write(config_to_yaml(config))
+    debug.close()
+    return config, Path(debug.name)
+
+
 def run_bench_service(dataset: Path, config: Config, config_file: Path | None = None, robots: int = 4,
                       rate: float = 10.0, seconds: float | None = None, progress: bool = True,
                       echo: Callable = print, viewer: Path | None = None, stream: str = "keyframes",
@@ -249,12 +259,8 @@ def run_bench_service(dataset: Path, config: Config, config_file: Path | None = 
     JSON gains `failover`."""
     if stream not in STREAMS:
         raise FieldlocError("BENCH_INVALID", f"--stream {stream}: expected one of {', '.join(STREAMS)}")
-    if viewer is not None and not config.service.debug:  # the view's keys on, everything else as configured
-        config = config.model_copy(update={"service": config.service.model_copy(update={"debug": True})})
-        debug = tempfile.NamedTemporaryFile("w", prefix="fieldloc-view-", suffix=".yaml", delete=False)
-        debug.write(config_to_yaml(config))
-        debug.close()
-        config_file = Path(debug.name)
+    if viewer is not None and not config.service.debug:
+        config, config_file = _with_debug(config)
     keyframes = Stream("keyframes", dataset, config, config_file, progress, echo)
     streams = {"keyframes": keyframes}
     view, result, codes = None, {"stream": stream}, {}
