@@ -3,10 +3,11 @@ JSON documents fed to the decoders, and then to a live service over Zenoh on 127
 rejection with a code, and the service still answers. (`fieldloc bench-reliability` runs 10^5 of them.)"""
 
 import json
+import time
 
 from fieldloc.matching.config import Config
 from fieldloc.matching.errors import FieldlocError
-from fieldloc.service.bench.fuzz import Tally, fuzz_decoders, fuzz_service, mutations
+from fieldloc.service.bench.fuzz import RETIMES, Tally, fuzz_decoders, fuzz_service, mutations
 from fieldloc.service.transport.codecs import decode_json, decode_pose
 from fieldloc.service.transport.server import Server, map_info
 from fieldloc.service.transport.session import free_port, open_session, zenoh_config
@@ -27,6 +28,26 @@ def test_a_crash_is_counted_as_one():
     tally.feed("landmarks", json.dumps({"stamp": 1.0, "observations": []}).encode())
     tally.feed("scan", b"\x00\x01\x00\x00")
     assert tally.decoded == 1 and tally.codes == {"DECODE_FAILED": 1} and not tally.crashes
+
+
+def test_a_slow_decoder_is_a_hang_and_a_one_off_pause_is_not():
+    slow = Tally(decoder=lambda topic, payload: time.sleep(0.06), hang_s=0.05)
+    slow.feed("landmarks", b"{}")
+    assert slow.hangs == 1 and slow.retimed == [] and slow.slowest[0] > 0.05
+    calls = []
+
+    def paused_once(topic, payload):  # the bench process pausing once, during this input's first timing
+        calls.append(topic)
+        if len(calls) == 1:
+            time.sleep(0.06)
+
+    once = Tally(decoder=paused_once, hang_s=0.05)
+    once.feed("landmarks", b"{}")
+    assert once.hangs == 0 and len(calls) == 1 + RETIMES and once.decoded == 1 and once.slowest[0] < 0.05
+    assert once.summary()["retimed"] == 1 and once.summary()["retimed_inputs"][0]["seconds"] > 0.05
+    fast = Tally(hang_s=0.05)
+    fast.feed("landmarks", b"{}")  # rejected fast: timed once only
+    assert fast.hangs == 0 and fast.retimed == [] and fast.codes == {"LANDMARKS_INVALID": 1}
 
 
 def test_deep_json_and_huge_quaternions_are_rejected_not_raised():

@@ -3,8 +3,10 @@ service. Three kinds: PointCloud2 messages built by hypothesis (any fields, data
 order, data length), byte mutations of valid CDR (flips, truncations, extensions, splices, length words set to
 extremes) of scans and poses, and JSON documents (hypothesis' recursive JSON, landmark-shaped objects, deep
 nesting). Each input is decoded as the service decodes its topic; an input either decodes, or is rejected with a
-FieldlocError (its code counted), or is a crash (any other exception) or a hang (longer than HANG_S)."""
+FieldlocError (its code counted), or is a crash (any other exception) or a hang (longer than HANG_S, and again
+each time it is re-timed alone)."""
 
+import gc
 import json
 import time
 from collections import Counter
@@ -30,6 +32,7 @@ from fieldloc.service.transport.codecs import (
 )
 
 HANG_S = 1.0  # an input taking longer than this to be decoded or rejected is a hang
+RETIMES = 3  # ... each of this many times more that it is timed alone, after a collection
 
 
 def decode(topic: str, payload: bytes) -> None:
@@ -42,39 +45,72 @@ def decode(topic: str, payload: bytes) -> None:
         parse_landmark_message(decode_json(payload, "LANDMARKS_INVALID", "fuzz/landmarks"), "fuzz/landmarks")
 
 
-class Tally:
-    """Outcomes of fed inputs: decoded, rejected (by code), crashes (by exception type, with one example) and
-    hangs."""
+def timed(decoder: Callable[[str, bytes], None], topic: str, payload: bytes) -> tuple[float, Exception | None]:
+    """Wall seconds of decoder(topic, payload) with the garbage collector off (a collection walks the whole bench
+    process's heap, hypothesis' included: its pause is not the input's), and what it raised."""
+    was_enabled = gc.isenabled()
+    gc.disable()
+    t0 = time.perf_counter()
+    try:
+        decoder(topic, payload)
+        error = None
+    except Exception as e:
+        error = e
+    finally:
+        seconds = time.perf_counter() - t0
+        if was_enabled:
+            gc.enable()
+    return seconds, error
 
-    def __init__(self):
+
+class Tally:
+    """Outcomes of fed inputs: decoded, rejected (by code), crashes (by exception type, with one example), hangs
+    and retimed (slower than hang_s once, faster when re-timed alone: a pause of the bench, not the input)."""
+
+    def __init__(self, decoder: Callable[[str, bytes], None] = decode, hang_s: float = HANG_S):
+        self.decoder, self.hang_s = decoder, hang_s
         self.inputs, self.decoded, self.hangs, self.slowest = 0, 0, 0, (0.0, "", 0)
         self.codes: Counter = Counter()
         self.crashes: Counter = Counter()
         self.examples: dict[str, str] = {}
+        self.retimed: list[dict] = []
 
     def feed(self, topic: str, payload: bytes) -> None:
         self.inputs += 1
-        t0 = time.perf_counter()
-        try:
-            decode(topic, payload)
+        seconds, error = timed(self.decoder, topic, payload)
+        if error is None:
             self.decoded += 1
-        except FieldlocError as e:
-            self.codes[e.code] += 1
-        except Exception as e:  # a crash: what the service must never meet
-            what = f"{topic}: {type(e).__name__}"
+        elif isinstance(error, FieldlocError):
+            self.codes[error.code] += 1
+        else:  # a crash: what the service must never meet
+            what = f"{topic}: {type(error).__name__}"
             self.crashes[what] += 1
-            self.examples.setdefault(what, f"{e} (payload {payload[:64].hex()}..., {len(payload)} bytes)")
-        seconds = time.perf_counter() - t0
+            self.examples.setdefault(what, f"{error} (payload {payload[:64].hex()}..., {len(payload)} bytes)")
+        if seconds > self.hang_s:
+            seconds = self._alone(topic, payload, seconds)
         if seconds > self.slowest[0]:
             self.slowest = (seconds, topic, len(payload))
-        if seconds > HANG_S:
+
+    def _alone(self, topic: str, payload: bytes, first: float) -> float:
+        """Re-time a slow input RETIMES times, each after a full collection: a hang if every time is over hang_s,
+        else a retimed input. Returns its fastest time."""
+        times = []
+        for _ in range(RETIMES):
+            gc.collect()
+            times.append(timed(self.decoder, topic, payload)[0])
+        if min(times) > self.hang_s:
             self.hangs += 1
+        else:
+            self.retimed.append({"seconds": first, "alone_s": times, "topic": topic, "bytes": len(payload)})
+        return min(times)
 
     def summary(self) -> dict:
+        """Counts, codes, the slowest input (its fastest time alone when it was re-timed) and up to 10 retimed."""
         return {"inputs": self.inputs, "crashes": sum(self.crashes.values()), "hangs": self.hangs,
                 "decoded": self.decoded, "rejected": dict(self.codes.most_common()),
                 "slowest": {"seconds": self.slowest[0], "topic": self.slowest[1], "bytes": self.slowest[2]},
-                "crash_kinds": dict(self.crashes), "crash_examples": self.examples}
+                "retimed": len(self.retimed), "retimed_inputs": self.retimed[:10], "crash_kinds": dict(self.crashes),
+                "crash_examples": self.examples}
 
 
 # ---- PointCloud2 messages built by hypothesis ----
@@ -182,7 +218,7 @@ def fuzz_decoders(count: int, echo: Callable = print, seed: int = 0) -> dict:
     t0 = time.perf_counter()
     generate(count, tally.feed, seed)
     echo(f"fuzz: {tally.inputs} inputs to the decoders in {time.perf_counter() - t0:.0f} s, "
-         f"{sum(tally.crashes.values())} crashes, {tally.hangs} hangs")
+         f"{sum(tally.crashes.values())} crashes, {tally.hangs} hangs ({len(tally.retimed)} slow once, fast alone)")
     return tally.summary()
 
 

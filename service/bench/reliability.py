@@ -45,7 +45,8 @@ def run_bench_reliability(keyframes: Path, config: Config, config_file: Path | N
                 code = service.stop()
             result["fuzz"] = {"inputs": decoders["inputs"] + live["inputs"],
                               "crashes": decoders["crashes"] + live["crashes"] + (code != 0),
-                              "hangs": decoders["hangs"] + live["hangs"], "decoders": decoders,
+                              "hangs": decoders["hangs"] + live["hangs"], "retimed": decoders["retimed"],
+                              "decoders": decoders,
                               "service": live | {"exit_code": code}}
         if "restart" in parts:
             state = Path(tmp) / "state"
