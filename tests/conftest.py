@@ -2,14 +2,44 @@ import os
 import shutil
 import subprocess
 import sys
+from multiprocessing.process import BaseProcess
 from pathlib import Path
 
 import numpy as np
 import pytest
+import zenoh
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = Path(os.environ.get("FIELDLOC_DATA", ROOT.parent / "shared" / "data"))
 KITTI = DATA / "kitti00-keyframes"
+_running: list[pytest.Item] = []  # the test being set up, run or torn down (module fixtures included)
+
+
+@pytest.hookimpl(wrapper=True)
+def pytest_runtest_protocol(item, nextitem):
+    _running.append(item)
+    try:
+        return (yield)
+    finally:
+        _running.pop()
+
+
+def _slow_only(start, what: str):
+    """`start` (zenoh.open, a process's start) for tests marked slow only, so that `pytest -m "not slow"` (the quick
+    loop) stays quick and the tiers honest."""
+    def guarded(*args, **kwargs):
+        item = _running[-1] if _running else None
+        if item is not None and item.get_closest_marker("slow") is None:
+            pytest.fail(f"{item.nodeid} {what}: mark it @pytest.mark.slow (or its module `pytestmark = "
+                        "pytest.mark.slow`)", pytrace=False)
+        return start(*args, **kwargs)
+    return guarded
+
+
+def pytest_configure(config):
+    zenoh.open = _slow_only(zenoh.open, "opens a Zenoh session")
+    subprocess.Popen.__init__ = _slow_only(subprocess.Popen.__init__, "starts a process")
+    BaseProcess.start = _slow_only(BaseProcess.start, "starts a process")
 
 
 @pytest.fixture(autouse=True)

@@ -4,6 +4,7 @@ drops scans moving to the other process in a real service, resumed there from it
 import time
 from contextlib import ExitStack
 
+import pytest
 from test_service import service, street, wait_for  # noqa: F401 (a fixture)
 
 from fieldloc.matching.config import Config
@@ -20,6 +21,7 @@ def test_the_lane_dropping_most_hands_a_robot_to_the_one_dropping_least():
     assert lane_to_relieve([0, 0], [0, 0], [2, 2], 0.0) is None
 
 
+@pytest.mark.slow
 def test_a_robot_moves_off_a_process_that_drops_its_scans(street):  # noqa: F811
     """Robots a and c share process 0 (b is alone on 1); bursts of their scans overwrite their slots (dropped), so
     at the next check process 0 hands one of them (tracking, with a pose) to process 1: a status "resume" /

@@ -41,6 +41,7 @@ def _cast(grid, origin, direction, max_range=50.0):
     return box
 
 
+@pytest.mark.slow
 def test_expected_range_of_a_plane(ground):
     # straight down from 2 m, and at 45 deg: 2 and 2 sqrt(2) m; incidence cosines 1 and 1 / sqrt(2)
     r, c = _cast(ground, [0.3, -0.7, 2.0], [0, 0, -1])

@@ -4,9 +4,11 @@ and a dataset too short to be kidnapped across."""
 
 import json
 
+import pytest
 from conftest import fieldloc
 
 
+@pytest.mark.slow
 def test_bench_global_on_a_simulated_street(tmp_path):
     sim = tmp_path / "sim"
     assert fieldloc("simulate", sim, "--scans", "60", "--spacing", "2.0").returncode == 0
@@ -22,6 +24,7 @@ def test_bench_global_on_a_simulated_street(tmp_path):
     assert "MCL over the whole map" in r.stdout
 
 
+@pytest.mark.slow
 def test_bench_global_needs_room_to_kidnap(sim_street):
     ds = sim_street[0]  # 40 scans: from the middle of its 78 m nothing is 50 m away
     r = fieldloc("bench-global", ds.root)

@@ -6,10 +6,13 @@ quiet machine: `fieldloc bench-reliability --part starvation`."""
 
 import os
 
+import pytest
 from conftest import ROOT
 
 from fieldloc.matching.config import Config
 from fieldloc.service.bench.reliability import format_table, run_bench_reliability
+
+pytestmark = pytest.mark.slow
 
 
 def test_bench_reliability_ci_sized():

@@ -6,6 +6,8 @@ from conftest import fieldloc
 from fieldloc.matching.config import Config, FieldLevel
 from fieldloc.service.bench.matching import run_bench
 
+pytestmark = pytest.mark.slow
+
 
 def test_variants_have_a_methods_shape_and_run_fieldloc_with_their_config(kitti12):
     levels = list(Config().field.levels)

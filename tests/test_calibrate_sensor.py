@@ -13,6 +13,8 @@ from fieldloc.matching.config import AngleBin, FieldConfig, FieldLevel, MatcherC
 from fieldloc.matching.field import LikelihoodField
 from fieldloc.matching.matcher import ScanMatcher
 
+pytestmark = pytest.mark.slow
+
 
 @pytest.fixture(scope="module")
 def kitti12_map(kitti12, tmp_path_factory):

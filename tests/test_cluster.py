@@ -4,6 +4,7 @@ youngest instance joins or leaves."""
 
 from collections import Counter
 
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -14,6 +15,7 @@ robot_sets = st.sets(ids, max_size=40)
 instance_sets = st.sets(st.integers(0, 10**13 - 1).map(lambda t: f"{t:013d}-host-1"), min_size=1, max_size=7)
 
 
+@pytest.mark.slow
 @settings(max_examples=300, deadline=None)
 @given(robot_sets, instance_sets)
 def test_one_owner_each_and_balanced(robots, instances):

@@ -22,6 +22,8 @@ from fieldloc.matching.se3 import pose_error
 from fieldloc.service.transport.client import Client
 from fieldloc.service.transport.session import free_port
 
+pytestmark = pytest.mark.slow
+
 ROBOTS = [f"r{k}" for k in range(4)]
 
 

@@ -6,6 +6,7 @@ import json
 import time
 from contextlib import contextmanager
 
+import pytest
 from test_service import wait_for
 
 from fieldloc.matching.config import Config
@@ -13,6 +14,8 @@ from fieldloc.service.transport.client import Client
 from fieldloc.service.transport.cluster import Cluster
 from fieldloc.service.transport.server import Server, map_info
 from fieldloc.service.transport.session import free_port, open_session, zenoh_config
+
+pytestmark = pytest.mark.slow
 
 OLDER = "0000000000001-other-1"  # an id older than any real instance's
 

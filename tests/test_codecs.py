@@ -169,6 +169,7 @@ def test_covariance_to_ros_matches_sampled_perturbations():
     assert np.allclose(covariance_from_ros(T[:3, :3], ros), cov)
 
 
+@pytest.mark.slow
 def test_lidar_to_base_matches_sampled_perturbations():
     rng = np.random.default_rng(4)
     T_map_lidar = pose_from_xyzrpy(3.0, 1.0, 1.8, 0.05, 0.02, 0.7)

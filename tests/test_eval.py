@@ -12,6 +12,8 @@ from fieldloc.matching.se3 import pose_error, pose_from_xyzrpy
 from fieldloc.service.evaluation.evaluate import REPORT_KEYS, run_eval, score
 from fieldloc.service.evaluation.spec import load_spec
 
+pytestmark = pytest.mark.slow
+
 
 @pytest.fixture(scope="module")
 def small_dataset(tmp_path_factory, kitti12):

@@ -117,6 +117,7 @@ def test_non_finite_map_points_are_an_error():
     assert e.value.code == "MAP_INVALID" and "index 17" in str(e.value)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("yaw", [0.0, 17.0])
 def test_matcher_recovers_simulated_poses(yaw):
     """Noise-free scans of the simulated street (facades off the grid by `yaw`, kerbs, poles, trees, a slope),

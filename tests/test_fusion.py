@@ -297,6 +297,7 @@ def test_integrate_velocity_is_exact_on_a_circle():
         assert px == pytest.approx(r * np.sin(0.5 * t))
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not MRCLAM.is_dir(), reason="shared MRCLAM data not found")
 def test_real_mrclam_first_minutes_of_robot1_within_bounds():
     from fieldloc.service.bench import landmarks as bl
@@ -334,6 +335,7 @@ def small_mrclam(tmp_path_factory):
     return out
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not MRCLAM.is_dir(), reason="shared MRCLAM data not found")
 def test_cli_bench_landmarks_and_calibrate(small_mrclam, tmp_path):
     from conftest import fieldloc

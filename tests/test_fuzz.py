@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 
 
+@pytest.mark.slow
 def test_the_decoders_reject_every_fuzzed_input_with_a_code():
     result = fuzz_decoders(3000, echo=lambda _: None)
     assert result["inputs"] == 3000 and result["crashes"] == 0 and result["hangs"] == 0, result["crash_examples"]
@@ -66,6 +67,7 @@ def test_deep_json_and_huge_quaternions_are_rejected_not_raised():
     assert e.value.code == "POSE_INVALID"
 
 
+@pytest.mark.slow
 def test_a_live_service_answers_every_fuzzed_input_with_a_status(sim_street):
     ds, points, field, _ = sim_street
     endpoint = f"tcp/127.0.0.1:{free_port()}"

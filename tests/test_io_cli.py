@@ -67,6 +67,7 @@ def test_voxel_points_nearest_the_centroid():
     assert out.dtype == points.dtype
 
 
+@pytest.mark.slow
 def test_poses_mismatch(kitti12, tmp_path):
     bad = tmp_path / "bad"
     shutil.copytree(kitti12, bad)
@@ -79,6 +80,7 @@ def test_poses_mismatch(kitti12, tmp_path):
     assert not (tmp_path / "m.pcd").exists()
 
 
+@pytest.mark.slow
 def test_cli_map_field_localize(kitti12, tmp_path):
     assert fieldloc("--version").stdout.startswith("fieldloc ")
     map_file = tmp_path / "map.pcd"
@@ -100,6 +102,7 @@ def test_cli_map_field_localize(kitti12, tmp_path):
     assert r.returncode == 2 and "none.pcd" in r.stderr and not (tmp_path / "t2.txt").exists()
 
 
+@pytest.mark.slow
 def test_cli_empty_map_and_bad_config(tmp_path):
     write_pcd(tmp_path / "empty.pcd", np.zeros((0, 3)))
     r = fieldloc("field", "build", tmp_path / "empty.pcd")
@@ -109,6 +112,7 @@ def test_cli_empty_map_and_bad_config(tmp_path):
     assert r.returncode == 2 and "matcher.nope: unknown key" in r.stderr
 
 
+@pytest.mark.slow
 def test_cli_bench_smoke(kitti12, tmp_path):
     out = tmp_path / "bench.json"
     r = fieldloc("bench", kitti12, "--limit", "3", "--peers", "small_vgicp", "--json", out)
@@ -122,6 +126,7 @@ def test_cli_bench_smoke(kitti12, tmp_path):
     assert result["field"]["bytes"] > 0 and result["map"]["points"] > 0
 
 
+@pytest.mark.slow
 def test_cli_demo_synthetic():
     r = fieldloc("demo", "--scans", "16")
     assert r.returncode == 0, r.stderr

@@ -95,6 +95,7 @@ def test_odometry_velocity_follows_the_stamps(kitti_field):
     assert np.allclose(guess, np.linalg.inv(localizer._T_map_lidar) @ localizer._constant_velocity(0.4))
 
 
+@pytest.mark.slow
 def test_deskew_by_the_sweep_not_the_gap(kitti_field):
     """A real scan distorted as if taken over a 0.1 s sweep at 10 m/s and 0.5 rad/s: deskewed with the true
     velocity it is the scan seen from the end of the sweep, whatever the gap since the last scan."""

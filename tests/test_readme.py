@@ -1,3 +1,4 @@
+import pytest
 from conftest import ROOT
 
 
@@ -86,6 +87,7 @@ def test_every_command_help_has_an_example_that_parses():
                 _check_parses(line)
 
 
+@pytest.mark.slow
 def test_fieldloc_without_arguments_says_what_to_do_first_and_version_is_quiet():
     from conftest import fieldloc
 

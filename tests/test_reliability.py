@@ -24,6 +24,8 @@ from fieldloc.service.transport.journal import Journal, read_trajectory
 from fieldloc.service.transport.server import Server, map_info
 from fieldloc.service.transport.session import free_port, open_session, zenoh_config
 
+pytestmark = pytest.mark.slow
+
 
 def pose(x: float, stamp: float) -> bytes:
     T = np.eye(4)

@@ -120,6 +120,7 @@ def test_without_initial_pose_or_ground(street):
     assert e.value.code == "RELOCALISE_UNAVAILABLE"
 
 
+@pytest.mark.slow
 def test_lost_for_one_scan_comes_back_and_an_initial_pose_ends_a_relocalisation(street):
     ds, field, ground = street
     recovery = Recovery(Localizer(field, CONFIG), Relocalizer(field, ground, CONFIG), CONFIG)

@@ -64,6 +64,7 @@ def test_a_simulated_dataset_shows_the_simulate_command_that_made_it(tmp_path):
         in document and "simulated street, yaw 17 deg" in document
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("content, message", [
     ("not json", "not JSON"),
     ('{"methods": {}}', "not a bench JSON with its command and machine"),

@@ -6,7 +6,11 @@ import sys
 import threading
 import time
 
+import pytest
+
 from fieldloc.service.transport.session import free_port, open_session, zenoh_config
+
+pytestmark = pytest.mark.slow
 
 
 def test_router_routes_between_clients_and_stops_on_sigterm():

@@ -161,6 +161,7 @@ def test_a_repeated_street_is_ambiguous_and_refused():
     assert all(pose_error(T_true, k.T_map_lidar)[1] < 1.0 for k in result.candidates[:2])
 
 
+@pytest.mark.slow
 def test_simulated_street_found_with_no_prior():
     from fieldloc.service.datasets.synthetic import simulate_dataset
 
@@ -200,6 +201,7 @@ def _main(monkeypatch, capsys, *args) -> tuple[int, str, str]:
     return e.value.code, out.out, out.err
 
 
+@pytest.mark.slow
 def test_relocalize_cli_prints_candidates_and_refuses_bad_input(tmp_path, monkeypatch, capsys, yard):
     world, _, _ = yard
     root = tmp_path / "ds"

@@ -23,6 +23,8 @@ from fieldloc.service.transport.client import Client
 from fieldloc.service.transport.codecs import encode_pose
 from fieldloc.service.transport.session import free_port, open_session, zenoh_config
 
+pytestmark = pytest.mark.slow
+
 CONFIGS = ROOT / "configs" / "zenoh"
 ROBOTS = ["r1", "r2"]
 

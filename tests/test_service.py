@@ -31,6 +31,8 @@ from fieldloc.service.transport.replay import Recorder, replay
 from fieldloc.service.transport.server import Server, map_info
 from fieldloc.service.transport.session import free_port, open_session, zenoh_config
 
+pytestmark = pytest.mark.slow
+
 ts = get_typestore(Stores.ROS2_HUMBLE)
 STATUS_KEYS = {"robot", "state", "stamp", "score", "inlier_fraction", "latency_ms", "scans_received",
                "scans_processed", "scans_dropped", "scans_rejected", "last_error"}

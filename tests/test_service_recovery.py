@@ -5,6 +5,7 @@ stream and no wrong pose published as TRACKING; the relocalize queryable and its
 from contextlib import contextmanager
 
 import numpy as np
+import pytest
 
 from test_service import Raw, wait_for
 
@@ -14,6 +15,8 @@ from fieldloc.service.transport.client import Client
 from fieldloc.service.transport.codecs import decode_pose, encode_pose
 from fieldloc.service.transport.server import Server, map_info
 from fieldloc.service.transport.session import free_port, open_session, zenoh_config
+
+pytestmark = pytest.mark.slow
 
 
 @contextmanager

@@ -64,6 +64,7 @@ def test_a_corrupt_or_missing_file_is_field_cache_invalid(saved, tmp_path, how):
     assert e.value.code == "FIELD_CACHE_INVALID" and str(path) in e.value.message
 
 
+@pytest.mark.slow
 def test_a_tracker_process_refuses_a_corrupt_file(saved, tmp_path):
     path = _corrupt(saved[1], tmp_path / "bad.field.npz", "flipped")
     lane = TrackerProcess(0, path, Config(), None)
@@ -89,6 +90,7 @@ def _mapping(pid: int, path: Path) -> dict:
     return total | {"perms": perms}
 
 
+@pytest.mark.slow
 def test_tracker_processes_share_the_field_pages(street, tmp_path, monkeypatch):  # noqa: F811
     monkeypatch.setenv("FIELDLOC_CACHE", str(tmp_path))
     config = Config.model_validate({"service": {"processes": 2}})
@@ -106,6 +108,7 @@ def test_tracker_processes_share_the_field_pages(street, tmp_path, monkeypatch):
     assert not path.exists() and list(tmp_path.iterdir()) == []
 
 
+@pytest.mark.slow
 def test_the_service_process_keeps_only_its_mapping_of_the_field(street, tmp_path, monkeypatch):  # noqa: F811
     """`fieldloc serve`'s start (server.start_server): the field it loads is freed once the server runs (nothing
     refers to it) while the service's own process maps the shared file's pages read-only."""
@@ -130,6 +133,7 @@ def test_the_service_process_keeps_only_its_mapping_of_the_field(street, tmp_pat
         assert m["perms"] == {"r--s"} and m["Rss"] >= 0.9 * field_kb and m["Private_Dirty"] == 0, m
 
 
+@pytest.mark.slow
 def test_a_failed_start_stops_the_processes_and_removes_the_file(street, tmp_path, monkeypatch):  # noqa: F811
     monkeypatch.setenv("FIELDLOC_CACHE", str(tmp_path))
     started = []
@@ -158,6 +162,7 @@ def test_a_cache_folder_that_cannot_be_made_is_cache_unwritable(saved, tmp_path,
     assert e.value.code == "CACHE_UNWRITABLE" and "FIELDLOC_CACHE" in e.value.message
 
 
+@pytest.mark.slow
 def test_the_file_of_a_killed_service_is_removed_by_the_next(saved, tmp_path, monkeypatch):
     """A SIGKILLed service cannot remove its shared file; the next SharedField removes every one whose service's pid
     is gone, and keeps a live service's (and any other file)."""

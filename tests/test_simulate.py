@@ -40,6 +40,7 @@ def exact(tmp_path_factory):
     return root, r
 
 
+@pytest.mark.slow
 def test_folder_opens_and_poses_are_exact(exact):
     root, r = exact
     assert sorted(p.name for p in root.iterdir()) == ["poses.txt", "scans", "simulate.json", "times.txt"]

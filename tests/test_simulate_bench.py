@@ -9,7 +9,10 @@ import json
 import math
 import time
 
+import pytest
 from conftest import fieldloc
+
+pytestmark = pytest.mark.slow
 
 
 def test_simulate_then_bench(tmp_path):

@@ -32,6 +32,8 @@ from fieldloc.service.transport.track import Track
 rerun = pytest.importorskip("rerun", reason="the view extra (rerun-sdk) is part of the test extra")
 from rerun.chunk import RrdReader  # noqa: E402
 
+pytestmark = pytest.mark.slow
+
 CHROMIUM = Path("/usr/bin/chromium-headless-shell")
 CLI = "from fieldloc.service.cli import main; main()"
 
