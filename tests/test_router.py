@@ -5,8 +5,12 @@ import subprocess
 import threading
 import time
 
+import pytest
+
 from fieldloc.service.bench.children import command
 from fieldloc.service.transport.session import free_port, open_session, zenoh_config
+
+pytestmark = pytest.mark.slow
 
 
 def test_router_routes_between_clients_and_stops_on_sigterm():
