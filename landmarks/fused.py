@@ -17,9 +17,14 @@ import numpy as np
 from fieldloc.matching.config import Config
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.field import LikelihoodField
-from fieldloc.matching.localizer import TRACKING, WAITING_FOR_POSE, Estimate, Localizer
+from fieldloc.matching.ground import GroundMap
+from fieldloc.matching.localizer import Estimate, Localizer
 from fieldloc.matching.motion import increment_covariance
+from fieldloc.matching.recovery import Recovery
+from fieldloc.matching.relocalizer import Relocalizer
 from fieldloc.matching.se3 import inverse, pose_from_xyzrpy, se3_exp, se3_log
+from fieldloc.matching.states import State
+from fieldloc.matching.tracker import Tracker
 
 from .smoother import Fusion
 from .landmark_map import LandmarkMap, load_landmark_map
@@ -31,8 +36,10 @@ DEFAULT_INITIAL_COVARIANCE = np.diag([0.01**2] * 3 + [0.1**2] * 3)  # rad, m: a 
 ODOMETRY_REJECTED_COVARIANCE = np.diag([1.0] * 3 + [100.0] * 3)
 
 
-class FusedLocalizer:
+class FusedLocalizer(Tracker):
     """Same reset/step/state as Localizer, plus add_landmarks()."""
+
+    fuses_landmarks = True
 
     def __init__(self, field: LikelihoodField, config: Config, landmark_map: LandmarkMap | None = None):
         self.config = config
@@ -44,7 +51,7 @@ class FusedLocalizer:
         self._stamp = -np.inf
 
     @property
-    def state(self) -> str:
+    def state(self) -> State:
         return self.localizer.state
 
     def reset(self, T_map_lidar: np.ndarray, covariance: np.ndarray | None = None) -> None:
@@ -58,7 +65,7 @@ class FusedLocalizer:
         """Queue a message's sightings for the next scan; returns the counts of its rejected ones by reason.
         Without a pose yet, three or more sightings of known landmarks initialise it (bearings resection)."""
         rejected = Counter(code for code, _ in message.rejected)
-        if self.localizer.state == WAITING_FOR_POSE:
+        if self.localizer.state == State.WAITING_FOR_POSE:
             start = pose_from_sightings(message.observations, self.fusion.map, self.config)
             if start is None:
                 rejected["NO_INITIAL_POSE"] += len(message.observations)
@@ -81,11 +88,11 @@ class FusedLocalizer:
         if self._last is not None:
             T_inc = inverse(self._last.T_odom_lidar) @ est.T_odom_lidar
             cov_inc = increment_covariance(T_inc, stamp - self._stamp, self.config.motion)
-            if est.state == TRACKING and not self._odometry_agrees(T_inc, cov_inc, est):
+            if est.state == State.TRACKING and not self._odometry_agrees(T_inc, cov_inc, est):
                 self.odometry_rejected += 1
                 cov_inc = ODOMETRY_REJECTED_COVARIANCE
             self.fusion.predict(T_inc, cov_inc, stamp)
-        if est.state == TRACKING:
+        if est.state == State.TRACKING:
             self.fusion.add_match(est.T_map_lidar, est.covariance)
         self.fusion.observe(sightings)
         self._pending = []
@@ -171,9 +178,12 @@ def pose_from_sightings(observations: list[Observation], landmark_map: LandmarkM
     return pose_from_xyzrpy(x[0], x[1], z, 0.0, 0.0, x[2]), covariance
 
 
-def make_localizer(field: LikelihoodField, config: Config) -> Localizer | FusedLocalizer:
-    """The tracker the config asks for: fusion.enabled gives a FusedLocalizer (with landmarks.map if set)."""
-    if not config.fusion.enabled:
-        return Localizer(field, config)
-    landmark_map = load_landmark_map(config.landmarks.map) if config.landmarks.map else None
-    return FusedLocalizer(field, config, landmark_map)
+def make_tracker(field: LikelihoodField, config: Config, ground: GroundMap | None = None) -> Recovery:
+    """The tracker the config asks for (fusion.enabled: a FusedLocalizer, with landmarks.map if set; else a
+    Localizer) inside the recovery state machine, which relocalises it on `ground` when given (else it cannot)."""
+    if config.fusion.enabled:
+        landmark_map = load_landmark_map(config.landmarks.map) if config.landmarks.map else None
+        tracker: Tracker = FusedLocalizer(field, config, landmark_map)
+    else:
+        tracker = Localizer(field, config)
+    return Recovery(tracker, Relocalizer(field, ground, config) if ground is not None else None, config)

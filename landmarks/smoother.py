@@ -33,19 +33,12 @@ from fieldloc.matching.config import Config
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.se3 import inverse
 
-from .detection import mahalanobis_associate
-from .factors import bias_link_factor, sighting_error, sighting_factor
+from .error_states import X, ErrorStates
+from .factors import sighting_factor
 from .landmark_map import LandmarkMap
 from .observations import Observation
+from .sighting_noise import SightingNoise
 
-X = gtsam.symbol_shorthand.X
-B = gtsam.symbol_shorthand.B
-O = gtsam.symbol_shorthand.O
-C = gtsam.symbol_shorthand.C
-L = gtsam.symbol_shorthand.L
-F = gtsam.symbol_shorthand.F
-S = gtsam.symbol_shorthand.S
-M = gtsam.symbol_shorthand.M
 LINKED_PHI = 1e-3  # a bias state is linked to the landmark's last one while their correlation is above this
 
 
@@ -58,9 +51,10 @@ def planar(T: np.ndarray, covariance: np.ndarray) -> tuple[np.ndarray, np.ndarra
     return np.array([T[0, 3], T[1, 3], math.atan2(T[1, 0], T[0, 0])]), J @ covariance @ J.T
 
 
-class Fusion:
+class Fusion(SightingNoise, ErrorStates):
     """iSAM2 over one robot's poses; reset() first, then per update: predict(), add_match() and observe() as
-    available, update()."""
+    available, update(). The sightings' noise model and gating (SightingNoise) and the error states (ErrorStates)
+    work on this state."""
 
     def __init__(self, config: Config, landmark_map: LandmarkMap | None):
         self.config, self.map = config, landmark_map
@@ -160,263 +154,6 @@ class Fusion:
         self._require()
         self._graph.add(gtsam.PriorFactorPose3(X(self._k), gtsam.Pose3(T_map_base),
                                                gtsam.noiseModel.Gaussian.Covariance(covariance)))
-
-    # --- sightings -----------------------------------------------------------------------------------------------
-
-    def _white_sigmas(self, obs: Observation) -> np.ndarray:
-        lm = self.config.landmarks
-        if self._relative:  # sigmas are fractions of the range
-            sigma_range = lm.range.sigma * obs.range
-        else:
-            sigma_range = lm.range.sigma + lm.range_sigma_per_m * obs.range
-        sigmas = [obs.sigma_range or math.sqrt(self.noise_scale[0]) * sigma_range,
-                  obs.sigma_bearing or math.sqrt(self.noise_scale[1]) * lm.bearing.sigma]
-        if obs.elevation is not None:
-            sigmas.append(obs.sigma_elevation or lm.elevation.sigma)
-        return np.array(sigmas)
-
-    def _correlated_sigmas(self, obs: Observation) -> np.ndarray:
-        """Stationary sigmas of the correlated part (range, bearing), in the units of the bias state."""
-        return self._sigma_c * np.sqrt(self.noise_scale)
-
-    def _common_sigmas(self) -> np.ndarray:
-        """Stationary sigmas of the common part (range, bearing), zero when off."""
-        if self._common_sigma is None:
-            return np.zeros(2)
-        return self._common_sigma * np.sqrt(self.common_scale)
-
-    def _z(self, obs: Observation) -> np.ndarray:
-        if self._relative:
-            c1, c2 = self.config.landmarks.range_by_bearing
-            b = obs.bearing
-            z = [obs.range / (1.0 + self._mean_bias[0] + c1 * b + c2 * b * b), obs.bearing - self._mean_bias[1]]
-        else:
-            z = [obs.range - self._mean_bias[0], obs.bearing - self._mean_bias[1]]
-        if obs.elevation is not None:
-            z.append(obs.elevation - self.config.landmarks.elevation.bias)
-        return np.array(z)
-
-    def _innovations(self, z: np.ndarray, sigmas: np.ndarray, rows: np.ndarray, sigma_c: np.ndarray
-                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Predicted observations (K, D) of landmarks `rows` from the current prediction (pose and error states,
-        the Gauss-Markov ones moved on to now), their innovation covariances (K, D, D) (pose uncertainty, white
-        noise and what the error states' prediction leaves uncertain) and the pose parts (K, D, D)."""
-        predicted, S, P, Js, G = [], [], [], [], []
-        R = np.diag(sigmas**2)
-        lever = self.lever if len(z) == 2 else None
-        # the bearing parts of the shared states (offset, common error) are left at zero here: predicted with them,
-        # a heading error they have absorbed would pass every gate; the range offset (a scale) is kept
-        shared, common = np.array([self._offset_est[0] + self.slope * z[1], 0.0]), self._common_sigmas()
-        if self._fast_sigma is not None:  # the instant's own common part: never predicted
-            common = np.sqrt(common**2 + self._fast_sigma**2)
-        spread = np.sqrt(sigma_c**2 + common**2)  # the error states' stationary sigmas
-        gate = []
-        for row in rows:
-            bias, own = shared, sigma_c
-            last = self._bias_est.get(int(row))
-            if last is not None:
-                phi = np.exp(-(self._stamp - last[1]) / self._tau)
-                bias, own = shared + phi * last[0], sigma_c * np.sqrt(1.0 - phi**2)
-            position = self._landmark_est.get(int(row), self.map.positions[row])
-            residual, J, J_bias = sighting_error(self.T, bias, position, z, self._relative, lever)[:3]
-            predicted.append(residual + z)
-            JP = J @ self.covariance @ J.T
-            if self._map_sigma[row] > 0:  # the map's own uncertainty (its prior: isotropic, as the map gives it)
-                R_row = R + self._map_sigma[row] ** 2 * J[:, 3:] @ J[:, 3:].T
-            else:
-                R_row = R
-            Jc, Jg = J_bias * own, J_bias * common
-            P.append(JP)
-            Js.append(J)
-            G.append(Jg @ Jg.T)
-            S.append(JP + R_row + Jc @ Jc.T + G[-1])
-            Js_ = J_bias * spread
-            gate.append(JP + R_row + Js_ @ Js_.T)
-        self._last_J, self._last_G = Js, G
-        # the gate takes the error states' stationary spread: a state gone wrong must not lock out the sightings
-        # that would correct it
-        self._last_gate = np.array(gate)
-        return np.array(predicted), np.array(S), np.array(P)
-
-    def _adapt(self, nu: np.ndarray, S: np.ndarray, P: np.ndarray, G: np.ndarray) -> None:
-        """Move the noise scale towards what this sighting's innovation says (range, bearing): by its normalised
-        squared innovation (clipped: heavy tails) less 1, over adapt_count (the natural gradient of the scale's
-        likelihood, so a sighting whose innovation is mostly pose uncertainty moves it little)."""
-        n = self.config.landmarks.adapt_count
-        if not n > 0:
-            return
-        motion = self.config.fusion.adapt_motion
-        for c in range(2):
-            if not S[c, c] > 0:
-                continue
-            nis = min(nu[c] ** 2 / S[c, c], 9.0)
-            # the blame is shared by the innovation's parts: the pose's (the motion noise's doing) and the sighting's
-            share = float(np.clip(P[c, c] / S[c, c], 0.0, 1.0)) if motion else 0.0
-            self.noise_scale[c] = float(np.clip(self.noise_scale[c] * (1.0 + (1.0 - share) * (nis - 1.0) / n),
-                                                1.0, 25.0))
-            if motion:
-                self.motion_scale = float(np.clip(self.motion_scale * (1.0 + share * (nis - 1.0) / n), 0.25, 25.0))
-
-    def _associate(self, obs: Observation, z: np.ndarray, sigmas: np.ndarray, sigma_c: np.ndarray):
-        """(landmark row, innovation, its covariance, its pose part) of an accepted sighting, or None (the reason
-        counted in self.rejected)."""
-        lm = self.config.landmarks
-        angles = tuple(range(1, len(z)))
-        if obs.id is not None:
-            row = self.map.index(obs.id)
-            if row is None:
-                self.rejected["unknown_id"] += 1
-                return None
-            predicted, S, P = self._innovations(z, sigmas, np.array([row]), sigma_c)
-            nu = self._nu(z, predicted[0])
-            d2 = float(nu @ np.linalg.solve(self._last_gate[0], nu))  # its squared Mahalanobis distance
-            if d2 <= 4.0 * lm.gate_chi2:  # learn the noise scale beyond the gate too (no truncation bias)
-                self._adapt(nu, S[0], P[0], self._last_G[0])
-            if d2 <= lm.gate_chi2:
-                return row, nu, S[0], P[0], self._last_J[0], self._last_G[0]
-            # only a gross misfit is taken for a wrong label; a moderate one is more likely the pose's own error,
-            # which a reassociation would turn into a wrong match
-            if not (lm.reassociate and d2 > lm.reassociate_chi2):
-                self.rejected["gate"] += 1
-                return None
-        predicted, S, P = self._innovations(z, sigmas, np.arange(len(self.map)), sigma_c)
-        found = mahalanobis_associate(z, predicted, self._last_gate, lm.gate_chi2, lm.ambiguity_ratio, angles)
-        if found.status != "matched":
-            self.rejected[found.status] += 1
-            return None
-        if obs.id is not None:
-            self.reassociated += 1
-        k = int(found.index)
-        nu = self._nu(z, predicted[k])
-        if obs.id is None:
-            self._adapt(nu, S[k], P[k], self._last_G[k])
-        return k, nu, S[k], P[k], self._last_J[k], self._last_G[k]
-
-    @staticmethod
-    def _nu(z: np.ndarray, predicted: np.ndarray) -> np.ndarray:
-        nu = z - predicted
-        nu[1:] = (nu[1:] + np.pi) % (2 * np.pi) - np.pi
-        return nu
-
-    def _bias_key(self, row: int, sigma_c: np.ndarray) -> int | None:
-        """A new bias state for a sighting of landmark `row`, linked to its last one (None: white errors only)."""
-        if not np.any(self._sigma_c > 0):
-            return None
-        last = self._bias.get(row)
-        if last is not None and last[1] == self._stamp:
-            return last[0]  # seen twice at one instant: one error state
-        key = B(self._nbias)
-        self._nbias += 1
-        sigma_c = np.maximum(sigma_c, 1e-6)
-        if last is not None and self._stamp - last[1] < self._link_span:
-            self._gauss_markov_state(key, sigma_c, last[0], np.exp(-(self._stamp - last[1]) / self._tau))
-        else:
-            self._gauss_markov_state(key, sigma_c)
-        self._bias[row] = (key, self._stamp)
-        return key
-
-    def _zero_mean_state(self, key: int, sigmas: np.ndarray) -> int:
-        """A new vector state `key` with a zero-mean prior of these sigmas, starting at zero."""
-        self._graph.add(gtsam.PriorFactorVector(key, np.zeros(len(sigmas)), gtsam.noiseModel.Diagonal.Sigmas(sigmas)))
-        self._values.insert(key, np.zeros(len(sigmas)))
-        return key
-
-    def _gauss_markov_state(self, key: int, sigmas: np.ndarray, previous: int | None = None,
-                            phi: np.ndarray | None = None) -> int:
-        """A new Gauss-Markov state `key` of stationary sigmas: linked by phi to the state `previous`, or from its
-        stationary prior when there is none."""
-        if previous is None:
-            return self._zero_mean_state(key, sigmas)
-        self._graph.add(bias_link_factor(previous, key, phi, sigmas))
-        self._values.insert(key, np.zeros(len(sigmas)))
-        return key
-
-    def _offset_key(self) -> int | None:
-        """The sensor's offset state (a random constant shared by every landmark), or None when off."""
-        if self._offset_sigma is None:
-            return None
-        if self._offset is None:
-            self._offset = self._zero_mean_state(O(0), np.maximum(self._offset_sigma, 1e-6))
-        return self._offset
-
-    def _adapt_common(self, seen: list) -> None:
-        """Move the common scale by the whiteness of the innovations: with every correlated error modelled, the
-        normalised innovations of consecutive instants are uncorrelated; a positive correlation says the common
-        error is larger than modelled (the state has followed it as if it were motion), a negative one smaller."""
-        n = self.config.landmarks.adapt_count
-        if not seen or not n > 0 or self._common_sigma is None:
-            return
-        u = np.mean([nu[:2] / np.sqrt(np.diag(S)[:2]) for _, nu, S, _, _ in seen], axis=0) * math.sqrt(len(seen))
-        last = self._last_innovation
-        self._last_innovation = (u, self._stamp)
-        if last is None or not self._stamp - last[1] < 1.0:
-            return
-        step = np.where(self._common_sigma > 0, np.clip(u * last[0], -4.0, 4.0), 0.0)
-        self.common_scale = np.clip(self.common_scale * (1.0 + step / n), 0.1, 100.0)
-
-    def _common_key(self) -> int | None:
-        """The common-error state of this instant (Gauss-Markov, linked to the last one), or None when off."""
-        if self._common_sigma is None:
-            return None
-        if self._common is not None and self._common[1] == self._stamp:
-            return self._common[0]
-        key = C(self._ncommon)
-        self._ncommon += 1
-        sigma = np.maximum(self._common_sigmas(), 1e-6)
-        if self._common is not None:
-            self._gauss_markov_state(key, sigma, self._common[0],
-                                     np.exp(-(self._stamp - self._common[1]) / self._common_tau))
-        else:
-            self._gauss_markov_state(key, sigma)
-        self._common = (key, self._stamp)
-        return key
-
-    def _fast_key(self) -> int | None:
-        """The fast common error of this instant (shared by its landmarks, white in time), or None when off."""
-        if self._fast_sigma is None:
-            return None
-        if self._fast is not None and self._fast[1] == self._stamp:
-            return self._fast[0]
-        key = self._zero_mean_state(F(self._k), np.maximum(self._fast_sigma, 1e-6))
-        self._times[key] = self._time(self._stamp)
-        self._fast = (key, self._stamp)
-        return key
-
-    def _lever_key(self, planar: bool) -> int | None:
-        """The sensor's lever-arm state (planar sightings only), or None when off."""
-        sigma = self.config.landmarks.lever_sigma
-        if not (planar and sigma > 0):
-            return None
-        if self._lever is None:
-            self._lever = self._zero_mean_state(L(0), np.full(2, sigma))
-        return self._lever
-
-    def _slope_key(self) -> int | None:
-        """The sensor's range-error slope state (a constant), or None when off."""
-        sigma = self.config.landmarks.range_slope_sigma
-        if not sigma > 0:
-            return None
-        if self._slope is None:
-            self._slope = self._zero_mean_state(S(0), np.full(1, sigma))
-        return self._slope
-
-    def _landmark_key(self, row: int) -> int | None:
-        """The position state of landmark `row` (a Point3 with the map's sigma as its prior), or None when the map's
-        sigma is under landmarks.map_sigma_min (its position is then exact)."""
-        sigma = float(self._map_sigma[row])
-        if not sigma > 0:
-            return None
-        last = self._landmark.get(row)
-        if last is None:
-            key = M(self._nlandmark)
-            self._nlandmark += 1
-            m = gtsam.Point3(*self.map.positions[row])
-            self._graph.add(gtsam.PriorFactorPoint3(key, m, gtsam.noiseModel.Isotropic.Sigma(3, sigma)))
-            self._values.insert(key, m)
-        else:
-            key = last[0]
-        self._landmark[row] = (key, self._stamp)
-        return key
 
     def observe(self, observations: list[Observation]) -> None:
         """Gate and associate sightings taken at the current key's pose; accepted ones become factors."""

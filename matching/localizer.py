@@ -13,8 +13,8 @@ from .odometry import KissOdometry
 from .preprocess import clean_and_crop, voxel_points
 from .se3 import inverse, pose_error, pose_from_xyzrpy, se3_exp, se3_log
 from .sensor import endpoint_log_likelihoods
-
-WAITING_FOR_POSE, TRACKING, LOST = "WAITING_FOR_POSE", "TRACKING", "LOST"
+from .states import State
+from .tracker import Tracker
 
 
 @dataclass
@@ -25,7 +25,7 @@ class Estimate:
     T_map_lidar: np.ndarray
     covariance: np.ndarray
     match: MatchResult
-    state: str
+    state: State
     step_ms: float
     prep_ms: float
     match_ms: float
@@ -34,13 +34,13 @@ class Estimate:
     T_odom_lidar: np.ndarray | None = None  # KISS-ICP's pose of this scan, for fusing its increments
 
 
-class Localizer:
+class Localizer(Tracker):
     """Tracks T_map_lidar over a scan stream: prediction from KISS-ICP odometry, correction by the matcher."""
 
     def __init__(self, field: LikelihoodField, config: Config):
         self.config = config
         self.matcher = ScanMatcher(field, config.matcher, config.model)
-        self.state = WAITING_FOR_POSE
+        self.state = State.WAITING_FOR_POSE
         self._T_map_lidar: np.ndarray | None = None
         self._T_odom_lidar: np.ndarray | None = None
         self._odometry: KissOdometry | None = None
@@ -55,7 +55,7 @@ class Localizer:
         self._odometry = KissOdometry(self.config.odometry)
         self._previous: tuple[np.ndarray | None, float | None] = (None, None)
         self._stamp: float | None = None
-        self.state = TRACKING
+        self.state = State.TRACKING
 
     def _track_velocity(self) -> np.ndarray | None:
         """The track's velocity over its last two stamped scans, an se3 tangent per second in the last scan's lidar
@@ -167,7 +167,7 @@ class Localizer:
         self._previous = (self._T_map_lidar if self._T_odom_lidar is not None else None, self._stamp)
         self._stamp = stamp
         self._T_map_lidar, self._T_odom_lidar = match.T_map_lidar, T_odom_lidar
-        self.state = TRACKING if match_failure(match, self.config.recovery) is None else LOST
+        self.state = State.TRACKING if match_failure(match, self.config.recovery) is None else State.LOST
         return Estimate(match.T_map_lidar, match.covariance, match, self.state, (t3 - t0) * 1e3, (t1 - t0) * 1e3,
                         (t3 - t2) * 1e3, cleaned.dropped_nonfinite, stamp, T_odom_lidar)
 

@@ -17,30 +17,31 @@ import numpy as np
 
 from .config import Config
 from .errors import FieldlocError
-from .localizer import LOST, TRACKING, WAITING_FOR_POSE, Estimate
+from .localizer import Estimate
 from .matcher import match_failure
 from .relocalizer import Relocalizer
+from .states import State
+from .tracker import Tracker
 
-RELOCALISING = "RELOCALISING"
 
 
 @dataclass
 class Transition:
     """A change of state, the reason for it and the stamp of the input that caused it."""
 
-    before: str
-    after: str
+    before: State
+    after: State
     reason: str
     stamp: float | None = None
 
 
-class Recovery:
+class Recovery(Tracker):
     """Tracks with `tracker` while its matches pass the checks and relocalises with `relocalizer` when they do not;
     `state` is one of WAITING_FOR_POSE, TRACKING, LOST, RELOCALISING."""
 
-    def __init__(self, tracker, relocalizer: Relocalizer | None, config: Config):
+    def __init__(self, tracker: Tracker, relocalizer: Relocalizer | None, config: Config):
         self.tracker, self.relocalizer, self.config = tracker, relocalizer, config
-        self.state, self.reason = WAITING_FOR_POSE, "no initial pose yet"
+        self.state, self.reason = State.WAITING_FOR_POSE, "no initial pose yet"
         self.transitions: list[Transition] = []
         self._lost = 0  # LOST scans in a row
         self._confirm = 0  # scans still to confirm a candidate with; 0: none pending
@@ -52,10 +53,15 @@ class Recovery:
         """Whether a scan with no initial pose starts a relocalisation (recovery.auto and a relocaliser)."""
         return self.config.recovery.auto and self.relocalizer is not None
 
-    def __getattr__(self, name: str):  # the tracker's own interface (add_landmarks, counters, ...)
-        return getattr(self.__dict__["tracker"], name)
+    @property
+    def fuses_landmarks(self) -> bool:
+        return self.tracker.fuses_landmarks
 
-    def _go(self, state: str, reason: str, stamp: float | None = None) -> None:
+    def add_landmarks(self, message) -> dict[str, int]:
+        """The tracker's add_landmarks (a sighting-only initial pose is the tracker's own, outside this machine)."""
+        return self.tracker.add_landmarks(message)
+
+    def _go(self, state: State, reason: str, stamp: float | None = None) -> None:
         """Enter `state` for `reason` (the latest reason is kept; a change of state is a transition)."""
         if state != self.state:
             self.transitions.append(Transition(self.state, state, reason, stamp))
@@ -68,7 +74,7 @@ class Recovery:
         self.tracker.reset(T_map_lidar, covariance)
         self._lost = self._confirm = 0
         self._last_good = np.asarray(T_map_lidar, dtype=np.float64).copy()
-        self._go(TRACKING, reason)
+        self._go(State.TRACKING, reason)
 
     def relocalize(self, near: np.ndarray | None = None, reason: str = "asked") -> None:
         """Start a relocalisation (near the pose `near` first when given, else map-wide); RELOCALISE_UNAVAILABLE when
@@ -78,26 +84,26 @@ class Recovery:
         self.relocalizer.start(near)
         self._confirm = 0
         self._own_track = False  # asked for: the search alone
-        self._go(RELOCALISING, reason)
+        self._go(State.RELOCALISING, reason)
 
     def step(self, points_lidar: np.ndarray, name: str = "scan", stamp: float | None = None,
              times: np.ndarray | None = None) -> Estimate | None:
         """One scan; its estimate, with `state` set, or None while relocalising has no candidate."""
-        if self.state == WAITING_FOR_POSE:
+        if self.state == State.WAITING_FOR_POSE:
             if not self.relocalises:
                 raise FieldlocError("NO_INITIAL_POSE", f"{name}: no initial pose yet")
             self.relocalize(None, "scan without an initial pose")
-        if self.state == RELOCALISING:
+        if self.state == State.RELOCALISING:
             return self._relocalising(points_lidar, name, stamp, times)
         est = self.tracker.step(points_lidar, name=name, stamp=stamp, times=times)
         failure = match_failure(est.match, self.config.recovery)
         if failure is None:
             self._lost = 0
             self._last_good = est.T_map_lidar
-            self._go(TRACKING, "match passes the checks", stamp)
+            self._go(State.TRACKING, "match passes the checks", stamp)
         else:
             self._lost += 1
-            self._go(LOST, failure, stamp)
+            self._go(State.LOST, failure, stamp)
             if self._lost >= self.config.recovery.lost_scans and self.relocalizer is not None:
                 # this scan is the relocalisation's first: near the last good pose
                 self.relocalize(self._last_good, f"{self._lost} scans lost in a row")
@@ -114,7 +120,7 @@ class Recovery:
             if match_failure(est.match, self.config.recovery) is None:
                 self._lost = 0
                 self._last_good = est.T_map_lidar
-                self._go(TRACKING, "the track's own match passes the checks again", stamp)
+                self._go(State.TRACKING, "the track's own match passes the checks again", stamp)
                 est.state = self.state
                 return est
         if self._confirm:  # tracking from a candidate that is not yet confirmed
@@ -125,13 +131,13 @@ class Recovery:
                 if not self._confirm:
                     self._lost = 0
                     self._last_good = est.T_map_lidar
-                    self._go(TRACKING, "candidate confirmed", stamp)
+                    self._go(State.TRACKING, "candidate confirmed", stamp)
                 est.state = self.state
                 return est
             self.relocalizer.start(None)
             self._confirm = 0
             self._own_track = False  # the tracker now follows the rejected candidate
-            self._go(RELOCALISING, f"candidate rejected: {failure}", stamp)
+            self._go(State.RELOCALISING, f"candidate rejected: {failure}", stamp)
         candidate = self.relocalizer.step(points_lidar, name, times)
         if candidate is None:
             return None
@@ -139,6 +145,6 @@ class Recovery:
         self.tracker.reset(candidate.T_map_lidar, candidate.match.covariance)
         est = self.tracker.step(points_lidar, name=name, stamp=stamp, times=times)
         self._confirm = self.config.recovery.confirm_scans
-        self._go(RELOCALISING, f"candidate from {candidate.source}, to be confirmed", stamp)
+        self._go(State.RELOCALISING, f"candidate from {candidate.source}, to be confirmed", stamp)
         est.state = self.state
         return est

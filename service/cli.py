@@ -4,7 +4,6 @@ evaluation) and the demo; errors become one line and exit status 2."""
 import json
 import logging
 import sys
-from dataclasses import asdict
 from importlib.metadata import version
 from pathlib import Path
 from typing import Optional
@@ -13,15 +12,16 @@ import numpy as np
 import typer
 from tqdm import tqdm
 
-from fieldloc.landmarks.fused import make_localizer
 from fieldloc.landmarks.observations import load_observations
 from fieldloc.matching.atomic import atomic_write_text
 from fieldloc.matching.cloud import write_pcd
 from fieldloc.matching.config import config_to_yaml, load_config
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.fieldcache import load_field
-from fieldloc.matching.se3 import pose_error, pose_from_xyzrpy
+from fieldloc.matching.se3 import pose_error
 from fieldloc.service.datasets.kitti import dataset_map, open_dataset, write_kitti_poses
+from fieldloc.service.evaluation.selection import initial_pose as selected_initial_pose
+from fieldloc.service.evaluation.selection import parse_initial_pose, select_scans
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="fieldloc: 3D lidar localisation against a prior map.\n\nFirst: fieldloc demo (a simulated "
@@ -87,29 +87,13 @@ def _hold_view(recording) -> None:
     recording.close()
 
 
-def parse_initial_pose(text: str, option: str = "--initial-pose") -> np.ndarray:
-    """T from "x y z roll pitch yaw" (metres, degrees; R = Rz(yaw) Ry(pitch) Rx(roll))."""
-    try:
-        x, y, z, roll, pitch, yaw = (float(v) for v in text.split())
-    except ValueError:
-        raise FieldlocError("INITIAL_POSE_INVALID", f"{option} {text!r}: expected 'x y z roll pitch yaw'") from None
-    return pose_from_xyzrpy(x, y, z, *np.radians([roll, pitch, yaw]))
-
-
 def _selection(dataset: Path, every: int, offset: int, initial_pose: str | None, topic: str | None = None,
                groundtruth: Path | None = None):
     """(dataset, the selected scan indices, the initial pose): --initial-pose, else the first selected scan's
     ground truth."""
     ds = open_dataset(dataset, topic, groundtruth)
-    selected = list(range(offset, len(ds), every))
-    if not selected:
-        raise FieldlocError("DATASET_EMPTY", f"{ds.root}: no scans selected (offset {offset}, every {every})")
-    if initial_pose is not None:
-        return ds, selected, parse_initial_pose(initial_pose)
-    if ds.poses is not None:
-        return ds, selected, ds.poses[selected[0]]
-    raise FieldlocError("INITIAL_POSE_MISSING", f"{ds.root}: no ground truth (poses.txt, --groundtruth); "
-                                                "give --initial-pose")
+    selected = select_scans(ds, every, offset)
+    return ds, selected, selected_initial_pose(ds, selected, initial_pose)
 
 
 @map_app.command("build")
@@ -164,46 +148,39 @@ def localize(dataset: Path, map_file: Path = typer.Option(..., "--map", help="Pr
 
     Example: fieldloc localize ../shared/data/kitti00-keyframes --map map.pcd --every 2 --offset 1 -o traj.txt --view
     """
+    from fieldloc.matching.maps import load_map
+    from fieldloc.service.evaluation.metrics import ate_rmse
+    from fieldloc.service.evaluation.pipeline import (Landmarks, Progress, View, dataset_scans, offline_tracker, run,
+                                                      trajectory)
+
     cfg = load_config(config)
     ds, selected, T0 = _selection(dataset, every, offset, initial_pose, topic, groundtruth)
     messages = load_observations(landmarks) if landmarks is not None else []
     recording = _open_view(view, save, "localize", web_port, grpc_port)
     field, _ = load_field(map_file, cfg.field)
-    localizer = make_localizer(field, cfg)
-    if messages and not hasattr(localizer, "add_landmarks"):
+    points_map = load_map(map_file)
+    tracker = offline_tracker(field, points_map, cfg)
+    if messages and not tracker.fuses_landmarks:
         raise FieldlocError("LANDMARKS_UNUSED", f"{landmarks}: sightings need fusion.enabled in the config")
+    feed = Landmarks(messages)
+    observers = [feed, Progress(len(selected), "localising")]
     if recording is not None:
-        from fieldloc.matching.maps import load_map
-        from fieldloc.service.view.recording import log_estimate
-
-        recording.log_map(load_map(map_file))
+        recording.log_map(points_map)
         if cfg.fusion.enabled and cfg.landmarks.map:
             from fieldloc.landmarks.landmark_map import load_landmark_map
 
             lm = load_landmark_map(cfg.landmarks.map)
             recording.log_landmark_map(list(lm.ids), lm.positions)
-    localizer.reset(T0)
-    poses, errors = [], []
-    for k, i in enumerate(tqdm(selected, desc="localising")):
-        seen = []
-        while messages and messages[0].stamp <= ds.stamp(i):
-            seen.append(messages[0])
-            localizer.add_landmarks(messages.pop(0))
-        points = ds.scan(i)
-        est = localizer.step(points, name=ds.name(i), stamp=ds.stamp(i), times=ds.scan_times(i))
-        poses.append(est.T_map_lidar)
-        if recording is not None:
-            stamp = ds.stamp(i) if ds.stamp(i) is not None else float(k)
-            log_estimate(recording, "robot", stamp, est, points)
-            for m in seen:
-                recording.log_sightings("robot", m.stamp, est.T_map_lidar, [asdict(o) for o in m.observations])
-        if ds.poses is not None and i not in ds.unscored:
-            errors.append(pose_error(ds.poses[i], est.T_map_lidar))
+        observers.append(View(recording, "robot", feed))
+    tracker.reset(T0)
+    steps = run(tracker, dataset_scans(ds, selected), observers)
+    poses = trajectory(steps, T0)
     write_kitti_poses(output, poses)
+    errors = [] if ds.poses is None else [pose_error(ds.poses[s.scan.index], T)[0] for s, T in zip(steps, poses)
+                                          if s.scan.index not in ds.unscored]
     msg = f"{output}: {len(poses)} poses"
     if errors:
-        e = np.array(errors)
-        msg += f"; against the ground truth: ATE RMSE {np.sqrt(np.mean(e[:, 0] ** 2)):.3f} m, max {e[:, 0].max():.3f} m"
+        msg += f"; against the ground truth: ATE RMSE {ate_rmse(errors):.3f} m, max {max(errors):.3f} m"
     typer.echo(msg)
     _hold_view(recording)
 
@@ -227,6 +204,7 @@ def relocalize(dataset: Path, map_file: Path = typer.Option(..., "--map", help="
     from fieldloc.matching.matcher import ScanMatcher
     from fieldloc.matching.se3 import xyzrpy
     from fieldloc.matching.search import bound_grids, global_search
+    from fieldloc.service.evaluation.metrics import GLOBAL_SUCCESS_DEG, GLOBAL_SUCCESS_M, within
 
     cfg = load_config(config)
     if (near is None) != (radius is None) or (radius is not None and not radius > 0):
@@ -257,8 +235,8 @@ def relocalize(dataset: Path, map_file: Path = typer.Option(..., "--map", help="
                    f"{result.nodes} nodes)")
         seconds.append(result.seconds)
         if truth is not None and result.candidates:
-            meters, degrees = pose_error(truth, result.candidates[0].T_map_lidar)
-            successes.append(result.accepted and meters < 0.5 and degrees < 2.0)
+            successes.append(result.accepted and within(truth, result.candidates[0].T_map_lidar, GLOBAL_SUCCESS_M,
+                                                        GLOBAL_SUCCESS_DEG))
     if len(scan) > 1:
         typer.echo(f"{len(scan)} scans: median {np.median(seconds):.2f} s, p95 {np.percentile(seconds, 95):.2f} s"
                    + (f"; accepted within 0.5 m and 2 deg: {sum(successes)} of {len(scan)}" if ds.poses is not None

@@ -1,5 +1,5 @@
 """`fieldloc bench`'s scores on hand-made poses: the lidar-frame mean error, the NEES with the ground truth's noise,
-groundtruth.yaml (no bench run: the pure helpers of bench.py and dataset.py)."""
+groundtruth.yaml (no bench run: the pure helpers of evaluation/metrics.py and the dataset reader)."""
 
 import shutil
 
@@ -9,13 +9,13 @@ from conftest import KITTI
 
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.se3 import pose_error, pose_from_xyzrpy, se3_exp
-from fieldloc.service.bench.matching import (
-    _p1_scores,
-    _p2_scores,
-    format_table,
+from fieldloc.service.bench.matching import format_table
+from fieldloc.service.evaluation.metrics import (
     groundtruth_covariance,
     mean_signed_error,
     nees,
+    p1_scores,
+    p2_scores,
     signed_error,
 )
 from fieldloc.service.datasets.kitti import open_dataset, read_groundtruth_noise
@@ -43,16 +43,16 @@ def test_mean_signed_error_keeps_the_sign_and_p1_scores_successes_only():
     errors = {i: pose_error(a, b) for i, (a, b) in enumerate(zip(truth, est))}
     signed = {i: signed_error(a, b) for i, (a, b) in enumerate(zip(truth, est))}
     assert mean_signed_error([]) == (None, None)
-    p1 = _p1_scores(errors, [1.0] * 4, [0.5] * 4, signed)
+    p1 = p1_scores(errors, [1.0] * 4, [0.5] * 4, signed)
     assert p1["failed"] == [3] and p1["success_rate"] == 0.75
     np.testing.assert_allclose(p1["mean_error_xyz_m"], [0.1, 0, 0], atol=1e-12)  # not the world frame's ~[0, 0, 0]
     np.testing.assert_allclose(p1["mean_error_rpy_deg"], [0, 0, 0], atol=1e-12)
-    p2 = _p2_scores(errors, [1.0] * 4, [2.0] * 4, signed)  # every scored scan, the failure included
+    p2 = p2_scores(errors, [1.0] * 4, [2.0] * 4, signed)  # every scored scan, the failure included
     np.testing.assert_allclose(p2["mean_error_xyz_m"], [0.825, 0, 0], atol=1e-12)
     assert "nees_mean" not in p2 and "nees_median" not in p2  # no covariance, no NEES
-    p2 = _p2_scores(errors, [1.0] * 4, [2.0] * 4, signed, [1.0, 2.0, 6.0, 7.0])
+    p2 = p2_scores(errors, [1.0] * 4, [2.0] * 4, signed, [1.0, 2.0, 6.0, 7.0])
     assert p2["nees_mean"] == 4.0 and p2["nees_median"] == 4.0
-    p1_none = _p1_scores({0: (1.0, 0.0)}, [1.0], [1.0], {0: signed[0]})
+    p1_none = p1_scores({0: (1.0, 0.0)}, [1.0], [1.0], {0: signed[0]})
     assert p1_none["mean_error_xyz_m"] is None and p1_none["mean_error_rpy_deg"] is None
     result = {"dataset": "d", "hard": False, "queries_scored": 4, "map": {"points": 1, "build_s": 0.0},
               "field": {"bytes": 1, "build_s": 0.0, "load_s": 0.0}, "groundtruth_sigma": {"trans_m": 0.03,

@@ -9,7 +9,8 @@ from conftest import KITTI, fieldloc
 
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.se3 import pose_error, pose_from_xyzrpy
-from fieldloc.service.evaluation.evaluate import REPORT_KEYS, run_eval, score
+from fieldloc.service.evaluation.evaluate import REPORT_KEYS, run_eval
+from fieldloc.service.evaluation.metrics import evo_scores
 from fieldloc.service.evaluation.spec import load_spec
 
 
@@ -26,7 +27,7 @@ def test_score_matches_bench_errors():
     rng = np.random.default_rng(1)
     truth = [pose_from_xyzrpy(2.0 * k, 0.3 * k, 0, 0, 0, 0.01 * k) for k in range(80)]
     est = [T @ pose_from_xyzrpy(*rng.normal(0, 0.05, 3), *rng.normal(0, 0.002, 3)) for T in truth]
-    m, errors = score(truth, est)
+    m, errors = evo_scores(truth, est)
     e = np.array([pose_error(a, b) for a, b in zip(truth, est)])
     assert m["ape_trans_rmse_m"] == pytest.approx(np.sqrt(np.mean(e[:, 0] ** 2)), rel=1e-9)
     assert m["ape_rot_mean_deg"] == pytest.approx(e[:, 1].mean(), rel=1e-6)

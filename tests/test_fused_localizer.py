@@ -3,14 +3,15 @@
 import numpy as np
 import pytest
 
-from fieldloc.landmarks.fused import FusedLocalizer, make_localizer
+from fieldloc.landmarks.fused import FusedLocalizer, make_tracker
 from fieldloc.landmarks.landmark_map import make_landmark_map
 from fieldloc.landmarks.observations import LandmarkMessage, Observation, parse_landmark_message
 from fieldloc.matching.config import Config
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.field import LikelihoodField
-from fieldloc.matching.localizer import TRACKING, WAITING_FOR_POSE, Localizer
+from fieldloc.matching.localizer import Localizer
 from fieldloc.matching.maps import merge_scans
+from fieldloc.matching.states import State
 from fieldloc.matching.se3 import inverse, pose_error
 from fieldloc.service.datasets.synthetic import LIDAR_HEIGHT, simulate_dataset
 
@@ -43,9 +44,9 @@ def test_fused_localizer_starts_from_landmarks_and_tracks(street):
     config = Config()
     tracker = FusedLocalizer(field, config, landmark_map)
     rng = np.random.default_rng(0)
-    assert tracker.state == WAITING_FOR_POSE
+    assert tracker.state == State.WAITING_FOR_POSE
     assert tracker.add_landmarks(_sightings(poses[0], rng, 0.0)) == {}
-    assert tracker.state == TRACKING
+    assert tracker.state == State.TRACKING
     start = tracker.fusion.T
     assert pose_error(poses[0], start)[0] < 0.5 and pose_error(poses[0], start)[1] < 2.0
     errors = []
@@ -65,12 +66,20 @@ def test_fused_localizer_starts_from_landmarks_and_tracks(street):
         "OBSERVATION_INVALID": 1, "OUT_OF_ORDER": 1}
 
 
-def test_make_localizer_follows_the_config(street, tmp_path):
+def test_make_tracker_follows_the_config(street, tmp_path):
+    """The factory wraps the config's tracker in the recovery state machine; only the fused one takes landmarks,
+    and a plain one refuses them. Without a ground map there is no relocaliser."""
     field = street[0]
-    assert isinstance(make_localizer(field, Config()), Localizer)
+    plain = make_tracker(field, Config())
+    assert isinstance(plain.tracker, Localizer) and plain.relocalizer is None and not plain.fuses_landmarks
+    with pytest.raises(FieldlocError) as e:
+        plain.add_landmarks(LandmarkMessage(0.0, [], []))
+    assert e.value.code == "LANDMARKS_UNUSED"
     (tmp_path / "poles.csv").write_text("id,x,y\na,1,2\n")
     config = Config.model_validate({"fusion": {"enabled": True}, "landmarks": {"map": str(tmp_path / "poles.csv")}})
-    tracker = make_localizer(field, config)
+    recovering = make_tracker(field, config)
+    tracker = recovering.tracker
+    assert recovering.fuses_landmarks and not hasattr(recovering, "fusion")
     assert isinstance(tracker, FusedLocalizer) and tracker.fusion.map.ids == ("a",)
     with pytest.raises(FieldlocError) as e:
         tracker.localizer.reset(np.eye(4)) or tracker.step(street[1][0], "s")

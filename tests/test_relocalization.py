@@ -8,10 +8,11 @@ import pytest
 
 from fieldloc.matching.config import Config
 from fieldloc.matching.errors import FieldlocError
-from fieldloc.matching.localizer import LOST, TRACKING, WAITING_FOR_POSE, Localizer
+from fieldloc.matching.localizer import Localizer
 from fieldloc.matching.particles import ParticleFilter, kld_bound, low_variance_sampler
-from fieldloc.matching.recovery import RELOCALISING, Recovery
+from fieldloc.matching.recovery import Recovery
 from fieldloc.matching.relocalizer import Relocalizer
+from fieldloc.matching.states import State
 from fieldloc.matching.se3 import pose_error
 
 CONFIG = Config()
@@ -62,15 +63,15 @@ def test_mcl_localises_with_no_prior_and_confirms_before_tracking(street):
     for i in range(1, len(ds), 2):
         est = recovery.step(ds.scan(i), name=ds.name(i))
         states.append(recovery.state)
-        if recovery.state == TRACKING:
+        if recovery.state == State.TRACKING:
             break
-    assert recovery.state == TRACKING, recovery.reason
+    assert recovery.state == State.TRACKING, recovery.reason
     meters, degrees = pose_error(ds.poses[i], est.T_map_lidar)
     assert meters < 0.05 and degrees < 0.5
     # the candidate's own scan is RELOCALISING; TRACKING only after a scan tracked from it passes the checks
-    assert states[-2] == RELOCALISING and len(states) >= 2
-    assert [(t.before, t.after) for t in recovery.transitions] == [(WAITING_FOR_POSE, RELOCALISING),
-                                                                   (RELOCALISING, TRACKING)]
+    assert states[-2] == State.RELOCALISING and len(states) >= 2
+    assert [(t.before, t.after) for t in recovery.transitions] == [(State.WAITING_FOR_POSE, State.RELOCALISING),
+                                                                   (State.RELOCALISING, State.TRACKING)]
 
 
 def test_kidnap_is_lost_relocalised_and_never_tracking_wrong(street):
@@ -80,14 +81,14 @@ def test_kidnap_is_lost_relocalised_and_never_tracking_wrong(street):
     stream = list(range(1, 17, 2)) + list(range(37, 17, -2))  # 36 m forward, then driving back from 72 m
     for k, i in enumerate(stream):
         est = recovery.step(ds.scan(i), name=ds.name(i), stamp=0.2 * k)
-        if recovery.state == TRACKING:
+        if recovery.state == State.TRACKING:
             meters, degrees = pose_error(ds.poses[i], est.T_map_lidar)
             assert meters < 1.0 and degrees < 5.0, f"scan {i} TRACKING {meters:.2f} m, {degrees:.1f} deg off"
     steps = [(t.before, t.after) for t in recovery.transitions]
-    assert steps[:4] == [(WAITING_FOR_POSE, TRACKING), (TRACKING, LOST), (LOST, RELOCALISING),
-                         (RELOCALISING, TRACKING)], recovery.transitions
+    assert steps[:4] == [(State.WAITING_FOR_POSE, State.TRACKING), (State.TRACKING, State.LOST),
+                         (State.LOST, State.RELOCALISING), (State.RELOCALISING, State.TRACKING)], recovery.transitions
     assert recovery.transitions[1].reason.startswith(("inlier fraction", "score"))
-    assert recovery.state == TRACKING
+    assert recovery.state == State.TRACKING
 
 
 @pytest.mark.parametrize("search", [False, True])
@@ -99,9 +100,9 @@ def test_a_rejected_candidate_stays_relocalising(street, search):
     while recovery._confirm == 0 and i < len(ds):
         recovery.step(ds.scan(i), name=ds.name(i))
         i += 2
-    assert recovery.state == RELOCALISING and recovery._confirm  # a candidate, not yet confirmed
+    assert recovery.state == State.RELOCALISING and recovery._confirm  # a candidate, not yet confirmed
     est = recovery.step(ds.scan(39), name=ds.name(39))  # the confirming scan is from far away: the checks fail
-    assert recovery.state == RELOCALISING and all(t.after != TRACKING for t in recovery.transitions)
+    assert recovery.state == State.RELOCALISING and all(t.after != State.TRACKING for t in recovery.transitions)
     if search:  # the search, started over on that scan, finds it at once: a new candidate, to be confirmed
         assert recovery.reason == "candidate from bnb, to be confirmed"
         assert pose_error(ds.poses[39], est.T_map_lidar)[0] < 0.1
@@ -129,14 +130,14 @@ def test_lost_for_one_scan_comes_back_and_an_initial_pose_ends_a_relocalisation(
     scan = ds.scan(3)
     clutter = rng.uniform(-30.0, 30.0, (2 * len(scan), 3))  # points where the map has nothing: inliers fall
     est = recovery.step(np.concatenate([scan, clutter]), name="3", stamp=0.2)
-    assert recovery.state == LOST and recovery.reason.startswith("inlier fraction")
+    assert recovery.state == State.LOST and recovery.reason.startswith("inlier fraction")
     assert pose_error(ds.poses[3], est.T_map_lidar)[0] < 0.2  # the pose itself is fine: the next scan passes
     recovery.step(ds.scan(5), name="5", stamp=0.4)
-    assert recovery.state == TRACKING
+    assert recovery.state == State.TRACKING
     recovery.relocalize(reason="asked")
-    assert recovery.state == RELOCALISING
+    assert recovery.state == State.RELOCALISING
     recovery.reset(ds.poses[7])
-    assert recovery.state == TRACKING and recovery.reason == "initial pose"
+    assert recovery.state == State.TRACKING and recovery.reason == "initial pose"
     assert [(t.before, t.after) for t in recovery.transitions] == [
-        (WAITING_FOR_POSE, TRACKING), (TRACKING, LOST), (LOST, TRACKING), (TRACKING, RELOCALISING),
-        (RELOCALISING, TRACKING)]
+        (State.WAITING_FOR_POSE, State.TRACKING), (State.TRACKING, State.LOST), (State.LOST, State.TRACKING),
+        (State.TRACKING, State.RELOCALISING), (State.RELOCALISING, State.TRACKING)]

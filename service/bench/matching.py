@@ -14,20 +14,20 @@ from fieldloc.matching.config import Config
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.field import LikelihoodField
 from fieldloc.matching.fieldcache import cache_path, generated_map_file
-from fieldloc.matching.localizer import Localizer
 from fieldloc.matching.matcher import ScanMatcher
 from fieldloc.matching.odometry import KissOdometry, uncorrected
 from fieldloc.matching.preprocess import clean_and_crop, voxel_points
-from fieldloc.matching.se3 import inverse, pose_error, pose_from_xyzrpy, se3_log, so3_log
+from fieldloc.matching.se3 import inverse, pose_error, pose_from_xyzrpy
 from fieldloc.service.bench.peers import make_peers
 from fieldloc.service.datasets.kitti import Dataset, dataset_map, open_dataset
 from fieldloc.service.datasets.simulate import simulated_arguments
+from fieldloc.service.evaluation.metrics import DIVERGED_M, SUCCESS_DEG, SUCCESS_M  # noqa: F401 (report.py's)
+from fieldloc.service.evaluation.metrics import nees, p1_scores, p2_scores, signed_error
+from fieldloc.service.evaluation.pipeline import Progress, Scan, offline_tracker, run, trajectory
 
 # the protocol's numbers (data README), not model parameters
 CROP = (1.5, 80.0)  # m
 MAP_VOXEL = 0.2  # m
-SUCCESS_M, SUCCESS_DEG = 0.25, 1.0
-DIVERGED_M = 1.0
 
 
 def perturbations(n_queries: int, seed: int = 0, hard: bool = False) -> list[np.ndarray]:
@@ -65,76 +65,6 @@ class _Method:
         return T
 
 
-def signed_error(T_gt: np.ndarray, T_est: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The estimate's signed error in the lidar frame of the ground truth: (R_gt^T (t_est - t_gt) in m, the rotation
-    vector of R_gt^T R_est in degrees, about the ground truth's lidar x, y, z)."""
-    R_gt = T_gt[:3, :3]
-    return R_gt.T @ (T_est[:3, 3] - T_gt[:3, 3]), np.degrees(so3_log(R_gt.T @ T_est[:3, :3]))
-
-
-def mean_signed_error(signed: list[tuple[np.ndarray, np.ndarray]]) -> tuple[list | None, list | None]:
-    """([x, y, z] m, [rx, ry, rz] deg): the mean of signed_error over some scans; (None, None) for none."""
-    if not signed:
-        return None, None
-    xyz = np.mean([s[0] for s in signed], axis=0)
-    rot = np.mean([s[1] for s in signed], axis=0)
-    return [float(v) for v in xyz], [float(v) for v in rot]
-
-
-def groundtruth_covariance(gt_sigma: tuple[float, float] | None) -> np.ndarray:
-    """The ground truth's noise (sigma_trans_m, sigma_rot_deg per axis, groundtruth.yaml) as a (6, 6) diagonal
-    covariance in the tangent order (rx, ry, rz, x, y, z); zeros when the poses are exact (None)."""
-    if gt_sigma is None:
-        return np.zeros((6, 6))
-    trans, rot_deg = gt_sigma
-    return np.diag([np.radians(rot_deg) ** 2] * 3 + [trans**2] * 3)
-
-
-def nees(T_est: np.ndarray, T_gt: np.ndarray, covariance: np.ndarray,
-         gt_sigma: tuple[float, float] | None = None) -> float:
-    """The 6-DoF NEES e^T (P + Q)^-1 e of e = Log(T_est^-1 T_gt) (right perturbation, (rx, ry, rz, x, y, z)), P the
-    estimate's covariance, Q the ground truth's noise (groundtruth_covariance; zero for exact poses)."""
-    e = se3_log(inverse(T_est) @ T_gt)
-    return float(e @ np.linalg.solve(covariance + groundtruth_covariance(gt_sigma), e))
-
-
-def _p1_scores(errors: dict[int, tuple[float, float]], ms: list[float], prep_ms: list[float],
-               signed: dict[int, tuple[np.ndarray, np.ndarray]]) -> dict:
-    """P1's figures. `mean_error_xyz_m` (and the extra `mean_error_rpy_deg`, rotation vector components in degrees)
-    is the mean signed_error over the successful scans only (within 0.25 m and 1 deg): failures are in `failed`;
-    None when none succeeded."""
-    ok = {i: e for i, e in errors.items() if e[0] <= SUCCESS_M and e[1] <= SUCCESS_DEG}
-    trans = [e[0] for e in ok.values()]
-    rot = [e[1] for e in ok.values()]
-    mean_xyz, mean_rot = mean_signed_error([signed[i] for i in ok])
-    return {"success_rate": len(ok) / max(len(errors), 1),
-            "median_trans_m": float(np.median(trans)) if trans else None,
-            "median_rot_deg": float(np.median(rot)) if rot else None,
-            "mean_error_xyz_m": mean_xyz, "mean_error_rpy_deg": mean_rot,
-            "median_ms": float(np.median(ms)), "p95_ms": float(np.percentile(ms, 95)),
-            "median_prep_ms": float(np.median(prep_ms)),
-            "failed": sorted(i for i in errors if i not in ok)}
-
-
-def _p2_scores(errors: dict[int, tuple[float, float]], ms: list[float], step_ms: list[float],
-               signed: dict[int, tuple[np.ndarray, np.ndarray]], nees_values: list[float] | None = None) -> dict:
-    """P2's figures. `mean_error_xyz_m` (and the extra `mean_error_rpy_deg`) is the mean signed_error over every
-    scored scan; `nees_mean` and `nees_median` (of `nees`, ground-truth noise included) only for a method that gives
-    a covariance."""
-    trans = np.array([e[0] for e in errors.values()])
-    rot = np.array([e[1] for e in errors.values()])
-    mean_xyz, mean_rot = mean_signed_error(list(signed.values()))
-    out = {"ate_rmse_m": float(np.sqrt(np.mean(trans**2))), "max_err_m": float(trans.max()),
-           "mean_rot_deg": float(rot.mean()), "diverged": bool(trans.max() > DIVERGED_M),
-           "scans_over_1m": int((trans > DIVERGED_M).sum()),
-           "mean_error_xyz_m": mean_xyz, "mean_error_rpy_deg": mean_rot,
-           "median_ms": float(np.median(ms)), "median_step_ms": float(np.median(step_ms))}
-    if nees_values:
-        out["nees_mean"] = float(np.mean(nees_values))
-        out["nees_median"] = float(np.median(nees_values))
-    return out
-
-
 def bench_map(ds: Dataset, progress: bool) -> tuple[np.ndarray, float, Path]:
     """The protocol's map (even scans, 1.5-80 m, 0.2 m voxels), built fresh and saved in the cache folder."""
     t0 = time.perf_counter()
@@ -153,14 +83,26 @@ def _fieldloc_method(name: str, field_: LikelihoodField, config: Config) -> _Met
 
 
 def _run_p1(m: _Method, ds: Dataset, queries: list[int], cropped: dict, starts: dict, progress: bool) -> dict:
-    """P1 (or --hard: the starts say which) of one method: its figures (`_p1_scores`)."""
+    """P1 (or --hard: the starts say which) of one method: its figures (`p1_scores`)."""
     errors, signed = {}, {}
     for i in tqdm(queries, desc=f"P1 {m.name}", disable=not progress):
         T = m.run(cropped[i], ds.poses[i] @ starts[i])
         if i not in ds.unscored:
             errors[i] = pose_error(ds.poses[i], T)
             signed[i] = signed_error(ds.poses[i], T)
-    return _p1_scores(errors, m.ms, m.prep_ms, signed)
+    return p1_scores(errors, m.ms, m.prep_ms, signed)
+
+
+def _bench_field(map_points: np.ndarray, map_path: Path, config: Config) -> tuple[LikelihoodField, float, float]:
+    """(the field, its build s, its load s): built fresh, saved beside the map's cache file, loaded back."""
+    t0 = time.perf_counter()
+    field_ = LikelihoodField.build(map_points, config.field)
+    field_s = time.perf_counter() - t0
+    field_path = cache_path(map_path)
+    field_.save(field_path)
+    t0 = time.perf_counter()
+    field_ = LikelihoodField.load(field_path)
+    return field_, field_s, time.perf_counter() - t0
 
 
 def run_bench(dataset: str | Path, config: Config, hard: bool = False, limit: int | None = None, seed: int = 0,
@@ -172,13 +114,11 @@ def run_bench(dataset: str | Path, config: Config, hard: bool = False, limit: in
     `groundtruth_sigma` {"trans_m", "rot_deg"} (the dataset's groundtruth.yaml, added
     to fieldloc's covariance for P2's NEES) or None for exact poses; in `p1` and `p2`, `mean_error_rpy_deg`
     beside `mean_error_xyz_m` (the rotation vector of R_gt^T R_est in degrees); `p2.scans_over_1m`,
-    `p2.nees_median`; `simulated`, the arguments of the `fieldloc simulate` that wrote the dataset (or None).
-    `variants` {name: config} are fieldloc with other models (learned, angle-dependent): run like fieldloc, on a
-    field of their own when their field config differs, into a top-level `variants` object of the methods' shape."""
-    def with_threads(c: Config) -> Config:
-        return c.model_copy(update={"matcher": c.matcher.model_copy(update={"threads": threads})})
-
-    config = with_threads(config)
+    `p2.nees_median`, fieldloc's `p2.scans_without_pose`; `simulated`, the arguments of the `fieldloc simulate`
+    that wrote the dataset (or None). `variants` {name: config} are fieldloc with other models (learned,
+    angle-dependent): run like fieldloc, on a field of their own when their field config differs, into a top-level
+    `variants` object of the methods' shape."""
+    config = _with_threads(config, threads)
     ds = open_dataset(dataset)
     if ds.poses is None:
         raise FieldlocError("POSES_MISSING", f"{ds.root}: bench needs poses.txt (ground truth)")
@@ -191,15 +131,7 @@ def run_bench(dataset: str | Path, config: Config, hard: bool = False, limit: in
 
     gt_sigma = getattr(ds, "gt_sigma", None)  # a bag has no groundtruth.yaml: exact poses
     map_points, map_s, map_path = bench_map(ds, progress)
-    t0 = time.perf_counter()
-    field_ = LikelihoodField.build(map_points, config.field)
-    field_s = time.perf_counter() - t0
-    field_path = cache_path(map_path)
-    field_.save(field_path)
-    t0 = time.perf_counter()
-    field_ = LikelihoodField.load(field_path)
-    load_s = time.perf_counter() - t0
-
+    field_, field_s, load_s = _bench_field(map_points, map_path, config)
     methods = [_fieldloc_method("fieldloc", field_, config)]
     peers, skipped = make_peers(peer_names, threads)
     for peer in peers:
@@ -217,36 +149,60 @@ def run_bench(dataset: str | Path, config: Config, hard: bool = False, limit: in
     for m in methods:
         result["methods"][m.name] = {"p1": _run_p1(m, ds, queries, cropped, starts, progress)}
     if not hard:
-        _run_p2(ds, queries, cropped, field_, config, methods if peer_p2 else methods[:1], result, progress, gt_sigma)
+        _run_p2(ds, queries, cropped, (field_, map_points), config, methods if peer_p2 else methods[:1], result,
+                progress, gt_sigma)
     if variants:
-        result["variants"] = {}
-    for name, variant in (variants or {}).items():
-        variant = with_threads(variant)
-        vfield = field_ if variant.field == config.field else LikelihoodField.build(map_points, variant.field)
-        entry = {"p1": _run_p1(_fieldloc_method(name, vfield, variant), ds, queries, cropped, starts, progress)}
-        if not hard:
-            entry["p2"] = _p2_fieldloc(ds, queries, cropped, vfield, variant, progress, gt_sigma, name)
-        result["variants"][name] = entry
+        result["variants"] = _run_variants(variants, threads, ds, queries, cropped, starts, (field_, map_points),
+                                           config, hard, progress, gt_sigma)
     return result
 
 
-def _p2_fieldloc(ds, queries, cropped, field_, config, progress, gt_sigma, name="fieldloc") -> dict:
-    """P2 of fieldloc's Localizer (its own KISS-ICP seed) with `config`: its figures (`_p2_scores`)."""
+def _with_threads(config: Config, threads: int) -> Config:
+    """`config` with the matcher on `threads` threads."""
+    return config.model_copy(update={"matcher": config.matcher.model_copy(update={"threads": threads})})
+
+
+def _run_variants(variants: dict[str, Config], threads: int, ds, queries, cropped, starts, field_map, config,
+                  hard, progress, gt_sigma) -> dict:
+    """Each variant's P1 (and P2 unless `hard`), on the bench's field when its field config is the bench's."""
+    field_, map_points = field_map
+    out = {}
+    for name, variant in variants.items():
+        variant = _with_threads(variant, threads)
+        vfield = field_ if variant.field == config.field else LikelihoodField.build(map_points, variant.field)
+        entry = {"p1": _run_p1(_fieldloc_method(name, vfield, variant), ds, queries, cropped, starts, progress)}
+        if not hard:
+            entry["p2"] = _p2_fieldloc(ds, queries, cropped, (vfield, map_points), variant, progress, gt_sigma, name)
+        out[name] = entry
+    return out
+
+
+def _p2_fieldloc(ds, queries, cropped, field_map, config, progress, gt_sigma, name="fieldloc") -> dict:
+    """P2 of fieldloc's tracker as the service runs it (its own KISS-ICP seed, the recovery state machine
+    relocalising on the map's ground) with `config`: its figures (`p2_scores`), and `scans_without_pose` (scans
+    relocalising without a candidate, scored at the pose held before them)."""
+    field_, map_points = field_map
+    T0 = ds.poses[queries[0]]
+    tracker = offline_tracker(field_, map_points, config)
+    tracker.reset(T0)
+    steps = run(tracker, (Scan(i, cropped[i], ds.name(i)) for i in queries),
+                [Progress(len(queries), f"P2 {name}", disable=not progress)])
     errors, signed, ms, step_ms, nees_values = {}, {}, [], [], []
-    localizer = Localizer(field_, config)
-    localizer.reset(ds.poses[queries[0]])
-    for i in tqdm(queries, desc=f"P2 {name}", disable=not progress):
-        est = localizer.step(cropped[i], name=ds.name(i))
-        ms.append(est.match_ms)
-        step_ms.append(est.step_ms)
+    for step, T in zip(steps, trajectory(steps, T0)):
+        i, est = step.scan.index, step.estimate
+        if est is not None:
+            ms.append(est.match_ms)
+            step_ms.append(est.step_ms)
         if i not in ds.unscored:
-            errors[i] = pose_error(ds.poses[i], est.T_map_lidar)
-            signed[i] = signed_error(ds.poses[i], est.T_map_lidar)
-            nees_values.append(nees(est.T_map_lidar, ds.poses[i], est.match.covariance, gt_sigma))
-    return _p2_scores(errors, ms, step_ms, signed, nees_values)
+            errors[i] = pose_error(ds.poses[i], T)
+            signed[i] = signed_error(ds.poses[i], T)
+            if est is not None:
+                nees_values.append(nees(T, ds.poses[i], est.match.covariance, gt_sigma))
+    return p2_scores(errors, ms, step_ms, signed, nees_values) | {
+        "scans_without_pose": sum(s.estimate is None for s in steps)}
 
 
-def _run_p2(ds, queries, cropped, field_, config, methods, result, progress, gt_sigma=None) -> None:
+def _run_p2(ds, queries, cropped, field_map, config, methods, result, progress, gt_sigma=None) -> None:
     """P2: track the odd scans from the ground truth of the first, seeded by KISS-ICP odometry; fieldloc's NEES with
     the ground truth's noise `gt_sigma` (sigma_trans_m, sigma_rot_deg) added to its covariance."""
     odometry = KissOdometry(uncorrected(config.odometry))  # the peers' seed: KISS-ICP converged, as it runs alone
@@ -257,7 +213,7 @@ def _run_p2(ds, queries, cropped, field_, config, methods, result, progress, gt_
         odom_ms.append((time.perf_counter() - t0) * 1e3)
     for m in methods:
         if m.name == "fieldloc":
-            result["methods"][m.name]["p2"] = _p2_fieldloc(ds, queries, cropped, field_, config, progress, gt_sigma)
+            result["methods"][m.name]["p2"] = _p2_fieldloc(ds, queries, cropped, field_map, config, progress, gt_sigma)
             continue
         errors, signed, ms, step_ms = {}, {}, [], []
         T = ds.poses[queries[0]]
@@ -269,7 +225,7 @@ def _run_p2(ds, queries, cropped, field_, config, methods, result, progress, gt_
             if i not in ds.unscored:
                 errors[i] = pose_error(ds.poses[i], T)
                 signed[i] = signed_error(ds.poses[i], T)
-        result["methods"][m.name]["p2"] = _p2_scores(errors, ms, step_ms, signed)
+        result["methods"][m.name]["p2"] = p2_scores(errors, ms, step_ms, signed)
 
 
 def format_table(result: dict) -> str:

@@ -13,19 +13,17 @@ from fieldloc.matching.config import Config
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.field import LikelihoodField
 from fieldloc.matching.ground import GroundMap
-from fieldloc.matching.localizer import Localizer, TRACKING
+from fieldloc.landmarks.fused import make_tracker
 from fieldloc.matching.matcher import ScanMatcher
 from fieldloc.matching.preprocess import clean_and_crop
-from fieldloc.matching.recovery import Recovery
-from fieldloc.matching.relocalizer import Relocalizer
 from fieldloc.matching.search import bound_grids, global_search
-from fieldloc.matching.se3 import pose_error
+from fieldloc.matching.states import State
 from fieldloc.service.bench.matching import CROP, bench_map
 from fieldloc.service.datasets.kitti import open_dataset
 from fieldloc.service.datasets.simulate import simulated_arguments
+from fieldloc.service.evaluation.metrics import GLOBAL_SUCCESS_DEG, GLOBAL_SUCCESS_M, within, wrong
+from fieldloc.service.evaluation.pipeline import Progress, Scan, run
 
-SUCCESS_M, SUCCESS_DEG = 0.5, 2.0  # SPEC: a global localisation succeeds within these
-WRONG_M, WRONG_DEG = 1.0, 5.0  # SPEC: a TRACKING pose farther off than these is false tracking
 KIDNAP_M = 100.0  # m, the kidnap's jump (the issue: 50-200 m)
 MCL_MAX_SCANS = 40  # an MCL start not confirmed within this many scans has failed
 
@@ -52,15 +50,7 @@ def kidnap_stream(positions: np.ndarray) -> tuple[list[int], list[int]]:
 
 
 def _success(T_gt: np.ndarray, T: np.ndarray | None) -> bool:
-    if T is None:
-        return False
-    m, deg = pose_error(T_gt, T)
-    return m < SUCCESS_M and deg < SUCCESS_DEG
-
-
-def _wrong(T_gt: np.ndarray, T: np.ndarray) -> bool:
-    m, deg = pose_error(T_gt, T)
-    return m > WRONG_M or deg > WRONG_DEG
+    return within(T_gt, T, GLOBAL_SUCCESS_M, GLOBAL_SUCCESS_DEG)
 
 
 def run_mcl(ds, odd: list[int], scans: dict, field_: LikelihoodField, ground: GroundMap, config: Config,
@@ -71,15 +61,13 @@ def run_mcl(ds, odd: list[int], scans: dict, field_: LikelihoodField, ground: Gr
     config = config.model_copy(update={"recovery": config.recovery.model_copy(update={"search": False})})
     outcomes, counts, per_start = [], [], []
     for s in tqdm(starts, desc="MCL", disable=not progress):
-        recovery = Recovery(Localizer(field_, config), Relocalizer(field_, ground, config), config)
         first = odd.index(s)
+        stream = (Scan(i, scans[i], ds.name(i)) for i in (odd[(first + k) % len(odd)] for k in range(MCL_MAX_SCANS)))
+        steps = run(make_tracker(field_, config, ground), stream, until=lambda step: step.state == State.TRACKING)
+        last = steps[-1]
         done = None
-        for k in range(MCL_MAX_SCANS):
-            i = odd[(first + k) % len(odd)]
-            est = recovery.step(scans[i], name=ds.name(i))
-            if recovery.state == TRACKING:
-                done = (k + 1, _success(ds.poses[i], est.T_map_lidar))
-                break
+        if last.state == State.TRACKING:
+            done = (len(steps), _success(ds.poses[last.scan.index], last.estimate.T_map_lidar))
         outcomes.append(done is not None and done[1])
         if done is not None:
             counts.append(done[0])
@@ -91,25 +79,22 @@ def run_mcl(ds, odd: list[int], scans: dict, field_: LikelihoodField, ground: Gr
 def run_kidnap(ds, odd: list[int], scans: dict, field_: LikelihoodField, ground: GroundMap, config: Config,
                stream: list[int], kidnaps: list[int], progress: bool) -> dict:
     """Track the kidnap stream from the ground truth of its first scan: per kidnap the scans and seconds until the
-    state is TRACKING again within SUCCESS_M / SUCCESS_DEG, and every TRACKING pose farther off than WRONG_M /
-    WRONG_DEG over the whole stream (false tracking); `stream` and `kidnaps` from `kidnap_stream`."""
-    recovery = Recovery(Localizer(field_, config), Relocalizer(field_, ground, config), config)
-    recovery.reset(ds.poses[odd[stream[0]]])
+    state is TRACKING again within GLOBAL_SUCCESS_M / GLOBAL_SUCCESS_DEG, and every TRACKING pose farther off than
+    WRONG_M / WRONG_DEG over the whole stream (false tracking); `stream` and `kidnaps` from `kidnap_stream`."""
+    tracker = make_tracker(field_, config, ground)
+    tracker.reset(ds.poses[odd[stream[0]]])
     gap = float(np.median(np.diff(ds.times[odd]))) if ds.times is not None else 0.1
-    states, right, seconds, false_tracking = [], [], [], 0
-    for k, p in enumerate(tqdm(stream, desc="kidnap", disable=not progress)):
-        i = odd[p]
-        t0 = time.perf_counter()
-        est = recovery.step(scans[i], name=ds.name(i), stamp=k * gap)
-        seconds.append(time.perf_counter() - t0)
-        states.append(recovery.state)
-        right.append(est is not None and _success(ds.poses[i], est.T_map_lidar))
-        if recovery.state == TRACKING and est is not None and _wrong(ds.poses[i], est.T_map_lidar):
-            false_tracking += 1
+    steps = run(tracker, (Scan(odd[p], scans[odd[p]], ds.name(odd[p]), k * gap) for k, p in enumerate(stream)),
+                [Progress(len(stream), "kidnap", disable=not progress)])
+    states = [s.state for s in steps]
+    seconds = [s.seconds for s in steps]
+    right = [s.estimate is not None and _success(ds.poses[s.scan.index], s.estimate.T_map_lidar) for s in steps]
+    false_tracking = sum(s.state == State.TRACKING and s.estimate is not None
+                         and wrong(ds.poses[s.scan.index], s.estimate.T_map_lidar) for s in steps)
     recover_scans, recover_s = [], []
     for j, start in enumerate(kidnaps):
         end = kidnaps[j + 1] if j + 1 < len(kidnaps) else len(stream)
-        back = [k for k in range(start, end) if states[k] == TRACKING and right[k]]
+        back = [k for k in range(start, end) if states[k] == State.TRACKING and right[k]]
         if back:
             recover_scans.append(back[0] - start + 1)
             recover_s.append(float(sum(seconds[start:back[0] + 1])))
@@ -117,12 +102,12 @@ def run_kidnap(ds, odd: list[int], scans: dict, field_: LikelihoodField, ground:
             "median_scans_to_recover": float(np.median(recover_scans)) if recover_scans else None,
             "median_s_to_recover": float(np.median(recover_s)) if recover_s else None,
             "scans_to_recover": recover_scans, "false_tracking": false_tracking,
-            "transitions": [[t.before, t.after, t.reason] for t in recovery.transitions]}
+            "transitions": [[t.before, t.after, t.reason] for t in tracker.transitions]}
 
 
 def run_bnb(ds, scans: dict, field_: LikelihoodField, ground: GroundMap, config: Config, starts: list[int],
             progress: bool) -> dict:
-    """The branch-and-bound search on each start's scan alone: accepted within SUCCESS_M / SUCCESS_DEG, seconds a
+    """The branch-and-bound search on each start's scan alone: accepted within GLOBAL_SUCCESS_M / GLOBAL_SUCCESS_DEG, seconds a
     search (the bound grids, built once for the map, apart: `bounds_s`)."""
     matcher = ScanMatcher(field_, config.matcher, config.model)
     t0 = time.perf_counter()

@@ -135,12 +135,7 @@ def calibrate_sensor(dataset: Path, map_file: Path, config: Config, by_angle: bo
     endpoint_fit = learn_endpoint_parameters(train.d, trunc, z_max, endpoint_default["z_hit"] /
                                              (endpoint_default["z_hit"] + endpoint_default["z_rand"]), grid.sigma_hit)
 
-    def beam_score(s: SensorSamples):
-        return lambda mask, p: beam_mean_log_likelihood(s.r[mask], s.z_star[mask], p, max_range)
-
-    def endpoint_score(s: SensorSamples):
-        return lambda mask, p: endpoint_mean_log_likelihood(s.d[mask], p, trunc, z_max)
-
+    beam_score, endpoint_score = _beam_scorer(test, max_range), _endpoint_scorer(test, trunc, z_max)
     everything = np.ones(len(test.r), dtype=bool)  # the evaluation's samples
     report = {"dataset": str(ds.root), "map": str(map_file), "learn_scans": learn, "evaluate_scans": evaluate,
               "beams_per_scan": beams, "learn_beams": len(train.r), "evaluate_beams": len(test.r),
@@ -148,11 +143,11 @@ def calibrate_sensor(dataset: Path, map_file: Path, config: Config, by_angle: bo
               "median_abs_range_residual_m": float(np.median(np.abs(test.r - test.z_star))),
               "saturated_fraction": float(np.mean(test.d >= trunc)),
               "beam": {"default": beam_default, "learned": beam_fit,
-                       "log_likelihood": {"default": beam_score(test)(everything, beam_default),
-                                          "learned": beam_score(test)(everything, beam_fit)}},
+                       "log_likelihood": {"default": beam_score(everything, beam_default),
+                                          "learned": beam_score(everything, beam_fit)}},
               "endpoint": {"default": endpoint_default, "learned": endpoint_fit,
-                           "log_likelihood": {"default": endpoint_score(test)(everything, endpoint_default),
-                                              "learned": endpoint_score(test)(everything, endpoint_fit)}}}
+                           "log_likelihood": {"default": endpoint_score(everything, endpoint_default),
+                                              "learned": endpoint_score(everything, endpoint_fit)}}}
     z_hit, z_rand = endpoint_config_weights(endpoint_fit)
     levels = [lv.model_dump() for lv in config.field.levels]
     levels[-1]["sigma_hit"] = endpoint_fit["sigma_hit"]
@@ -161,24 +156,45 @@ def calibrate_sensor(dataset: Path, map_file: Path, config: Config, by_angle: bo
     everything = np.ones(len(train.r), dtype=bool)
     plots = [("beam", "all angles", everything, beam_fit), ("endpoint", "all angles", everything, endpoint_fit)]
     if by_angle:
-        edges = angle_bin_edges(train.angle, min_samples, say)
-        k = bin_index(train.angle, edges)
-        beam_bins = [(edges[j], edges[j + 1], learn_intrinsic_parameters(
-            train.r[k == j], train.z_star[k == j], max_range, **{n: beam_fit[n] for n in BEAM_KEYS}))
-            for j in range(len(edges) - 1)]
-        endpoint_bins = [(edges[j], edges[j + 1], learn_endpoint_parameters(
-            train.d[k == j], trunc, z_max, endpoint_fit["z_hit"], endpoint_fit["sigma_hit"]))
-            for j in range(len(edges) - 1)]
-        for name, bins, score, fit in (("beam", beam_bins, beam_score, beam_fit),
-                                       ("endpoint", endpoint_bins, endpoint_score, endpoint_fit)):
-            report[name]["by_angle"] = [{"from_deg": lo, "to_deg": hi, "samples": int(np.count_nonzero(k == j)),
-                                         **f} for j, (lo, hi, f) in enumerate(bins)]
-            report[name]["log_likelihood"]["by_angle"] = _by_angle_log_likelihood(test.angle, bins, fit, score(test))
-            plots += [(name, f"{lo:g}-{hi:g} deg", k == j, f) for j, (lo, hi, f) in enumerate(bins)]
-        overrides["beam"]["by_angle"] = [{"up_to_deg": hi, **{n: f[n] for n in BEAM_KEYS}} for _, hi, f in beam_bins]
-        overrides["model"]["by_angle"] = [{"up_to_deg": hi, "sigma_hit": f["sigma_hit"],
-                                           **dict(zip(("z_hit", "z_rand"), endpoint_config_weights(f)))}
-                                          for _, hi, f in endpoint_bins]
+        plots += _fit_by_angle(train, test, beam_fit, endpoint_fit, report, overrides, (max_range, trunc, z_max),
+                               min_samples, say)
     Config.model_validate(overrides)  # what is written must load
     report["grid"] = {"truncation_m": trunc, "z_max_m": z_max, "max_range_m": max_range}
     return overrides, report, (plots, train)
+
+
+def _beam_scorer(s: SensorSamples, max_range: float):
+    """score(mask, parameters): the beam model's mean log-likelihood per beam over the samples `mask` of s."""
+    return lambda mask, p: beam_mean_log_likelihood(s.r[mask], s.z_star[mask], p, max_range)
+
+
+def _endpoint_scorer(s: SensorSamples, trunc: float, z_max: float):
+    """score(mask, parameters): the endpoint model's mean log-likelihood per beam over the samples `mask` of s."""
+    return lambda mask, p: endpoint_mean_log_likelihood(s.d[mask], p, trunc, z_max)
+
+
+def _fit_by_angle(train: SensorSamples, test: SensorSamples, beam_fit: dict, endpoint_fit: dict, report: dict,
+                  overrides: dict, limits: tuple[float, float, float], min_samples: int, say) -> list:
+    """Both models fitted per angle-of-incidence bin (from the overall fits), into `report` (fits, scores on
+    `test`) and `overrides` (the by_angle config); returns their plots. `limits`: (max_range, truncation, z_max)."""
+    max_range, trunc, z_max = limits
+    edges = angle_bin_edges(train.angle, min_samples, say)
+    k = bin_index(train.angle, edges)
+    beam_bins = [(edges[j], edges[j + 1], learn_intrinsic_parameters(
+        train.r[k == j], train.z_star[k == j], max_range, **{n: beam_fit[n] for n in BEAM_KEYS}))
+        for j in range(len(edges) - 1)]
+    endpoint_bins = [(edges[j], edges[j + 1], learn_endpoint_parameters(
+        train.d[k == j], trunc, z_max, endpoint_fit["z_hit"], endpoint_fit["sigma_hit"]))
+        for j in range(len(edges) - 1)]
+    plots = []
+    for name, bins, score, fit in (("beam", beam_bins, _beam_scorer(test, max_range), beam_fit),
+                                   ("endpoint", endpoint_bins, _endpoint_scorer(test, trunc, z_max), endpoint_fit)):
+        report[name]["by_angle"] = [{"from_deg": lo, "to_deg": hi, "samples": int(np.count_nonzero(k == j)),
+                                     **f} for j, (lo, hi, f) in enumerate(bins)]
+        report[name]["log_likelihood"]["by_angle"] = _by_angle_log_likelihood(test.angle, bins, fit, score)
+        plots += [(name, f"{lo:g}-{hi:g} deg", k == j, f) for j, (lo, hi, f) in enumerate(bins)]
+    overrides["beam"]["by_angle"] = [{"up_to_deg": hi, **{n: f[n] for n in BEAM_KEYS}} for _, hi, f in beam_bins]
+    overrides["model"]["by_angle"] = [{"up_to_deg": hi, "sigma_hit": f["sigma_hit"],
+                                       **dict(zip(("z_hit", "z_rand"), endpoint_config_weights(f)))}
+                                      for _, hi, f in endpoint_bins]
+    return plots

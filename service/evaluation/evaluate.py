@@ -22,42 +22,15 @@ from tqdm import tqdm
 from fieldloc.matching.atomic import atomic_write_text
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.odometry import threads_per_worker
-from fieldloc.service.bench.matching import DIVERGED_M, SUCCESS_DEG, SUCCESS_M
+from fieldloc.service.evaluation.metrics import DIVERGED_M, evo_scores
+from fieldloc.service.evaluation.pipeline import Progress, View, dataset_scans, offline_tracker, trajectory
+from fieldloc.service.evaluation.pipeline import run as pipeline_run
+from fieldloc.service.evaluation.selection import initial_pose, select_scans
 from fieldloc.service.evaluation.spec import RunSpec
 
-RPE_DELTA_M = 100.0
 REPORT_KEYS = ("ape_trans_rmse_m", "ape_rot_mean_deg", "rpe_trans_pct", "diverged", "median_ms", "p95_ms")
 TABLE_KEYS = REPORT_KEYS + ("success_rate", "scans_over_1m")  # report.md and metrics.json; report.json as SPEC
 PROGRESS_TOPIC = "fieldloc-eval-progress"
-
-
-def score(truth: list[np.ndarray], estimate: list[np.ndarray]) -> dict:
-    """evo's APE (translation RMSE m, rotation mean deg) and RPE (translation over all pairs 100 m apart, RMSE
-    / 100 m in %, None when the path is shorter) of paired poses, the success rate (share of poses within bench's
-    P1 bounds, 0.25 m and 1 deg); per-pose translation errors for plots."""
-    from evo.core import filters, metrics
-    from evo.core.trajectory import PosePath3D
-
-    ref, est = PosePath3D(poses_se3=list(truth)), PosePath3D(poses_se3=list(estimate))
-    ape_t = metrics.APE(metrics.PoseRelation.translation_part)
-    ape_t.process_data((ref, est))
-    ape_r = metrics.APE(metrics.PoseRelation.rotation_angle_deg)
-    ape_r.process_data((ref, est))
-    rpe = None
-    try:
-        r = metrics.RPE(metrics.PoseRelation.translation_part, delta=RPE_DELTA_M, delta_unit=metrics.Unit.meters,
-                        all_pairs=True)
-        r.process_data((ref, est))
-        rpe = float(r.get_statistic(metrics.StatisticsType.rmse)) / RPE_DELTA_M * 100.0
-    except (metrics.MetricsException, filters.FilterException):  # no pair 100 m apart
-        pass
-    errors = np.asarray(ape_t.error, dtype=float)
-    success = (errors <= SUCCESS_M) & (np.asarray(ape_r.error, dtype=float) <= SUCCESS_DEG)
-    return {"ape_trans_rmse_m": float(ape_t.get_statistic(metrics.StatisticsType.rmse)),
-            "ape_rot_mean_deg": float(ape_r.get_statistic(metrics.StatisticsType.mean)),
-            "rpe_trans_pct": rpe, "diverged": bool(errors.max() > DIVERGED_M),
-            "scans_over_1m": int((errors > DIVERGED_M).sum()), "success_rate": float(success.mean()),
-            "max_err_m": float(errors.max())}, errors
 
 
 def _map_file(run: RunSpec, cfg, ds) -> Path:
@@ -133,65 +106,37 @@ def plot_eval_run(folder: Path, name: str, map_points: np.ndarray, truth_xyz: np
 
 def execute_run(run: RunSpec, out_dir: str, position: int = 1, threads: int = 0,
                 progress: Callable[[str, int, int], None] | None = None, record: bool = False) -> dict:
-    """Run one spec entry and write OUT/<name>/: trajectory.txt (KITTI), config.yaml, the plots, with `record`
-    run.rrd (the view's Rerun recording of the run: needs the view extra) and, last, metrics.json. `threads` > 0
-    caps KISS-ICP's threads where the run's config leaves them at 0 (all cores);
+    """Run one spec entry through the offline pipeline and write OUT/<name>/: trajectory.txt (KITTI), config.yaml,
+    the plots, with `record` run.rrd (the view's Rerun recording of the run: needs the view extra) and, last,
+    metrics.json. `threads` > 0 caps KISS-ICP's threads where the run's config leaves them at 0 (all cores);
     `progress(name, done, total)` replaces the tqdm bar at `position`. Returns the report row; an error is a
     failed row, never an exception."""
-    from fieldloc.landmarks.fused import make_localizer
     from fieldloc.matching.config import Config, config_to_yaml, with_odometry_threads
-    from fieldloc.matching.fieldcache import load_field
-    from fieldloc.matching.maps import load_map
-    from fieldloc.matching.se3 import pose_from_xyzrpy
     from fieldloc.service.datasets.kitti import open_dataset, write_kitti_poses
 
     folder = Path(out_dir) / run.name
     t_start = time.perf_counter()
     try:
-        cfg = Config.model_validate(run.config)
-        cfg = with_odometry_threads(cfg, threads)
+        cfg = with_odometry_threads(Config.model_validate(run.config), threads)
         atomic_write_text(folder / "config.yaml", config_to_yaml(cfg))
         ds = open_dataset(run.dataset, run.topic, run.groundtruth)
-        selected = list(range(run.offset, len(ds), run.every))
-        if not selected:
-            raise FieldlocError("DATASET_EMPTY", f"{ds.root}: no scans selected (offset {run.offset}, "
-                                                 f"every {run.every})")
+        selected = select_scans(ds, run.every, run.offset)
         if ds.poses is None:
             raise FieldlocError("POSES_MISSING", f"{ds.root}: eval needs ground truth (poses.txt, a bag's "
                                                   "groundtruth)")
-        if run.initial_pose is not None:
-            x, y, z, roll, pitch, yaw = run.initial_pose
-            T0 = pose_from_xyzrpy(x, y, z, *np.radians([roll, pitch, yaw]))
-        else:
-            T0 = ds.poses[selected[0]]
+        T0 = initial_pose(ds, selected, run.initial_pose)
         map_path = _map_file(run, cfg, ds)
-        field, _ = load_field(map_path, cfg.field)
-        localizer = make_localizer(field, cfg)
-        localizer.reset(T0)
-        recording = _recording(folder, run.name, load_map(map_path)) if record else None
-        poses, step_ms = [], []
-        for k, i in enumerate(tqdm(selected, desc=run.name, position=position, leave=False,
-                                   disable=progress is not None)):
-            points = ds.scan(i)
-            est = localizer.step(points, name=ds.name(i), stamp=ds.stamp(i), times=ds.scan_times(i))
-            poses.append(est.T_map_lidar)
-            step_ms.append(est.step_ms)
-            if recording is not None:
-                from fieldloc.service.view.recording import log_estimate
-
-                log_estimate(recording, run.name, ds.stamp(i) if ds.stamp(i) is not None else float(k), est, points)
-            if progress is not None:
-                progress(run.name, k + 1, len(selected))
-        if recording is not None:
-            recording.close()
+        map_points, steps = _track_run(run, cfg, ds, selected, T0, map_path, position, progress, record, folder)
+        poses = trajectory(steps, T0)
         write_kitti_poses(folder / "trajectory.txt", poses)
+        step_ms = [s.estimate.step_ms if s.estimate is not None else s.seconds * 1e3 for s in steps]
         scored = [k for k, i in enumerate(selected) if i not in ds.unscored]
         if not scored:
             raise FieldlocError("EVAL_EMPTY", f"{ds.root}: no scored scans among those localised")
-        metrics, errors = score([ds.poses[selected[k]] for k in scored], [poses[k] for k in scored])
-        metrics.update(median_ms=float(np.median(step_ms)), p95_ms=float(np.percentile(step_ms, 95)))
-        points = load_map(map_path)
-        plot_eval_run(folder, run.name, points, np.array([ds.poses[i][:3, 3] for i in selected]),
+        metrics, errors = evo_scores([ds.poses[selected[k]] for k in scored], [poses[k] for k in scored])
+        metrics.update(median_ms=float(np.median(step_ms)), p95_ms=float(np.percentile(step_ms, 95)),
+                       scans_without_pose=sum(s.estimate is None for s in steps))
+        plot_eval_run(folder, run.name, map_points, np.array([ds.poses[i][:3, 3] for i in selected]),
                       np.array([T[:3, 3] for T in poses]), [selected[k] for k in scored], errors, step_ms)
         row = {"name": run.name, "status": "ok", "error": None, **{k: metrics[k] for k in TABLE_KEYS}}
         detail = {**row, **metrics, "dataset": str(ds.root), "map": str(map_path), "scans": len(selected),
@@ -202,6 +147,29 @@ def execute_run(run: RunSpec, out_dir: str, position: int = 1, threads: int = 0,
         error = str(e) if isinstance(e, FieldlocError) else f"{type(e).__name__}: {e}"
         atomic_write_text(folder / "error.txt", error + "\n" + traceback.format_exc())
         return _failed(run.name, error)
+
+
+def _track_run(run: RunSpec, cfg, ds, selected: list[int], T0: np.ndarray, map_path: Path, position: int,
+               progress: Callable[[str, int, int], None] | None, record: bool, folder: Path) -> tuple[np.ndarray, list]:
+    """(the map's points, the pipeline's steps): the run's scans tracked from T0 by the service's tracker, with
+    its progress and, with `record`, its recording."""
+    from fieldloc.matching.fieldcache import load_field
+    from fieldloc.matching.maps import load_map
+
+    field, _ = load_field(map_path, cfg.field)
+    map_points = load_map(map_path)
+    tracker = offline_tracker(field, map_points, cfg)
+    tracker.reset(T0)
+    report = None if progress is None else (lambda done, total: progress(run.name, done, total))
+    observers = [Progress(len(selected), run.name, report, position=position, leave=False)]
+    recording = _recording(folder, run.name, map_points) if record else None
+    if recording is not None:
+        observers.append(View(recording, run.name))
+    try:
+        return map_points, pipeline_run(tracker, dataset_scans(ds, selected), observers)
+    finally:
+        if recording is not None:
+            recording.close()
 
 
 def _recording(folder: Path, name: str, map_points: np.ndarray):

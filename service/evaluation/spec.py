@@ -14,6 +14,7 @@ from fieldloc.matching.config import Config
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.service.datasets.bags import is_bag
 from fieldloc.service.datasets.kitti import is_dataset
+from fieldloc.service.evaluation.selection import parse_initial_pose
 
 RUN_KEYS = {"name", "dataset", "topic", "groundtruth", "map", "config", "localize", "initial_pose"}
 MAP_KEYS = {"file", "every", "offset"}
@@ -118,66 +119,89 @@ def load_spec(path: str | Path) -> list[RunSpec]:
     base = path.resolve().parent
     out, names = [], set()
     for n, run in enumerate(runs):
-        w = f"runs[{n}]"
-        _keys(doc, run, w, RUN_KEYS)
-        for key in ("name", "dataset"):
-            if key not in run:
-                raise doc.error(w, f"missing key {key!r}")
-        name = str(run["name"])
-        if not _NAME.match(name):
-            raise doc.error(f"{w}.name", f"{name!r}: use letters, digits, '.', '_', '-' (it names a folder)")
-        if name in names:
-            raise doc.error(f"{w}.name", f"{name!r}: a run of that name comes earlier")
-        names.add(name)
-        dataset = _expand(str(run["dataset"]), base)
-        bag = is_bag(Path(dataset))
-        if not is_dataset(Path(dataset)):
-            raise doc.error(f"{w}.dataset", f"{dataset}: no such dataset (a folder with scans/ or velodyne/, "
-                                            "a .bag, .mcap, .db3 or rosbag2 folder)")
-        topic, groundtruth = run.get("topic"), run.get("groundtruth")
-        if (topic is not None or groundtruth is not None) and not bag:
-            raise doc.error(f"{w}.topic" if topic is not None else f"{w}.groundtruth",
-                            "applies to bag datasets only (a folder's ground truth is its poses.txt)")
-        if topic is not None and not (isinstance(topic, str) and topic):
-            raise doc.error(f"{w}.topic", f"expected a topic name, got {topic!r}")
-        if groundtruth is not None:
-            groundtruth = _expand(str(groundtruth), base)
-            if not Path(groundtruth).is_file():
-                raise doc.error(f"{w}.groundtruth", f"{groundtruth}: no such file")
-        m = _keys(doc, run.get("map", {}), f"{w}.map", MAP_KEYS)
-        map_file = None
-        if "file" in m:
-            if "every" in m or "offset" in m:
-                raise doc.error(f"{w}.map", "give either file or every/offset (build from the dataset), not both")
-            map_file = _expand(str(m["file"]), base)
-            if not Path(map_file).is_file():
-                raise doc.error(f"{w}.map.file", f"{map_file}: no such map file")
-        overrides = run.get("config", {}) or {}
-        if not isinstance(overrides, dict):
-            raise doc.error(f"{w}.config", "expected a mapping of config overrides")
-        try:
-            cfg = Config.model_validate(overrides)
-        except ValidationError as e:
-            err = e.errors()[0]
-            key = ".".join(str(p) for p in err["loc"])
-            what = "unknown key" if err["type"] == "extra_forbidden" else err["msg"]
-            raise doc.error(f"{w}.config.{key}", what) from None
-        if cfg.landmarks.map and not Path(cfg.landmarks.map).is_file():
-            raise doc.error(f"{w}.config.landmarks.map", f"{cfg.landmarks.map}: no such file")
-        loc = _keys(doc, run.get("localize", {}), f"{w}.localize", LOCALIZE_KEYS)
-        pose = run.get("initial_pose")
-        if pose is not None:
-            values = pose.split() if isinstance(pose, str) else pose
-            try:
-                pose = [float(v) for v in values]
-            except (TypeError, ValueError):
-                pose = []
-            if len(pose) != 6 or not np.all(np.isfinite(pose)):
-                raise doc.error(f"{w}.initial_pose", "expected 'x y z roll pitch yaw' (m, deg)")
-        out.append(RunSpec(name, dataset, map_file,
-                           _int(doc, m.get("every", cfg.map.every), f"{w}.map.every", 1),
-                           _int(doc, m.get("offset", cfg.map.offset), f"{w}.map.offset", 0),
-                           overrides,
-                           _int(doc, loc.get("every", 2), f"{w}.localize.every", 1),
-                           _int(doc, loc.get("offset", 1), f"{w}.localize.offset", 0), pose, topic, groundtruth))
+        out.append(_run_spec(doc, run, f"runs[{n}]", base, names))
     return out
+
+
+def _run_spec(doc: _Node, run, w: str, base: Path, names: set[str]) -> RunSpec:
+    """One run of the spec, at `w` (runs[n]), checked; its name is added to `names`, the names before it."""
+    _keys(doc, run, w, RUN_KEYS)
+    for key in ("name", "dataset"):
+        if key not in run:
+            raise doc.error(w, f"missing key {key!r}")
+    name = str(run["name"])
+    if not _NAME.match(name):
+        raise doc.error(f"{w}.name", f"{name!r}: use letters, digits, '.', '_', '-' (it names a folder)")
+    if name in names:
+        raise doc.error(f"{w}.name", f"{name!r}: a run of that name comes earlier")
+    names.add(name)
+    dataset, topic, groundtruth = _dataset(doc, run, w, base)
+    m = _keys(doc, run.get("map", {}), f"{w}.map", MAP_KEYS)
+    map_file = None
+    if "file" in m:
+        if "every" in m or "offset" in m:
+            raise doc.error(f"{w}.map", "give either file or every/offset (build from the dataset), not both")
+        map_file = _expand(str(m["file"]), base)
+        if not Path(map_file).is_file():
+            raise doc.error(f"{w}.map.file", f"{map_file}: no such map file")
+    overrides, cfg = _config(doc, run, w)
+    loc = _keys(doc, run.get("localize", {}), f"{w}.localize", LOCALIZE_KEYS)
+    return RunSpec(name, dataset, map_file,
+                   _int(doc, m.get("every", cfg.map.every), f"{w}.map.every", 1),
+                   _int(doc, m.get("offset", cfg.map.offset), f"{w}.map.offset", 0),
+                   overrides,
+                   _int(doc, loc.get("every", 2), f"{w}.localize.every", 1),
+                   _int(doc, loc.get("offset", 1), f"{w}.localize.offset", 0), _initial_pose(doc, run, w), topic,
+                   groundtruth)
+
+
+def _dataset(doc: _Node, run: dict, w: str, base: Path) -> tuple[str, str | None, str | None]:
+    """(dataset, topic, groundtruth) of a run, paths resolved; topic and groundtruth only for a bag."""
+    dataset = _expand(str(run["dataset"]), base)
+    bag = is_bag(Path(dataset))
+    if not is_dataset(Path(dataset)):
+        raise doc.error(f"{w}.dataset", f"{dataset}: no such dataset (a folder with scans/ or velodyne/, "
+                                        "a .bag, .mcap, .db3 or rosbag2 folder)")
+    topic, groundtruth = run.get("topic"), run.get("groundtruth")
+    if (topic is not None or groundtruth is not None) and not bag:
+        raise doc.error(f"{w}.topic" if topic is not None else f"{w}.groundtruth",
+                        "applies to bag datasets only (a folder's ground truth is its poses.txt)")
+    if topic is not None and not (isinstance(topic, str) and topic):
+        raise doc.error(f"{w}.topic", f"expected a topic name, got {topic!r}")
+    if groundtruth is not None:
+        groundtruth = _expand(str(groundtruth), base)
+        if not Path(groundtruth).is_file():
+            raise doc.error(f"{w}.groundtruth", f"{groundtruth}: no such file")
+    return dataset, topic, groundtruth
+
+
+def _config(doc: _Node, run: dict, w: str) -> tuple[dict, Config]:
+    """(the run's config overrides, the config they make), checked, its landmark map's file included."""
+    overrides = run.get("config", {}) or {}
+    if not isinstance(overrides, dict):
+        raise doc.error(f"{w}.config", "expected a mapping of config overrides")
+    try:
+        cfg = Config.model_validate(overrides)
+    except ValidationError as e:
+        err = e.errors()[0]
+        key = ".".join(str(p) for p in err["loc"])
+        what = "unknown key" if err["type"] == "extra_forbidden" else err["msg"]
+        raise doc.error(f"{w}.config.{key}", what) from None
+    if cfg.landmarks.map and not Path(cfg.landmarks.map).is_file():
+        raise doc.error(f"{w}.config.landmarks.map", f"{cfg.landmarks.map}: no such file")
+    return overrides, cfg
+
+
+def _initial_pose(doc: _Node, run: dict, w: str) -> list[float] | None:
+    """The run's initial_pose as its six values (x y z m, roll pitch yaw deg; "x y z roll pitch yaw" or a list),
+    finite, or None."""
+    pose = run.get("initial_pose")
+    if pose is None:
+        return None
+    try:
+        finite = np.all(np.isfinite(parse_initial_pose(pose)))
+    except FieldlocError:
+        finite = False
+    if not finite:
+        raise doc.error(f"{w}.initial_pose", "expected 'x y z roll pitch yaw' (m, deg)")
+    return [float(v) for v in (pose.split() if isinstance(pose, str) else pose)]

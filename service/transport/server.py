@@ -21,7 +21,7 @@ from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.field import LikelihoodField
 from fieldloc.matching.fieldcache import load_field
 from fieldloc.matching.ground import GroundMap
-from fieldloc.matching.localizer import TRACKING
+from fieldloc.matching.states import State
 from fieldloc.matching.maps import load_map
 from fieldloc.landmarks.landmark_map import load_landmark_map
 from fieldloc.service.transport.balance import lane_to_relieve
@@ -237,7 +237,7 @@ class Robot:
             if outcome.pose is not None:
                 self._journal(outcome.pose, outcome.state)  # on disk (the OS's) before it is on the wire
                 self._pose_pub.put(outcome.pose, attachment=self.server.instance)
-                if outcome.state == TRACKING:
+                if outcome.state == State.TRACKING:
                     self.good_pose = outcome.pose
             if outcome.debug_scan is not None:
                 self._debug_pub.put(outcome.debug_scan)
@@ -560,7 +560,7 @@ class Server:
                         robot.scheduled = False
                     log.info("robot %s: moved from dead tracker process %d to %d", robot.robot, lane, target)
                     robot.lane = target
-                if robot.state == TRACKING and robot.good_pose is not None:
+                if robot.state == State.TRACKING and robot.good_pose is not None:
                     robot.offer("resume", robot.good_pose, now)
                 if robot.pending():
                     self._schedule(robot)

@@ -9,19 +9,17 @@ from dataclasses import dataclass, field
 import gtsam
 import numpy as np
 
-from fieldloc.landmarks import make_localizer
+from fieldloc.landmarks.fused import make_tracker
 from fieldloc.landmarks.observations import parse_landmark_message
 from fieldloc.matching.config import Config
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.field import LikelihoodField
 from fieldloc.matching.ground import GroundMap
-from fieldloc.matching.localizer import WAITING_FOR_POSE
 from fieldloc.matching.matcher import ScanMatcher
 from fieldloc.matching.particles import ParticleFilter
-from fieldloc.matching.recovery import Recovery
-from fieldloc.matching.relocalizer import Relocalizer
 from fieldloc.matching.search import global_search
-from fieldloc.matching.se3 import inverse, pose_from_xyzrpy, xyzrpy
+from fieldloc.matching.se3 import inverse, xyzrpy
+from fieldloc.matching.states import State
 from fieldloc.service.transport.codecs import (
     covariance_from_ros,
     covariance_to_ros,
@@ -32,6 +30,7 @@ from fieldloc.service.transport.codecs import (
     encode_scan,
     key,
 )
+from fieldloc.service.evaluation.selection import parse_initial_pose
 
 log = logging.getLogger("fieldloc")
 COMPILE_NOTICE_S = 3.0  # a warm-up with cached kernels takes about 1 s on 2 cores
@@ -66,18 +65,16 @@ def lidar_to_base(T_map_lidar: np.ndarray, cov_lidar: np.ndarray,
 
 def base_lidar(config: Config) -> np.ndarray:
     """config.robot.T_base_lidar (x y z m, roll pitch yaw deg) as a 4x4 matrix."""
-    x, y, z, roll, pitch, yaw = config.robot.T_base_lidar
-    return pose_from_xyzrpy(x, y, z, *np.radians([roll, pitch, yaw]))
+    return parse_initial_pose(config.robot.T_base_lidar, "robot.T_base_lidar")
 
 
 class Track:
-    """A robot's tracker (made by landmarks.make_localizer from the config, inside the recovery state machine, which
+    """A robot's tracker (landmarks.make_tracker: the config's tracker inside the recovery state machine, which
     relocalises it when the map has a ground map), the stamp and points of its last scan."""
 
     def __init__(self, robot: str, field: LikelihoodField, config: Config, ground: GroundMap | None = None):
         self.robot, self.config = robot, config
-        relocalizer = Relocalizer(field, ground, config) if ground is not None else None
-        self.tracker = Recovery(make_localizer(field, config), relocalizer, config)
+        self.tracker = make_tracker(field, config, ground)
         self.T_base_lidar = base_lidar(config)
         self._last_stamp: float | None = None
         self._last_scan = None  # the last decoded scan, for a relocalise request
@@ -121,7 +118,7 @@ class Track:
                                                        f"{self._last_stamp:.9f} s")
             self._last_stamp = stamp
             self._last_scan = scan
-            if self.tracker.state == WAITING_FOR_POSE and not self.tracker.relocalises:
+            if self.tracker.state == State.WAITING_FOR_POSE and not self.tracker.relocalises:
                 raise FieldlocError("NO_INITIAL_POSE", f"{name}: no initial pose yet; publish one to "
                                                        f"{key(self.config.service.prefix, self.robot, 'initialpose')}")
             est = self.tracker.step(scan.points, name=name, stamp=stamp, times=scan.times)
@@ -174,7 +171,7 @@ class Track:
 
     def _landmarks(self, payload: bytes, name: str) -> Outcome:
         message = parse_landmark_message(decode_json(payload, "LANDMARKS_INVALID", name), name)
-        if not hasattr(self.tracker, "add_landmarks"):
+        if not self.tracker.fuses_landmarks:
             raise FieldlocError("LANDMARKS_UNUSED", f"{name}: landmarks need the fused tracker (config fusion)")
         return Outcome(self.tracker.state, self.tracker.reason,
                        landmarks_rejected=dict(self.tracker.add_landmarks(message)))
@@ -201,7 +198,7 @@ def warm_up(field: LikelihoodField, config: Config, T: np.ndarray, scan: np.ndar
     notice.start()
     decode_scan(encode_scan(scan, 0.0))
     decode_pose(encode_pose(T, np.eye(6), 0.0))
-    tracker = make_localizer(field, config)
+    tracker = make_tracker(field, config)
     tracker.reset(T)
     for k in range(2):  # the odometry registers from the second scan on
         try:

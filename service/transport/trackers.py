@@ -19,7 +19,7 @@ from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.field import LikelihoodField
 from fieldloc.matching.fieldcache import cache_dir
 from fieldloc.matching.ground import GroundMap
-from fieldloc.matching.localizer import WAITING_FOR_POSE
+from fieldloc.matching.states import State
 from fieldloc.service.transport.track import Outcome, Track, warm_up
 
 log = logging.getLogger("fieldloc")
@@ -36,7 +36,7 @@ class LocalTracks:
         """Answer one input of a robot; "forget" drops its track (the robot is stale, or moved to another lane)."""
         if kind == "forget":
             self._tracks.pop(robot, None)
-            return Outcome(WAITING_FOR_POSE, "freed")
+            return Outcome(State.WAITING_FOR_POSE, "freed")
         track = self._tracks.get(robot)
         if track is None:
             track = self._tracks[robot] = Track(robot, self.field, self.config, self.ground)
@@ -186,7 +186,7 @@ class TrackerProcess:
                 log.error("%s", e)
                 self._conn.close()
                 self._start()
-                return Outcome(WAITING_FOR_POSE, error={"code": e.code, "message": f"{robot}/{kind}: {e.message}"})
+                return Outcome(State.WAITING_FOR_POSE, error={"code": e.code, "message": f"{robot}/{kind}: {e.message}"})
         shm = self._block(len(payload))
         shm.buf[:len(payload)] = payload
         try:
@@ -199,7 +199,7 @@ class TrackerProcess:
             log.error(message)
             self._conn.close()
             self._start()  # not waited for here: the server moves this lane's robots to the others meanwhile
-            return Outcome(WAITING_FOR_POSE, error={"code": "TRACKER_DIED", "message": message})
+            return Outcome(State.WAITING_FOR_POSE, error={"code": "TRACKER_DIED", "message": message})
 
     def close(self) -> None:
         try:
