@@ -102,7 +102,6 @@ class FusedLocalizer(Tracker):
         est.T_map_lidar, est.covariance = T, covariance
         return est
 
-
     def _sightings_at(self, stamp: float, T_map_lidar: np.ndarray) -> list[Observation]:
         """The queued sightings moved into the frame of the scan at `stamp` matched at T_map_lidar, each from
         where it was taken, at constant velocity from the last estimate (not KISS-ICP's increment: it may have

@@ -24,7 +24,6 @@ from .states import State
 from .tracker import Tracker
 
 
-
 @dataclass
 class Transition:
     """A change of state, the reason for it and the stamp of the input that caused it."""
