@@ -62,6 +62,7 @@ def run(args, monkeypatch, capsys) -> tuple[int, str]:
     return e.value.code, capsys.readouterr().err
 
 
+@pytest.mark.slow  # some paths open a Zenoh session (serve, replay)
 def test_every_error_path_is_one_line_with_a_registered_code(files, monkeypatch, capsys):
     registry = getattr(errors, "CODES", None)  # the error-code registry, where it exists
     seen = set()

@@ -6,13 +6,12 @@ import signal
 import threading
 from pathlib import Path
 
-import numpy as np
 import typer
 
 from fieldloc.matching.atomic import atomic_write_text
-from fieldloc.matching.errors import FieldlocError
-from fieldloc.matching.se3 import pose_from_xyzrpy
 from fieldloc.service.datasets.kitti import open_dataset
+from fieldloc.service.evaluation.selection import initial_pose as selected_initial_pose
+from fieldloc.service.evaluation.selection import select_scans
 
 ConfigOption = typer.Option(None, "--config", help="YAML file overriding configs/default.yaml.")
 TopicOption = typer.Option(None, "--topic", help="A bag's PointCloud2 topic (default: its only one).")
@@ -62,26 +61,10 @@ def hold_view(recording) -> None:
     recording.close()
 
 
-def parse_initial_pose(text: str, option: str = "--initial-pose") -> np.ndarray:
-    """T from "x y z roll pitch yaw" (metres, degrees; R = Rz(yaw) Ry(pitch) Rx(roll))."""
-    try:
-        x, y, z, roll, pitch, yaw = (float(v) for v in text.split())
-    except ValueError:
-        raise FieldlocError("INITIAL_POSE_INVALID", f"{option} {text!r}: expected 'x y z roll pitch yaw'") from None
-    return pose_from_xyzrpy(x, y, z, *np.radians([roll, pitch, yaw]))
-
-
 def selection(dataset: Path, every: int, offset: int, initial_pose: str | None, topic: str | None = None,
               groundtruth: Path | None = None):
     """(dataset, the selected scan indices, the initial pose): --initial-pose, else the first selected scan's
     ground truth."""
     ds = open_dataset(dataset, topic, groundtruth)
-    selected = list(range(offset, len(ds), every))
-    if not selected:
-        raise FieldlocError("DATASET_EMPTY", f"{ds.root}: no scans selected (offset {offset}, every {every})")
-    if initial_pose is not None:
-        return ds, selected, parse_initial_pose(initial_pose)
-    if ds.poses is not None:
-        return ds, selected, ds.poses[selected[0]]
-    raise FieldlocError("INITIAL_POSE_MISSING", f"{ds.root}: no ground truth (poses.txt, --groundtruth); "
-                                                "give --initial-pose")
+    selected = select_scans(ds, every, offset)
+    return ds, selected, selected_initial_pose(ds, selected, initial_pose)
