@@ -61,6 +61,32 @@ def _until(stop: threading.Event, items: Iterable):
         yield item
 
 
+def _robots(endpoint: str, prefix: str, names: list[str], T0: np.ndarray) -> tuple[list, list, list]:
+    """A client and recorder per robot, each started from T0 (its initial pose answered), and the list their
+    statuses go to as they come: (monotonic s received, status)."""
+    clients = [Client(endpoint, robot=n, prefix=prefix) for n in names]
+    recorders = [Recorder(c) for c in clients]
+    statuses: list[tuple[float, dict]] = []
+    for c in clients:
+        c.on_status(lambda s: statuses.append((time.monotonic(), s)))
+    for n, c, r in zip(names, clients, recorders):
+        r.start(c, n, T0, timeout=30.0)
+    return clients, recorders, statuses
+
+
+def _join_and_leave(map_file: Path, endpoint: str, config_file: Path | None, session, prefix: str, live: set[str],
+                    names: list[str], before: dict[str, str], echo: Callable) -> tuple[dict[str, str], int, int]:
+    """A new instance joins (the youngest), then leaves (SIGTERM): (the owners after, the robots moved by the join,
+    by the leave)."""
+    iid, joiner = start_instance(map_file, endpoint, config_file)
+    after_join = settled(session, prefix, live | {iid}, names)
+    join_moved = sum(before[r] != after_join[r] for r in names)
+    echo(f"failover: instance {iid} joined: {join_moved} of {len(names)} robots moved to it")
+    joiner.stop()
+    back = settled(session, prefix, live, names)
+    return back, join_moved, sum(after_join[r] != back[r] for r in names)
+
+
 def run_failover(map_file: Path, streams: list[Iterable], T0: np.ndarray, prefix: str, config_file: Path | None,
                  instances: int = 3, rate: float = 10.0, echo: Callable = print, stream_on: float = 10.0) -> dict:
     """The failover run (module docstring) over `streams` (per robot, endless: (index, points, stamp, T_gt)): 2 s
@@ -78,13 +104,7 @@ def run_failover(map_file: Path, streams: list[Iterable], T0: np.ndarray, prefix
             procs[iid] = proc
         echo(f"failover: router on {endpoint}, {instances} instances of cluster {CLUSTER}: {', '.join(procs)}")
         session = open_session(zenoh_config("client", connect=[endpoint]))
-        clients = [Client(endpoint, robot=n, prefix=prefix) for n in names]
-        recorders = [Recorder(c) for c in clients]
-        statuses: list[tuple[float, dict]] = []  # (monotonic s received, status) of every robot
-        for c in clients:
-            c.on_status(lambda s: statuses.append((time.monotonic(), s)))
-        for n, c, r in zip(names, clients, recorders):
-            r.start(c, n, T0, timeout=30.0)
+        clients, recorders, statuses = _robots(endpoint, prefix, names, T0)
         live = set(procs)
         before = settled(session, prefix, live, names)
         threads = [threading.Thread(target=replay, args=(c, n, _until(stop, s), rate, r))
@@ -94,13 +114,8 @@ def run_failover(map_file: Path, streams: list[Iterable], T0: np.ndarray, prefix
             t.start()
 
         time.sleep(2.0)
-        iid, joiner = start_instance(map_file, endpoint, config_file)  # joins (the youngest), then leaves
-        after_join = settled(session, prefix, live | {iid}, names)
-        join_moved = sum(before[r] != after_join[r] for r in names)
-        echo(f"failover: instance {iid} joined: {join_moved} of {len(names)} robots moved to it")
-        joiner.stop()
-        back = settled(session, prefix, live, names)
-        leave_moved = sum(after_join[r] != back[r] for r in names)
+        back, join_moved, leave_moved = _join_and_leave(map_file, endpoint, config_file, session, prefix, live,
+                                                        names, before, echo)
 
         time.sleep(2.0)
         counts = {i: list(back.values()).count(i) for i in live}
