@@ -1,7 +1,11 @@
 """SE(3) helpers: 4x4 float64 poses T_a_b (p_a = T_a_b @ p_b), tangent (rx, ry, rz, x, y, z), T * Exp(xi)."""
 
+from typing import Sequence
+
 import numba as nb
 import numpy as np
+
+from .errors import FieldlocError
 
 
 @nb.njit(cache=True)
@@ -87,6 +91,16 @@ def pose_from_xyzrpy(x: float, y: float, z: float, roll: float, pitch: float, ya
     T[:3, :3] = rpy_matrix(roll, pitch, yaw)
     T[:3, 3] = (x, y, z)
     return T
+
+
+def parse_initial_pose(pose: str | Sequence[float], option: str = "--initial-pose") -> np.ndarray:
+    """T (4x4) from "x y z roll pitch yaw" or its six values (metres, degrees; R = Rz(yaw) Ry(pitch) Rx(roll))."""
+    values = pose.split() if isinstance(pose, str) else pose
+    try:
+        x, y, z, roll, pitch, yaw = (float(v) for v in values)
+    except (TypeError, ValueError):
+        raise FieldlocError("INITIAL_POSE_INVALID", f"{option} {pose!r}: expected 'x y z roll pitch yaw'") from None
+    return pose_from_xyzrpy(x, y, z, *np.radians([roll, pitch, yaw]))
 
 
 def xyzrpy(T: np.ndarray) -> tuple[float, float, float, float, float, float]:

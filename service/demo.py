@@ -46,6 +46,38 @@ def _dataset(config: Config, root: Path, echo: Callable):
     return field, read_points(map_path), queries
 
 
+def _answer_line(a: Answer) -> str:
+    """One answer's line of the demo's table: robot, scan, error (m, deg), latency, step time and state."""
+    state = a.status["state"]
+    if a.error is not None:
+        return f"{a.robot:<8} {a.index:>5} {'-':>7} {'-':>8} {'-':>8} {'-':>8} {state} {a.error['code']}"
+    e = pose_error(a.T_gt, a.pose.T_map_base)
+    return (f"{a.robot:<8} {a.index:>5} {e[0]:>7.3f} {e[1]:>8.2f} {a.latency_ms:>8.1f} "
+            f"{a.status['step_ms']:>8.1f} {state}")
+
+
+def _summary(recorders: list, summaries: dict, echo: Callable) -> dict:
+    """The demo's summary over every robot's answers (ATE, counts, latency), printed and returned."""
+    answers = [a for r in recorders for a in r.answers.values() if a.pose is not None]
+    e = np.array([pose_error(a.T_gt, a.pose.T_map_base) for a in answers]).reshape(-1, 2)
+    latency = [a.latency_ms for a in answers]
+    sent = sum(s["scans_sent"] for s in summaries.values())
+    summary = {"scans": len(e), "sent": sent, "dropped": sum(s["dropped"] for s in summaries.values()),
+               "rejected": sum(s["rejected"] for s in summaries.values()),
+               "unanswered": sum(s["unanswered"] for s in summaries.values()),
+               "ate_rmse_m": float(np.sqrt(np.mean(e[:, 0] ** 2))) if len(e) else None,
+               "max_err_m": float(e[:, 0].max()) if len(e) else None,
+               "latency_p50_ms": float(np.percentile(latency, 50)) if latency else None,
+               "latency_p99_ms": float(np.percentile(latency, 99)) if latency else None}
+    if not len(e):
+        echo(f"summary: 0 of {sent} scans answered with a pose")
+        return summary
+    echo(f"summary: {summary['scans']} scans, ATE RMSE {summary['ate_rmse_m']:.3f} m, max {summary['max_err_m']:.3f} m; "
+         f"{sent} sent, {summary['dropped']} dropped, {summary['rejected']} rejected, {summary['unanswered']} "
+         f"unanswered; latency p50 {summary['latency_p50_ms']:.1f} ms, p99 {summary['latency_p99_ms']:.1f} ms")
+    return summary
+
+
 def run_demo(config: Config, dataset: Path | None, n_scans: int, echo: Callable, robots: int = 1,
              rate: float = 10.0, recording=None) -> dict:
     """Start the service, let `robots` robots replay the odd scans against the map of the even ones (from the
@@ -60,15 +92,8 @@ def run_demo(config: Config, dataset: Path | None, n_scans: int, echo: Callable,
     lock = threading.Lock()
 
     def show(a: Answer) -> None:
-        state = a.status["state"]
-        if a.error is not None:
-            line = f"{a.robot:<8} {a.index:>5} {'-':>7} {'-':>8} {'-':>8} {'-':>8} {state} {a.error['code']}"
-        else:
-            e = pose_error(a.T_gt, a.pose.T_map_base)
-            line = (f"{a.robot:<8} {a.index:>5} {e[0]:>7.3f} {e[1]:>8.2f} {a.latency_ms:>8.1f} "
-                    f"{a.status['step_ms']:>8.1f} {state}")
         with lock:
-            echo(line)
+            echo(_answer_line(a))
 
     with open_session(zenoh_config("peer", listen=[endpoint])) as session, \
             Server(session, field, config, map_info(map_points, field), map_points):
@@ -96,21 +121,4 @@ def run_demo(config: Config, dataset: Path | None, n_scans: int, echo: Callable,
                 view.close()
             for c in clients:
                 c.close()
-    answers = [a for r in recorders for a in r.answers.values() if a.pose is not None]
-    e = np.array([pose_error(a.T_gt, a.pose.T_map_base) for a in answers]).reshape(-1, 2)
-    latency = [a.latency_ms for a in answers]
-    sent = sum(s["scans_sent"] for s in summaries.values())
-    summary = {"scans": len(e), "sent": sent, "dropped": sum(s["dropped"] for s in summaries.values()),
-               "rejected": sum(s["rejected"] for s in summaries.values()),
-               "unanswered": sum(s["unanswered"] for s in summaries.values()),
-               "ate_rmse_m": float(np.sqrt(np.mean(e[:, 0] ** 2))) if len(e) else None,
-               "max_err_m": float(e[:, 0].max()) if len(e) else None,
-               "latency_p50_ms": float(np.percentile(latency, 50)) if latency else None,
-               "latency_p99_ms": float(np.percentile(latency, 99)) if latency else None}
-    if not len(e):
-        echo(f"summary: 0 of {sent} scans answered with a pose")
-        return summary
-    echo(f"summary: {summary['scans']} scans, ATE RMSE {summary['ate_rmse_m']:.3f} m, max {summary['max_err_m']:.3f} m; "
-         f"{sent} sent, {summary['dropped']} dropped, {summary['rejected']} rejected, {summary['unanswered']} "
-         f"unanswered; latency p50 {summary['latency_p50_ms']:.1f} ms, p99 {summary['latency_p99_ms']:.1f} ms")
-    return summary
+    return _summary(recorders, summaries, echo)

@@ -1,5 +1,5 @@
 """`fieldloc bench`'s scores on hand-made poses: the lidar-frame mean error, the NEES with the ground truth's noise,
-groundtruth.yaml (no bench run: the pure helpers of evaluation/metrics.py and the dataset reader)."""
+groundtruth.yaml (no bench run: the pure helpers of offline/metrics.py and the dataset reader)."""
 
 import shutil
 
@@ -10,7 +10,7 @@ from conftest import KITTI
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.se3 import pose_error, pose_from_xyzrpy, se3_exp
 from fieldloc.service.bench.matching import format_table
-from fieldloc.service.evaluation.metrics import (
+from fieldloc.service.offline.metrics import (
     groundtruth_covariance,
     mean_signed_error,
     nees,

@@ -10,7 +10,7 @@ from conftest import KITTI, fieldloc
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.se3 import pose_error, pose_from_xyzrpy
 from fieldloc.service.evaluation.evaluate import REPORT_KEYS, run_eval
-from fieldloc.service.evaluation.metrics import evo_scores
+from fieldloc.service.offline.metrics import evo_scores
 from fieldloc.service.evaluation.spec import load_spec
 
 pytestmark = pytest.mark.slow

@@ -1,11 +1,11 @@
-"""The scores of evaluation/metrics.py against hand-computed values: ATE, the success and false-tracking thresholds,
+"""The scores of offline/metrics.py against hand-computed values: ATE, the success and false-tracking thresholds,
 P2's figures and evo's APE on trajectories with known errors."""
 
 import numpy as np
 import pytest
 
 from fieldloc.matching.se3 import pose_from_xyzrpy
-from fieldloc.service.evaluation.metrics import (
+from fieldloc.service.offline.metrics import (
     DIVERGED_M,
     GLOBAL_SUCCESS_DEG,
     GLOBAL_SUCCESS_M,

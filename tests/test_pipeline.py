@@ -1,4 +1,4 @@
-"""The offline pipeline (service/evaluation/pipeline.py, selection.py) with a fake tracker: the stream stepped in
+"""The offline pipeline (service/offline/pipeline.py, selection.py) with a fake tracker: the stream stepped in
 order, the observers around each step, stopping, held poses, landmark feeding, progress, scan selection and the
 initial pose."""
 
@@ -13,8 +13,9 @@ from fieldloc.matching.localizer import Estimate
 from fieldloc.matching.se3 import pose_from_xyzrpy
 from fieldloc.matching.states import State
 from fieldloc.matching.tracker import Tracker
-from fieldloc.service.evaluation.pipeline import Landmarks, Observer, Progress, Scan, run, trajectory
-from fieldloc.service.evaluation.selection import initial_pose, parse_initial_pose, select_scans
+from fieldloc.service.offline.pipeline import Landmarks, Observer, Progress, Scan, run, trajectory
+from fieldloc.matching.se3 import parse_initial_pose
+from fieldloc.service.offline.selection import initial_pose, select_scans
 
 
 class FakeTracker(Tracker):

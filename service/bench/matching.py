@@ -21,9 +21,9 @@ from fieldloc.matching.se3 import inverse, pose_error, pose_from_xyzrpy
 from fieldloc.service.bench.peers import make_peers
 from fieldloc.service.datasets.kitti import Dataset, dataset_map, open_dataset
 from fieldloc.service.datasets.simulate import simulated_arguments
-from fieldloc.service.evaluation.metrics import DIVERGED_M, SUCCESS_DEG, SUCCESS_M  # noqa: F401 (report.py's)
-from fieldloc.service.evaluation.metrics import nees, p1_scores, p2_scores, signed_error
-from fieldloc.service.evaluation.pipeline import Progress, Scan, offline_tracker, run, trajectory
+from fieldloc.service.offline.metrics import DIVERGED_M, SUCCESS_DEG, SUCCESS_M  # noqa: F401 (report.py's)
+from fieldloc.service.offline.metrics import nees, p1_scores, p2_scores, signed_error
+from fieldloc.service.offline.pipeline import Progress, Scan, offline_tracker, run, trajectory
 
 # the protocol's numbers (data README), not model parameters
 CROP = (1.5, 80.0)  # m

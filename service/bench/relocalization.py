@@ -21,8 +21,8 @@ from fieldloc.matching.states import State
 from fieldloc.service.bench.matching import CROP, bench_map
 from fieldloc.service.datasets.kitti import open_dataset
 from fieldloc.service.datasets.simulate import simulated_arguments
-from fieldloc.service.evaluation.metrics import GLOBAL_SUCCESS_DEG, GLOBAL_SUCCESS_M, within, wrong
-from fieldloc.service.evaluation.pipeline import Progress, Scan, run
+from fieldloc.service.offline.metrics import GLOBAL_SUCCESS_DEG, GLOBAL_SUCCESS_M, within, wrong
+from fieldloc.service.offline.pipeline import Progress, Scan, run
 
 KIDNAP_M = 100.0  # m, the kidnap's jump (the issue: 50-200 m)
 MCL_MAX_SCANS = 40  # an MCL start not confirmed within this many scans has failed

@@ -10,8 +10,8 @@ import typer
 
 from fieldloc.matching.atomic import atomic_write_text
 from fieldloc.service.datasets.kitti import open_dataset
-from fieldloc.service.evaluation.selection import initial_pose as selected_initial_pose
-from fieldloc.service.evaluation.selection import select_scans
+from fieldloc.service.offline.selection import initial_pose as selected_initial_pose
+from fieldloc.service.offline.selection import select_scans
 
 ConfigOption = typer.Option(None, "--config", help="YAML file overriding configs/default.yaml.")
 TopicOption = typer.Option(None, "--topic", help="A bag's PointCloud2 topic (default: its only one).")

@@ -18,7 +18,7 @@ from fieldloc.service.cli.common import hold_view as _hold_view  # the names the
 from fieldloc.service.cli.common import open_view as _open_view
 from fieldloc.service.cli.common import selection as _selection
 from fieldloc.service.datasets.kitti import open_dataset, write_kitti_poses
-from fieldloc.service.evaluation.selection import parse_initial_pose
+from fieldloc.matching.se3 import parse_initial_pose
 
 
 def localize(dataset: Path, map_file: Path = typer.Option(..., "--map", help="Prior map (.pcd/.ply/.laz)."),
@@ -39,8 +39,8 @@ def localize(dataset: Path, map_file: Path = typer.Option(..., "--map", help="Pr
     Example: fieldloc localize ../shared/data/kitti00-keyframes --map map.pcd --every 2 --offset 1 -o traj.txt --view
     """
     from fieldloc.matching.maps import load_map
-    from fieldloc.service.evaluation.metrics import ate_rmse
-    from fieldloc.service.evaluation.pipeline import (Landmarks, Progress, View, dataset_scans, offline_tracker, run,
+    from fieldloc.service.offline.metrics import ate_rmse
+    from fieldloc.service.offline.pipeline import (Landmarks, Progress, View, dataset_scans, offline_tracker, run,
                                                       trajectory)
 
     cfg = load_config(config)
@@ -93,7 +93,7 @@ def relocalize(dataset: Path, map_file: Path = typer.Option(..., "--map", help="
     from fieldloc.matching.matcher import ScanMatcher
     from fieldloc.matching.se3 import xyzrpy
     from fieldloc.matching.search import bound_grids, global_search
-    from fieldloc.service.evaluation.metrics import GLOBAL_SUCCESS_DEG, GLOBAL_SUCCESS_M, within
+    from fieldloc.service.offline.metrics import GLOBAL_SUCCESS_DEG, GLOBAL_SUCCESS_M, within
 
     cfg = load_config(config)
     if (near is None) != (radius is None) or (radius is not None and not radius > 0):

@@ -30,7 +30,7 @@ from fieldloc.service.transport.codecs import (
     encode_scan,
     key,
 )
-from fieldloc.service.evaluation.selection import parse_initial_pose
+from fieldloc.matching.se3 import parse_initial_pose
 
 log = logging.getLogger("fieldloc")
 COMPILE_NOTICE_S = 3.0  # a warm-up with cached kernels takes about 1 s on 2 cores

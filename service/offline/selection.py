@@ -6,17 +6,7 @@ from typing import Sequence
 import numpy as np
 
 from fieldloc.matching.errors import FieldlocError
-from fieldloc.matching.se3 import pose_from_xyzrpy
-
-
-def parse_initial_pose(pose: str | Sequence[float], option: str = "--initial-pose") -> np.ndarray:
-    """T (4x4) from "x y z roll pitch yaw" or its six values (metres, degrees; R = Rz(yaw) Ry(pitch) Rx(roll))."""
-    values = pose.split() if isinstance(pose, str) else pose
-    try:
-        x, y, z, roll, pitch, yaw = (float(v) for v in values)
-    except (TypeError, ValueError):
-        raise FieldlocError("INITIAL_POSE_INVALID", f"{option} {pose!r}: expected 'x y z roll pitch yaw'") from None
-    return pose_from_xyzrpy(x, y, z, *np.radians([roll, pitch, yaw]))
+from fieldloc.matching.se3 import parse_initial_pose
 
 
 def select_scans(ds, every: int, offset: int) -> list[int]:
