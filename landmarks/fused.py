@@ -14,7 +14,7 @@ from dataclasses import replace
 import gtsam
 import numpy as np
 
-from fieldloc.matching.config import Config
+from fieldloc.landmarks.config import FusedConfig
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.field import LikelihoodField
 from fieldloc.matching.ground import GroundMap
@@ -41,7 +41,7 @@ class FusedLocalizer(Tracker):
 
     fuses_landmarks = True
 
-    def __init__(self, field: LikelihoodField, config: Config, landmark_map: LandmarkMap | None = None):
+    def __init__(self, field: LikelihoodField, config: FusedConfig, landmark_map: LandmarkMap | None = None):
         self.config = config
         self.localizer = Localizer(field, config)
         self.fusion = Fusion(config, landmark_map)
@@ -140,7 +140,7 @@ def sightings_in_frame(observations: list[Observation], T_frame_seen: np.ndarray
 
 
 def pose_from_sightings(observations: list[Observation], landmark_map: LandmarkMap | None,
-                        config: Config) -> tuple[np.ndarray, np.ndarray] | None:
+                        config: FusedConfig) -> tuple[np.ndarray, np.ndarray] | None:
     """A level pose (T_map_base at the landmarks' mean height) and its (6, 6) covariance from the bearings of three
     or more sightings of known landmarks, or None when they do not fix it (too few, degenerate, or inconsistent)."""
     if landmark_map is None:
@@ -177,7 +177,7 @@ def pose_from_sightings(observations: list[Observation], landmark_map: LandmarkM
     return pose_from_xyzrpy(x[0], x[1], z, 0.0, 0.0, x[2]), covariance
 
 
-def make_tracker(field: LikelihoodField, config: Config, ground: GroundMap | None = None) -> Recovery:
+def make_tracker(field: LikelihoodField, config: FusedConfig, ground: GroundMap | None = None) -> Recovery:
     """The tracker the config asks for (fusion.enabled: a FusedLocalizer, with landmarks.map if set; else a
     Localizer) inside the recovery state machine, which relocalises it on `ground` when given (else it cannot)."""
     if config.fusion.enabled:

@@ -29,7 +29,7 @@ from collections import Counter
 import gtsam
 import numpy as np
 
-from fieldloc.matching.config import Config
+from fieldloc.landmarks.config import FusedConfig
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.se3 import inverse
 
@@ -56,7 +56,7 @@ class Fusion(SightingNoise, ErrorStates):
     available, update(). The sightings' noise model and gating (SightingNoise) and the error states (ErrorStates)
     work on this state."""
 
-    def __init__(self, config: Config, landmark_map: LandmarkMap | None):
+    def __init__(self, config: FusedConfig, landmark_map: LandmarkMap | None):
         self.config, self.map = config, landmark_map
         lm = config.landmarks
         self._relative = bool(lm.range_relative)

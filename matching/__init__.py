@@ -8,7 +8,7 @@ from importlib import import_module
 
 _EXPORTS = {
     "beam": ["beam_log_likelihoods", "beam_range_finder_model", "expected_ranges"],
-    "config": ["Config", "load_config"],
+    "config": ["MatchingConfig", "load_sections"],
     "errors": ["FieldlocError"],
     "field": ["FieldGrid", "LikelihoodField"],
     "fieldcache": ["load_field"],

@@ -1,4 +1,5 @@
-"""The one typed configuration of fieldloc; defaults equal configs/default.yaml, a YAML file overrides them."""
+"""matching's part of the typed configuration (its sections; defaults equal configs/default.yaml) and the one YAML
+loader; landmarks/config.py and service/config.py add their layers' sections on top."""
 
 from pathlib import Path
 from typing import Literal
@@ -10,29 +11,29 @@ from .codes import Code
 from .errors import FieldlocError
 
 
-class _Section(BaseModel):
+class Section(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
 
-class PreprocessConfig(_Section):
+class PreprocessConfig(Section):
     min_range: float = 1.5
     max_range: float = 80.0
     max_points: int = 500_000
 
 
-class MapConfig(_Section):
+class MapConfig(Section):
     voxel: float = 0.2
     every: int = 2
     offset: int = 0
 
 
-class FieldLevel(_Section):
+class FieldLevel(Section):
     resolution: float
     sigma_hit: float
     surface: bool = False  # distance to the map's surface (exact on planes), not to its nearest point (smooth)
 
 
-class FieldConfig(_Section):
+class FieldConfig(Section):
     levels: list[FieldLevel] = [FieldLevel(resolution=r, sigma_hit=s, surface=f) for r, s, f in
                                 ((2.0, 2.0, False), (1.0, 1.0, False), (0.5, 0.5, False), (0.2, 0.15, True))]
     truncation_sigmas: float = 5.0
@@ -51,7 +52,7 @@ class FieldConfig(_Section):
         return levels
 
 
-class AngleBin(_Section):
+class AngleBin(Section):
     """A model's parameters for beams whose angle of incidence (beam against the surface normal) is below
     `up_to_deg` (and at or above the previous bin's)."""
 
@@ -72,7 +73,7 @@ def _ascending(bins: list[AngleBin]) -> list[AngleBin]:
     return bins
 
 
-class ModelConfig(_Section):
+class ModelConfig(Section):
     z_hit: float = 0.9
     z_rand: float = 0.1
     z_max: float = 80.0
@@ -81,7 +82,7 @@ class ModelConfig(_Section):
     _by_angle = field_validator("by_angle")(_ascending)
 
 
-class BeamConfig(_Section):
+class BeamConfig(Section):
     z_hit: float = Field(0.7, ge=0.0, le=1.0)
     z_short: float = Field(0.1, ge=0.0, le=1.0)
     z_max: float = Field(0.1, ge=0.0, le=1.0)
@@ -102,7 +103,7 @@ class BeamConfig(_Section):
         return self
 
 
-class MatcherConfig(_Section):
+class MatcherConfig(Section):
     query_voxel: float = 1.0
     query_point: Literal["nearest", "centroid"] = "nearest"  # a voxel's point: the scan point nearest its centroid
     max_iterations: int = 30
@@ -116,7 +117,7 @@ class MatcherConfig(_Section):
     threads: int = Field(1, ge=1)  # >1: the normal equations summed on this many of numba's threads
 
 
-class OdometryConfig(_Section):
+class OdometryConfig(Section):
     voxel_size: float = 0.8
     max_range: float = 80.0
     min_range: float = 1.5
@@ -128,7 +129,7 @@ class OdometryConfig(_Section):
     stamp_scaled: bool = True  # KISS-ICP's prediction (its last increment) scaled to the gap between stamps
 
 
-class LocalizerConfig(_Section):
+class LocalizerConfig(Section):
     seed_disagreement_m: float = 1.0
     seed_disagreement_deg: float = 5.0
     search_below: float = Field(0.8, ge=0.0, le=1.0)  # inlier fraction under which a wider search runs; 0: never
@@ -139,7 +140,7 @@ class LocalizerConfig(_Section):
     search_refine: int = Field(3, ge=1)
 
 
-class GroundConfig(_Section):
+class GroundConfig(Section):
     cell: float = Field(1.0, gt=0.0)
     percentile: float = Field(5.0, ge=0.0, le=100.0)
     band: float = Field(0.2, gt=0.0)
@@ -162,7 +163,7 @@ class GroundConfig(_Section):
     scan_max_tilt_deg: float = Field(20.0, gt=0.0, lt=90.0)
 
 
-class MclConfig(_Section):
+class MclConfig(Section):
     particles_global: int = Field(20000, ge=1)  # drawn over every free cell at a map-wide start
     particles_local: int = Field(3000, ge=1)  # drawn within recovery.near_radius_m of a pose
     particles_min: int = Field(300, ge=1)  # KLD-sampling's bounds on the count after resampling
@@ -178,7 +179,7 @@ class MclConfig(_Section):
     converged_mass: float = Field(0.8, gt=0.0, le=1.0)  # converged when the main mode holds this share of the weight
 
 
-class RecoveryConfig(_Section):
+class RecoveryConfig(Section):
     track_inlier_fraction: float = Field(0.8, ge=0.0, le=1.0)  # a match below: LOST
     track_min_score: float = 0.0  # per-point log-likelihood at the finest level below: LOST
     track_max_sigma_m: float = Field(0.5, gt=0.0)  # a match whose largest position sigma is above: LOST
@@ -191,7 +192,7 @@ class RecoveryConfig(_Section):
     mcl_max_scans: int = Field(30, ge=1)  # MCL gives up and starts over map-wide after this many scans
 
 
-class RelocalizeConfig(_Section):
+class RelocalizeConfig(Section):
     level: int = Field(0, ge=0)
     leaf: float = Field(2.0, gt=0.0)
     heights: int = Field(4, ge=1)
@@ -217,7 +218,7 @@ def _nonnegative(n: int):
     return check
 
 
-class MotionConfig(_Section):
+class MotionConfig(Section):
     odometry_alpha: list[float] = [0.1, 0.01, 0.1, 0.01]
     velocity_alpha: list[float] = [0.01, 0.01, 0.01, 0.01, 0.01, 0.01]
     velocity_scale: list[float] = [1.0, 1.0]
@@ -232,90 +233,10 @@ class MotionConfig(_Section):
     _velocity_scale = field_validator("velocity_scale")(_nonnegative(2))
 
 
-class SightingNoise(_Section):
-    bias: float = 0.0
-    sigma: float
-    sigma_correlated: float = 0.0
-    tau: float = 10.0
+class MatchingConfig(Section):
+    """The sections the matching layer reads: the map, field, models, matcher, odometry, localizer, ground, global
+    search, recovery and motion."""
 
-
-class LandmarksConfig(_Section):
-    map: str | None = None
-    map_sigma_min: float = 0.001
-    range: SightingNoise = SightingNoise(sigma=0.1)
-    bearing: SightingNoise = SightingNoise(sigma=0.03)
-    elevation: SightingNoise = SightingNoise(sigma=0.03)
-    range_sigma_per_m: float = 0.0
-    range_relative: bool = False
-    adapt_count: float = 400.0
-    noise_spread: str = "trimmed"
-    offset_state: bool = True
-    offset_sigma: list[float] = [0.01, 0.01]
-    lever_sigma: float = 0.0
-    range_slope_sigma: float = 0.0
-    range_by_bearing: list[float] = [0.0, 0.0]
-    range_by_bearing_fit: bool = True
-    common_state: bool = True
-    common_sigma: list[float] = [0.0, 0.005]
-    common_tau: list[float] = [10.0, 10.0]
-    common_fast_sigma: list[float] = [0.0, 0.0]
-    common_fast_fit: bool = True
-    latency: float = 0.0
-    latency_fit: bool = True
-    huber_k: float = 2.0
-    gate_chi2: float = 9.21
-    ambiguity_ratio: float = 0.1
-    reassociate: bool = True
-    reassociate_chi2: float = 1000.0
-    z_det: float = 0.95
-    z_fp: float = 0.05
-    r_max: float = 10.0
-
-
-class FusionConfig(_Section):
-    enabled: bool = False
-    odometry_gate_chi2: float = 22.46
-    relinearize_threshold: float = 0.01
-    relinearize_skip: int = 10
-    lag: float = 1.0
-    adapt_motion: bool = False
-
-
-class ServiceConfig(_Section):
-    prefix: str = "fieldloc"
-    log_interval: float = 5.0
-    max_robots: int = 64
-    inbox: int = 32
-    workers: int = Field(2, ge=1)  # threads taking ready robots in turn (with processes: one per process)
-    processes: int = Field(2, ge=0)  # >0: the trackers live in this many child processes, robots spread over them
-    rebalance_interval: float = Field(2.0, ge=0.0)  # s between checks of the processes' drop rates; 0: never move
-    rebalance_gap: float = Field(0.1, ge=0.0)  # a robot moves when one process's drop rate exceeds another's by this
-    debug: bool = False  # the view's keys: <prefix>/map/cloud, <prefix>/map/landmarks, <prefix>/<robot>/debug/scan
-    debug_rate: float = Field(2.0, gt=0.0)  # Hz per robot at most of debug/scan
-    debug_points: int = Field(5000, ge=1)  # points of a debug scan at most (a stride through the scan)
-    debug_map_points: int = Field(200_000, ge=1)  # points of map/cloud at most
-    max_scan_rate: float = Field(50.0, ge=0.0)  # Hz: a robot's scans beyond this many in 1 s are RATE_LIMITED; 0 off
-    max_payload_bytes: int = Field(32 << 20, ge=1)  # a larger message is PAYLOAD_TOO_LARGE, never copied
-    stale_after: float = Field(30.0, ge=0.0)  # s without input: the robot is stale, its state freed; 0 never
-    state_dir: str | None = None  # folder of the trajectory logs and checkpoints (service/transport/journal.py); None off
-    state_sync: float = Field(0.5, gt=0.0)  # s between fsyncs of the logs and rewrites of the checkpoints
-    resume_max_age: float = Field(60.0, ge=0.0)  # s: a checkpoint at most this old resumes its robot's track
-    cluster_connect_timeout: float = Field(5.0, gt=0.0)  # s for `serve --cluster` to reach a router
-    cluster_robot_timeout: float = Field(10.0, gt=0.0)  # s without input after which a cluster forgets a robot
-
-
-class RobotConfig(_Section):
-    T_base_lidar: list[float] = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
-
-    @field_validator("T_base_lidar")
-    @classmethod
-    def _six(cls, v: list[float]) -> list[float]:
-        if len(v) != 6:
-            raise ValueError("expected [x, y, z, roll, pitch, yaw] (m, deg)")
-        return v
-
-
-class Config(_Section):
     preprocess: PreprocessConfig = PreprocessConfig()
     map: MapConfig = MapConfig()
     field: FieldConfig = FieldConfig()
@@ -328,17 +249,13 @@ class Config(_Section):
     mcl: MclConfig = MclConfig()
     recovery: RecoveryConfig = RecoveryConfig()
     relocalize: RelocalizeConfig = RelocalizeConfig()
-    service: ServiceConfig = ServiceConfig()
-    robot: RobotConfig = RobotConfig()
     motion: MotionConfig = MotionConfig()
-    landmarks: LandmarksConfig = LandmarksConfig()
-    fusion: FusionConfig = FusionConfig()
 
 
-def load_config(path: str | Path | None = None) -> Config:
-    """The defaults, overridden by the YAML file at `path`; an unknown or invalid key is a CONFIG_INVALID error."""
+def load_sections(model: type[Section], path: str | Path | None) -> Section:
+    """`model`'s defaults, overridden by the YAML file at `path`; an unknown or invalid key is CONFIG_INVALID."""
     if path is None:
-        return Config()
+        return model()
     try:
         data = yaml.safe_load(Path(path).read_text()) or {}
     except (OSError, yaml.YAMLError) as e:
@@ -346,21 +263,9 @@ def load_config(path: str | Path | None = None) -> Config:
     if not isinstance(data, dict):
         raise FieldlocError(Code.CONFIG_INVALID, f"{path}: the top level must be a mapping")
     try:
-        return Config.model_validate(data)
+        return model.model_validate(data)
     except ValidationError as e:
         err = e.errors()[0]
         key = ".".join(str(p) for p in err["loc"])
         what = "unknown key" if err["type"] == "extra_forbidden" else err["msg"]
         raise FieldlocError(Code.CONFIG_INVALID, f"{path}: {key}: {what}") from None
-
-
-def config_to_yaml(config: Config) -> str:
-    """The configuration as YAML (for writing a fitted or effective config)."""
-    return yaml.safe_dump(config.model_dump(), sort_keys=False)
-
-
-def with_odometry_threads(config: Config, threads: int) -> Config:
-    """`config` with KISS-ICP's threads set to `threads` (> 0) where it leaves them at 0 (all cores)."""
-    if threads <= 0 or config.odometry.threads != 0:
-        return config
-    return config.model_copy(update={"odometry": config.odometry.model_copy(update={"threads": threads})})

@@ -5,7 +5,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .config import Config, LocalizerConfig
+from .config import MatchingConfig, LocalizerConfig
 from .errors import FieldlocError
 from .field import LikelihoodField
 from .matcher import MatchResult, ScanMatcher, match_failure
@@ -37,7 +37,7 @@ class Estimate:
 class Localizer(Tracker):
     """Tracks T_map_lidar over a scan stream: prediction from KISS-ICP odometry, correction by the matcher."""
 
-    def __init__(self, field: LikelihoodField, config: Config):
+    def __init__(self, field: LikelihoodField, config: MatchingConfig):
         self.config = config
         self.matcher = ScanMatcher(field, config.matcher, config.model)
         self.state = State.WAITING_FOR_POSE

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import kernels
-from .config import Config
+from .config import MatchingConfig
 from .field import LikelihoodField
 from .ground import GroundMap
 from .motion import normalize_angle, sample_motion_model_odometry
@@ -57,7 +57,7 @@ class ParticleFilter:
     """MCL with KLD-sampling over the ground map's free cells; `start` spreads the particles, `update` moves them by
     an odometry increment and weighs them by a scan."""
 
-    def __init__(self, field: LikelihoodField, ground: GroundMap, config: Config, seed: int = 0):
+    def __init__(self, field: LikelihoodField, ground: GroundMap, config: MatchingConfig, seed: int = 0):
         self.field, self.ground, self.config = field, ground, config
         self.mcl = config.mcl
         self.rng = np.random.default_rng(seed)

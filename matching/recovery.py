@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .config import Config
+from .config import MatchingConfig
 from .errors import FieldlocError
 from .localizer import Estimate
 from .matcher import match_failure
@@ -38,7 +38,7 @@ class Recovery(Tracker):
     """Tracks with `tracker` while its matches pass the checks and relocalises with `relocalizer` when they do not;
     `state` is one of WAITING_FOR_POSE, TRACKING, LOST, RELOCALISING."""
 
-    def __init__(self, tracker: Tracker, relocalizer: Relocalizer | None, config: Config):
+    def __init__(self, tracker: Tracker, relocalizer: Relocalizer | None, config: MatchingConfig):
         self.tracker, self.relocalizer, self.config = tracker, relocalizer, config
         self.state, self.reason = State.WAITING_FOR_POSE, "no initial pose yet"
         self.transitions: list[Transition] = []

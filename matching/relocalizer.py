@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .codes import Code
-from .config import Config
+from .config import MatchingConfig
 from .field import LikelihoodField
 from .errors import FieldlocError
 from .ground import GroundMap, level_scan, pose_on_ground
@@ -32,7 +32,7 @@ class Relocalizer:
     """Feeds every scan of a relocalisation to MCL (with KISS-ICP's increments between them) and, with
     recovery.search, to the branch-and-bound search; returns the first candidate that passes the match checks."""
 
-    def __init__(self, field: LikelihoodField, ground: GroundMap, config: Config, seed: int = 0):
+    def __init__(self, field: LikelihoodField, ground: GroundMap, config: MatchingConfig, seed: int = 0):
         self.field, self.ground, self.config = field, ground, config
         self.matcher = ScanMatcher(field, config.matcher, config.model)
         self.filter = ParticleFilter(field, ground, config, seed)

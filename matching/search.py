@@ -22,7 +22,7 @@ import numpy as np
 
 from . import kernels
 from .codes import Code
-from .config import Config
+from .config import MatchingConfig
 from .errors import FieldlocError
 from .field import FieldGrid, LikelihoodField
 from .ground import GroundMap, level_scan
@@ -177,7 +177,7 @@ class BoundGrids:
     """The search level's node scores max-pooled over each quadtree height's box extent (x, y; padded with the
     truncation's score), built once per field and leaf size."""
 
-    def __init__(self, grid: FieldGrid, config: Config, leaf: float, heights: int):
+    def __init__(self, grid: FieldGrid, config: MatchingConfig, leaf: float, heights: int):
         model = config.model
         B = grid.blocks.shape[1]
         nb_ = np.array(grid.block_index.shape)
@@ -269,7 +269,7 @@ def _distinct(T_a: np.ndarray, T_b: np.ndarray, config) -> bool:
 
 
 def global_search(field: LikelihoodField, ground: GroundMap, points_lidar: np.ndarray, matcher: ScanMatcher,
-                  config: Config, near: tuple[np.ndarray, float] | None = None, bounds: BoundGrids | None = None,
+                  config: MatchingConfig, near: tuple[np.ndarray, float] | None = None, bounds: BoundGrids | None = None,
                   name: str = "scan") -> SearchResult:
     """Localise a raw scan (N, 3, lidar frame) in the map with no prior (or within `near` = (T_map_lidar, radius
     m) of a pose): branch and bound over x, y, yaw on the ground, the best distinct places refined coarse to fine.
@@ -326,7 +326,7 @@ def global_search(field: LikelihoodField, ground: GroundMap, points_lidar: np.nd
     return _refine(found, cleaned, matcher, config, n_points, STOPS[stop], t0, nodes)
 
 
-def bound_grids(field: LikelihoodField, ground: GroundMap, config: Config) -> BoundGrids:
+def bound_grids(field: LikelihoodField, ground: GroundMap, config: MatchingConfig) -> BoundGrids:
     """The pooled bound grids of the search level for this ground map's leaf size."""
     c = config.relocalize
     if not c.level < len(field.levels) or field.levels[c.level].surface:
@@ -335,7 +335,7 @@ def bound_grids(field: LikelihoodField, ground: GroundMap, config: Config) -> Bo
     return BoundGrids(field.levels[c.level], config, c.leaf, c.heights)
 
 
-def _refine(found: list, cleaned: np.ndarray, matcher: ScanMatcher, config: Config, n_points: int,
+def _refine(found: list, cleaned: np.ndarray, matcher: ScanMatcher, config: MatchingConfig, n_points: int,
             stop_reason: str, t0: float, nodes: int) -> SearchResult:
     """Match each found place coarse to fine, merge those that converge together, rank by the match's score and
     decide: accepted when the best passes the checks and beats the runner-up by the margin."""

@@ -9,7 +9,7 @@ from typing import Callable
 import numpy as np
 
 from fieldloc.matching.cloud import read_points
-from fieldloc.matching.config import Config
+from fieldloc.service.config import Config
 from fieldloc.matching.field import LikelihoodField
 from fieldloc.matching.fieldcache import load_field
 from fieldloc.matching.maps import merge_scans

@@ -86,7 +86,7 @@ def kitti12(tmp_path_factory):
 def sim_street(tmp_path_factory):
     """`fieldloc simulate` of 40 scans 2 m apart (exact poses), the map of its even scans, its field and ground:
     (dataset, map points, field, ground)."""
-    from fieldloc.matching.config import Config
+    from fieldloc.service.config import Config
     from fieldloc.matching.field import LikelihoodField
     from fieldloc.matching.ground import GroundMap
     from fieldloc.service.datasets.kitti import dataset_map, open_dataset

@@ -9,7 +9,7 @@ import os
 import pytest
 from conftest import ROOT
 
-from fieldloc.matching.config import Config
+from fieldloc.service.config import Config
 from fieldloc.service.bench.reliability import format_table, run_bench_reliability
 
 pytestmark = pytest.mark.slow

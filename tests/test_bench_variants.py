@@ -3,7 +3,9 @@
 import pytest
 from conftest import fieldloc
 
-from fieldloc.matching.config import Config, FieldLevel
+from fieldloc.service.config import Config
+
+from fieldloc.matching.config import FieldLevel
 from fieldloc.service.bench.matching import run_bench
 
 pytestmark = pytest.mark.slow

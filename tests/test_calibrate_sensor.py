@@ -9,7 +9,9 @@ import pytest
 import yaml
 from conftest import fieldloc
 
-from fieldloc.matching.config import AngleBin, FieldConfig, FieldLevel, MatcherConfig, ModelConfig, load_config
+from fieldloc.service.config import load_config
+
+from fieldloc.matching.config import AngleBin, FieldConfig, FieldLevel, MatcherConfig, ModelConfig
 from fieldloc.matching.field import LikelihoodField
 from fieldloc.matching.matcher import ScanMatcher
 

@@ -15,7 +15,7 @@ from conftest import ROOT
 from test_service import wait_for
 
 from fieldloc.matching.cloud import write_pcd
-from fieldloc.matching.config import Config
+from fieldloc.service.config import Config
 from fieldloc.matching.fieldcache import load_field
 from fieldloc.matching.se3 import pose_error
 from fieldloc.service.bench.children import command

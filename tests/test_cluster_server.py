@@ -9,7 +9,7 @@ from contextlib import contextmanager
 import pytest
 from test_service import wait_for
 
-from fieldloc.matching.config import Config
+from fieldloc.service.config import Config
 from fieldloc.service.transport.client import Client
 from fieldloc.service.transport.cluster import Cluster
 from fieldloc.service.server import Server, map_info

@@ -4,7 +4,7 @@ spatially correlated error of known covariance; the modelled covariance must mat
 import numpy as np
 import pytest
 
-from fieldloc.matching.config import Config
+from fieldloc.service.config import Config
 from fieldloc.matching.field import LikelihoodField
 from fieldloc.matching.matcher import ScanMatcher
 from fieldloc.matching.se3 import inverse, se3_log

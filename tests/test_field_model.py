@@ -8,7 +8,8 @@ from conftest import plane_points
 
 from fieldloc.matching import kernels
 from fieldloc.matching.cloud import write_pcd
-from fieldloc.matching.config import Config, FieldConfig, FieldLevel, ModelConfig
+from fieldloc.service.config import Config
+from fieldloc.matching.config import FieldConfig, FieldLevel, ModelConfig
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.field import LikelihoodField
 from fieldloc.matching.fieldcache import load_field

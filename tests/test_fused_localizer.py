@@ -6,7 +6,7 @@ import pytest
 from fieldloc.landmarks.fused import FusedLocalizer, make_tracker
 from fieldloc.landmarks.landmark_map import make_landmark_map
 from fieldloc.landmarks.observations import LandmarkMessage, Observation, parse_landmark_message
-from fieldloc.matching.config import Config
+from fieldloc.service.config import Config
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.field import LikelihoodField
 from fieldloc.matching.localizer import Localizer

@@ -13,7 +13,7 @@ from fieldloc.landmarks.factors import bias_link_factor, sighting_error, sightin
 from fieldloc.landmarks.smoother import Fusion, planar
 from fieldloc.landmarks.landmark_map import make_landmark_map
 from fieldloc.landmarks.observations import Observation
-from fieldloc.matching.config import Config, load_config
+from fieldloc.service.config import Config, load_config
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.motion import increment_covariance, integrate_velocity
 from fieldloc.matching.se3 import inverse, pose_from_xyzrpy

@@ -5,7 +5,7 @@ rejection with a code, and the service still answers. (`fieldloc bench-reliabili
 import json
 import time
 
-from fieldloc.matching.config import Config
+from fieldloc.service.config import Config
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.service.bench.fuzz import RETIMES, Tally, fuzz_decoders, fuzz_service, mutations
 from fieldloc.service.transport.codecs import decode_json, decode_pose

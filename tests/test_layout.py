@@ -3,7 +3,7 @@ import ast
 from conftest import ROOT
 
 # A module may import only from its own rank or a lower one: matching <- landmarks <- service's parts <- the CLI.
-RANKS = {"matching": 0, "landmarks": 1, "service.transport": 2, "service.datasets": 2, "service.server": 3, "service.view": 3,
+RANKS = {"matching": 0, "landmarks": 1, "service.config": 1.5, "service.transport": 2, "service.datasets": 2, "service.server": 3, "service.view": 3,
          "service.offline": 3.5,
          "service.bench": 4, "service.evaluation": 5, "service": 6}
 
@@ -39,9 +39,9 @@ def test_imports_run_one_way():
     assert not wrong, wrong
 
 
-def test_service_parts_are_folders_and_only_the_cli_and_demo_sit_at_the_top():
+def test_service_parts_are_folders_and_only_its_config_and_the_demo_sit_at_the_top():
     top = sorted(p.name for p in (ROOT / "service").glob("*.py"))
-    assert top == ["__init__.py", "demo.py"]
+    assert top == ["__init__.py", "config.py", "demo.py"]
     for part in ("cli", "transport", "server", "datasets", "view", "offline", "bench", "evaluation"):
         assert (ROOT / "service" / part / "__init__.py").is_file()
 

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from conftest import KITTI
 
-from fieldloc.matching.config import Config
+from fieldloc.service.config import Config
 from fieldloc.matching.field import LikelihoodField
 from fieldloc.matching.localizer import Localizer
 from fieldloc.matching.se3 import pose_error, pose_from_xyzrpy, se3_exp

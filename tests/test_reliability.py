@@ -15,7 +15,7 @@ from conftest import ROOT, fieldloc as run_fieldloc
 from test_service import fieldloc, wait_for
 
 from fieldloc.matching.cloud import write_pcd
-from fieldloc.matching.config import Config
+from fieldloc.service.config import Config
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.se3 import pose_error
 from fieldloc.service.transport.client import Client

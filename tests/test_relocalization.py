@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from fieldloc.matching.config import Config
+from fieldloc.service.config import Config
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.localizer import Localizer
 from fieldloc.matching.particles import ParticleFilter, kld_bound, low_variance_sampler

@@ -4,7 +4,7 @@ import pytest
 import yaml
 from conftest import ROOT
 
-from fieldloc.matching.config import Config, load_config
+from fieldloc.service.config import Config, load_config
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.se3 import inverse, pose_error, pose_from_xyzrpy, se3_exp, se3_log
 

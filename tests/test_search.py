@@ -9,7 +9,7 @@ from conftest import KITTI
 
 from fieldloc.matching import kernels
 from fieldloc.matching.cloud import write_pcd
-from fieldloc.matching.config import Config
+from fieldloc.service.config import Config
 from fieldloc.matching.field import LikelihoodField
 from fieldloc.matching.ground import GroundMap
 from fieldloc.matching.maps import merge_scans

@@ -11,7 +11,7 @@ def inbox(max_payload_bytes=100, max_scan_rate=0.0, size=3) -> Inbox:
 
 
 def test_limits_from_the_config_section():
-    from fieldloc.matching.config import Config
+    from fieldloc.service.config import Config
 
     service = Config.model_validate({"service": {"max_payload_bytes": 7, "max_scan_rate": 3, "inbox": 5}}).service
     assert Limits.of(service) == Limits(7, 3.0, 5)

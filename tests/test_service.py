@@ -19,7 +19,7 @@ from rosbags.typesys import Stores, get_typestore
 from test_codecs import FIELDS, LAYOUT, cloud, records
 
 from fieldloc.matching.cloud import write_pcd
-from fieldloc.matching.config import Config
+from fieldloc.service.config import Config
 from fieldloc.matching.field import LikelihoodField
 from fieldloc.matching.maps import merge_scans
 from fieldloc.service.bench.children import command

@@ -9,7 +9,7 @@ import pytest
 
 from test_service import Raw, wait_for
 
-from fieldloc.matching.config import Config
+from fieldloc.service.config import Config
 from fieldloc.matching.se3 import pose_error
 from fieldloc.service.transport.client import Client
 from fieldloc.service.transport.codecs import decode_pose, encode_pose

@@ -18,7 +18,7 @@ from test_service import service, street  # noqa: F401 (a fixture)
 from fieldloc.service.server import launch as server_module
 from fieldloc.service.transport.session import free_port, open_session, zenoh_config
 
-from fieldloc.matching.config import Config
+from fieldloc.service.config import Config
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.field import LikelihoodField
 from fieldloc.service.transport import trackers

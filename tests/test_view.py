@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 from conftest import ROOT, fieldloc
 
-from fieldloc.matching.config import Config
+from fieldloc.service.config import Config
 from fieldloc.matching.field import LikelihoodField
 from fieldloc.matching.maps import merge_scans
 from fieldloc.service.bench.children import command

@@ -27,7 +27,7 @@ from fieldloc.landmarks.smoother import Fusion, planar
 from fieldloc.landmarks.landmark_map import LandmarkMap
 from fieldloc.landmarks.observations import Observation
 from fieldloc.matching.codes import Code
-from fieldloc.matching.config import Config
+from fieldloc.service.config import Config
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.motion import increment_covariance, integrate_velocity, normalize_angle, odometry_deltas
 from fieldloc.matching.se3 import inverse, pose_from_xyzrpy

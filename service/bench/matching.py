@@ -10,7 +10,7 @@ import numpy as np
 from tqdm import tqdm
 
 from fieldloc.matching.cloud import write_pcd
-from fieldloc.matching.config import Config
+from fieldloc.service.config import Config
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.field import LikelihoodField
 from fieldloc.matching.fieldcache import cache_path, generated_map_file

@@ -7,7 +7,7 @@ import tempfile
 from pathlib import Path
 from typing import Callable
 
-from fieldloc.matching.config import Config, config_to_yaml
+from fieldloc.service.config import Config, config_to_yaml
 from fieldloc.service.bench.auth import run_auth
 from fieldloc.service.bench.fuzz import fuzz_decoders, fuzz_service
 from fieldloc.service.bench.restarts import run_restart, run_router_restart

@@ -9,7 +9,7 @@ import time
 import numpy as np
 from tqdm import tqdm
 
-from fieldloc.matching.config import Config
+from fieldloc.service.config import Config
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.field import LikelihoodField
 from fieldloc.matching.ground import GroundMap

@@ -17,7 +17,7 @@ from typing import Callable, Iterator
 import numpy as np
 from tqdm import tqdm
 
-from fieldloc.matching.config import Config, config_to_yaml
+from fieldloc.service.config import Config, config_to_yaml
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.fieldcache import cache_dir, load_field
 from fieldloc.service.bench.children import Child

@@ -9,7 +9,7 @@ from pathlib import Path
 from typing import Callable
 
 from fieldloc.matching.codes import Code
-from fieldloc.matching.config import Config
+from fieldloc.service.config import Config
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.fieldcache import load_field
 from fieldloc.matching.se3 import pose_error

@@ -10,7 +10,7 @@ import numpy as np
 import typer
 
 from fieldloc.matching.atomic import atomic_write_text
-from fieldloc.matching.config import config_to_yaml, load_config
+from fieldloc.service.config import config_to_yaml, load_config
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.service.cli.common import ConfigOption
 

@@ -8,7 +8,7 @@ import numpy as np
 import typer
 
 from fieldloc.landmarks.observations import load_observations
-from fieldloc.matching.config import load_config
+from fieldloc.service.config import load_config
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.fieldcache import load_field
 from fieldloc.matching.se3 import pose_error

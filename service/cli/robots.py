@@ -10,7 +10,7 @@ import typer
 from tqdm import tqdm
 
 from fieldloc.matching.atomic import atomic_write_text
-from fieldloc.matching.config import load_config
+from fieldloc.service.config import load_config
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.service.cli.common import (ConfigOption, GrpcPortOption, GroundtruthOption, SaveOption, TopicOption,
                                          WebPortOption, ZenohConfigOption, hold_view, open_view, selection,

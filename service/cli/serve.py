@@ -7,7 +7,7 @@ from typing import Optional
 import typer
 
 from fieldloc.matching.atomic import atomic_write_text
-from fieldloc.matching.config import load_config
+from fieldloc.service.config import load_config
 from fieldloc.service.cli.common import ConfigOption, ConnectOption, ListenOption, ZenohConfigOption, stop_event
 
 

@@ -9,7 +9,7 @@ from tqdm import tqdm
 
 from fieldloc.landmarks.calibration import fit_velocity_alphas
 from fieldloc.matching.beam import expected_ranges
-from fieldloc.matching.config import Config
+from fieldloc.service.config import Config
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.field import FieldGrid
 from fieldloc.matching.fieldcache import load_field

@@ -111,7 +111,7 @@ def execute_run(run: RunSpec, out_dir: str, position: int = 1, threads: int = 0,
     metrics.json. `threads` > 0 caps KISS-ICP's threads where the run's config leaves them at 0 (all cores);
     `progress(name, done, total)` replaces the tqdm bar at `position`. Returns the report row; an error is a
     failed row, never an exception."""
-    from fieldloc.matching.config import Config, config_to_yaml, with_odometry_threads
+    from fieldloc.service.config import Config, config_to_yaml, with_odometry_threads
     from fieldloc.service.datasets.kitti import open_dataset, write_kitti_poses
 
     folder = Path(out_dir) / run.name

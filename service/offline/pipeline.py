@@ -10,7 +10,7 @@ from typing import Callable, Iterable, Iterator, Sequence
 import numpy as np
 
 from fieldloc.landmarks.fused import make_tracker
-from fieldloc.matching.config import Config
+from fieldloc.service.config import Config
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.field import LikelihoodField
 from fieldloc.matching.ground import GroundMap

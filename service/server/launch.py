@@ -9,7 +9,7 @@ from typing import Callable
 
 import zenoh
 
-from fieldloc.matching.config import Config
+from fieldloc.service.config import Config
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.fieldcache import load_field
 from fieldloc.matching.maps import load_map

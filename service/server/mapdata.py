@@ -6,7 +6,7 @@ import logging
 import numpy as np
 
 from fieldloc.landmarks.landmark_map import load_landmark_map
-from fieldloc.matching.config import Config
+from fieldloc.service.config import Config
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.field import LikelihoodField
 from fieldloc.matching.ground import GroundMap

@@ -10,7 +10,7 @@ from typing import Mapping, Protocol, Sequence
 
 import numpy as np
 
-from fieldloc.matching.config import Config
+from fieldloc.service.config import Config
 from fieldloc.matching.field import LikelihoodField
 from fieldloc.matching.ground import GroundMap
 from fieldloc.service.transport.balance import lane_to_relieve

@@ -11,7 +11,7 @@ import time
 import numpy as np
 import zenoh
 
-from fieldloc.matching.config import Config
+from fieldloc.service.config import Config
 from fieldloc.matching.field import LikelihoodField
 from fieldloc.service.server.endpoints import Endpoints, robot_of
 from fieldloc.service.server.housekeeping import housekeeping

@@ -11,7 +11,7 @@ import numpy as np
 
 from fieldloc.landmarks.fused import make_tracker
 from fieldloc.landmarks.observations import parse_landmark_message
-from fieldloc.matching.config import Config
+from fieldloc.service.config import Config
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.field import LikelihoodField
 from fieldloc.matching.ground import GroundMap

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from fieldloc.matching.config import Config
+from fieldloc.service.config import Config
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.field import LikelihoodField
 from fieldloc.matching.fieldcache import cache_dir
