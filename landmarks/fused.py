@@ -14,6 +14,7 @@ from dataclasses import replace
 import gtsam
 import numpy as np
 
+from fieldloc.matching.codes import Code
 from fieldloc.landmarks.config import FusedConfig
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.field import LikelihoodField
@@ -68,11 +69,11 @@ class FusedLocalizer(Tracker):
         if self.localizer.state == State.WAITING_FOR_POSE:
             start = pose_from_sightings(message.observations, self.fusion.map, self.config)
             if start is None:
-                rejected["NO_INITIAL_POSE"] += len(message.observations)
+                rejected[Code.NO_INITIAL_POSE] += len(message.observations)
             else:
                 self.reset(*start)
         elif message.stamp < self._stamp:
-            rejected["OUT_OF_ORDER"] += len(message.observations)
+            rejected[Code.OUT_OF_ORDER] += len(message.observations)
         else:
             self._pending.append((message.stamp, message.observations))
         return dict(rejected)
@@ -80,9 +81,9 @@ class FusedLocalizer(Tracker):
     def step(self, points_lidar: np.ndarray, name: str = "scan", stamp: float | None = None,
              times: np.ndarray | None = None) -> Estimate:
         if stamp is None:
-            raise FieldlocError("STAMP_MISSING", f"{name}: the fused tracker needs scan stamps")
+            raise FieldlocError(Code.STAMP_MISSING, f"{name}: the fused tracker needs scan stamps")
         if stamp < self._stamp:
-            raise FieldlocError("OUT_OF_ORDER", f"{name}: stamp {stamp} is before the last scan's {self._stamp}")
+            raise FieldlocError(Code.OUT_OF_ORDER, f"{name}: stamp {stamp} is before the last scan's {self._stamp}")
         est = self.localizer.step(points_lidar, name, stamp, times)
         sightings = self._sightings_at(stamp, est.T_map_lidar)
         if self._last is not None:

@@ -29,6 +29,7 @@ from collections import Counter
 import gtsam
 import numpy as np
 
+from fieldloc.matching.codes import Code
 from fieldloc.landmarks.config import FusedConfig
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.se3 import inverse
@@ -131,13 +132,13 @@ class Fusion(SightingNoise, ErrorStates):
 
     def _require(self) -> None:
         if self._isam is None:
-            raise FieldlocError("NO_INITIAL_POSE", "the smoother has no initial pose yet")
+            raise FieldlocError(Code.NO_INITIAL_POSE, "the smoother has no initial pose yet")
 
     def predict(self, T_increment: np.ndarray, covariance: np.ndarray, stamp: float) -> None:
         """A new pose key, T_increment (the motion since the last key, in its frame) with its (6, 6) covariance."""
         self._require()
         if not stamp >= self._stamp:
-            raise FieldlocError("OUT_OF_ORDER", f"stamp {stamp} is before the last update's {self._stamp}")
+            raise FieldlocError(Code.OUT_OF_ORDER, f"stamp {stamp} is before the last update's {self._stamp}")
         covariance = np.asarray(covariance, dtype=np.float64) * self.motion_scale
         self._graph.add(gtsam.BetweenFactorPose3(X(self._k), X(self._k + 1), gtsam.Pose3(T_increment),
                                                  gtsam.noiseModel.Gaussian.Covariance(covariance)))

@@ -5,6 +5,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .codes import Code
 from .config import MatchingConfig, LocalizerConfig
 from .errors import FieldlocError
 from .field import LikelihoodField
@@ -121,19 +122,19 @@ class Localizer(Tracker):
         """Localise one raw scan (N, 3, lidar frame; optional per-point times (N,) s for deskewing); the first after
         reset() starts from the reset pose."""
         if self._T_map_lidar is None:
-            raise FieldlocError("NO_INITIAL_POSE", f"{name}: no initial pose yet; call reset() first")
+            raise FieldlocError(Code.NO_INITIAL_POSE, f"{name}: no initial pose yet; call reset() first")
         t0 = time.perf_counter()
         pre = self.config.preprocess
         cleaned = clean_and_crop(points_lidar, pre.min_range, pre.max_range, name)
         if len(cleaned.points) > pre.max_points:
-            raise FieldlocError("SCAN_TOO_LARGE", f"{name}: {len(cleaned.points)} points, limit {pre.max_points}")
+            raise FieldlocError(Code.SCAN_TOO_LARGE, f"{name}: {len(cleaned.points)} points, limit {pre.max_points}")
         mc = self.config.matcher
         query, counts = voxel_points(cleaned.points, mc.query_voxel, mc.query_point)
         t1 = time.perf_counter()
         if times is not None:
             times = np.asarray(times, dtype=np.float64)
             if times.shape != (len(points_lidar),):
-                raise FieldlocError("SCAN_TIMES", f"{name}: {times.shape[0] if times.ndim else 0} times for "
+                raise FieldlocError(Code.SCAN_TIMES, f"{name}: {times.shape[0] if times.ndim else 0} times for "
                                                   f"{len(points_lidar)} points")
             times = times[cleaned.keep]
         velocity = self._odometry_velocity(stamp)

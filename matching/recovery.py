@@ -15,6 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .codes import Code
 from .config import MatchingConfig
 from .errors import FieldlocError
 from .localizer import Estimate
@@ -79,7 +80,7 @@ class Recovery(Tracker):
         """Start a relocalisation (near the pose `near` first when given, else map-wide); RELOCALISE_UNAVAILABLE when
         there is no relocaliser (a map without ground)."""
         if self.relocalizer is None:
-            raise FieldlocError("RELOCALISE_UNAVAILABLE", "relocalisation needs a ground map, and this map has none")
+            raise FieldlocError(Code.RELOCALISE_UNAVAILABLE, "relocalisation needs a ground map, and this map has none")
         self.relocalizer.start(near)
         self._confirm = 0
         self._own_track = False  # asked for: the search alone
@@ -90,7 +91,7 @@ class Recovery(Tracker):
         """One scan; its estimate, with `state` set, or None while relocalising has no candidate."""
         if self.state == State.WAITING_FOR_POSE:
             if not self.relocalises:
-                raise FieldlocError("NO_INITIAL_POSE", f"{name}: no initial pose yet")
+                raise FieldlocError(Code.NO_INITIAL_POSE, f"{name}: no initial pose yet")
             self.relocalize(None, "scan without an initial pose")
         if self.state == State.RELOCALISING:
             return self._relocalising(points_lidar, name, stamp, times)

@@ -5,6 +5,7 @@ from typing import Sequence
 import numba as nb
 import numpy as np
 
+from .codes import Code
 from .errors import FieldlocError
 
 
@@ -99,7 +100,7 @@ def parse_initial_pose(pose: str | Sequence[float], option: str = "--initial-pos
     try:
         x, y, z, roll, pitch, yaw = (float(v) for v in values)
     except (TypeError, ValueError):
-        raise FieldlocError("INITIAL_POSE_INVALID", f"{option} {pose!r}: expected 'x y z roll pitch yaw'") from None
+        raise FieldlocError(Code.INITIAL_POSE_INVALID, f"{option} {pose!r}: expected 'x y z roll pitch yaw'") from None
     return pose_from_xyzrpy(x, y, z, *np.radians([roll, pitch, yaw]))
 
 

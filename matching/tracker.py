@@ -5,6 +5,7 @@ from abc import ABC, abstractmethod
 
 import numpy as np
 
+from .codes import Code
 from .errors import FieldlocError
 from .states import State
 
@@ -29,4 +30,4 @@ class Tracker(ABC):
     def add_landmarks(self, message) -> dict[str, int]:
         """Queue a landmarks.LandmarkMessage for the next scan; returns its rejected sightings' counts by reason.
         Only a tracker whose `fuses_landmarks` is true takes them."""
-        raise FieldlocError("LANDMARKS_UNUSED", "landmarks need the fused tracker (config fusion)")
+        raise FieldlocError(Code.LANDMARKS_UNUSED, "landmarks need the fused tracker (config fusion)")

@@ -9,6 +9,7 @@ from fieldloc.matching.codes import Code
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.states import State
 from fieldloc.service.bench.error_tables import replace_error_tables
+from fieldloc.service.transport.contract import Input
 
 SOURCES = [p for folder in ("matching", "landmarks", "service") for p in sorted((ROOT / folder).rglob("*.py"))]
 # files that name codes without raising them: the registry and the docs' tables
@@ -118,3 +119,43 @@ def test_docs_error_tables_are_the_registry():
 def test_a_docs_file_without_the_tables_is_refused():
     with pytest.raises(FieldlocError, match="REPORT_INVALID: x.md: no '<!-- codes: input"):
         replace_error_tables("no tables", "x.md")
+
+
+ENUM_MODULES = NOT_RAISING | {ROOT / "matching" / "states.py", ROOT / "service" / "transport" / "contract.py"}
+KINDS = set(Input)
+
+
+def _bare(tree: ast.AST, kinds: bool = True) -> list[tuple[int, str]]:
+    """Codes and states written as string literals and, with `kinds`, input kinds compared with, listed in a
+    comparison or used as a key's topic (key(prefix, robot, "scan")); f-string pieces are text, not values."""
+    pieces = {id(v) for node in ast.walk(tree) if isinstance(node, ast.JoinedStr) for v in node.values}
+    found = []
+    for node in ast.walk(tree):
+        if _str(node) is not None and id(node) not in pieces and (node.value in set(Code) or node.value in set(State)):
+            found.append((node.lineno, node.value))
+        elif isinstance(node, ast.Compare) and kinds:
+            for side in [node.left, *node.comparators]:
+                items = side.elts if isinstance(side, (ast.Tuple, ast.List, ast.Set)) else [side]
+                found += [(i.lineno, i.value) for i in items if _str(i) in KINDS]
+        elif kinds and isinstance(node, ast.Call) and getattr(node.func, "id", None) == "key" and len(node.args) == 3 \
+                and _str(node.args[2]) in KINDS:
+            found.append((node.lineno, node.args[2].value))
+    return found
+
+
+def _handles_inputs(path) -> bool:
+    """The modules where "scan", "landmarks", ... are input kinds (elsewhere they also name other things)."""
+    rel = path.relative_to(ROOT).as_posix()
+    return rel.startswith(("service/transport/", "service/server/")) or rel == "service/bench/fuzz.py"
+
+
+def test_no_code_state_or_input_kind_is_a_bare_string_outside_its_enum():
+    bare = [f"{p.relative_to(ROOT)}:{line} {value!r}" for p in SOURCES if p not in ENUM_MODULES
+            for line, value in _bare(ast.parse(p.read_text()), _handles_inputs(p))]
+    assert not bare, bare
+
+
+def test_the_bare_string_scan_sees_each_form():
+    found = _bare(ast.parse('x = "TRACKING"\nif kind == "scan": pass\nif k in ("resume", "x"): pass\n'
+                            'key(p, r, "initialpose")\nf"{a} TRACKING"\ny = "scan"\n'))
+    assert [v for _, v in found] == ["TRACKING", "scan", "resume", "initialpose"]

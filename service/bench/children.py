@@ -11,6 +11,7 @@ import time
 from pathlib import Path
 from typing import Callable
 
+from fieldloc.matching.codes import Code
 from fieldloc.matching.errors import FieldlocError
 
 STOP_TIMEOUT_S = 30.0  # after SIGTERM, then SIGKILL
@@ -69,7 +70,7 @@ class Child:
             return next((line for line in self.output().splitlines() if text in line), None)
 
         if not self.wait_until(lambda: line() is not None, timeout):
-            raise FieldlocError("SERVICE_UNREACHABLE", f"no {text!r} from {' '.join(self.args)}; its log: "
+            raise FieldlocError(Code.SERVICE_UNREACHABLE, f"no {text!r} from {' '.join(self.args)}; its log: "
                                                        f"{self.log.name}")
         return line()
 

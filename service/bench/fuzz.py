@@ -18,6 +18,7 @@ from hypothesis import seed as fixed_seed
 from hypothesis import strategies as st
 
 from fieldloc.landmarks.observations import parse_landmark_message
+from fieldloc.matching.codes import Code
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.service.transport.codecs import (
     POINTCLOUD2,
@@ -30,6 +31,7 @@ from fieldloc.service.transport.codecs import (
     encode_pose,
     encode_scan,
 )
+from fieldloc.service.transport.contract import Input
 
 HANG_S = 1.0  # an input taking longer than this to be decoded or rejected is a hang
 RETIMES = 3  # ... each of this many times more that it is timed alone, after a collection
@@ -37,12 +39,12 @@ RETIMES = 3  # ... each of this many times more that it is timed alone, after a 
 
 def decode(topic: str, payload: bytes) -> None:
     """Decode a payload as the service decodes that topic's inputs (raises FieldlocError on bad input)."""
-    if topic == "scan":
+    if topic == Input.SCAN:
         decode_scan(payload, "fuzz/scan")
-    elif topic == "initialpose":
+    elif topic == Input.INITIALPOSE:
         decode_pose(payload, "fuzz/initialpose")
     else:
-        parse_landmark_message(decode_json(payload, "LANDMARKS_INVALID", "fuzz/landmarks"), "fuzz/landmarks")
+        parse_landmark_message(decode_json(payload, Code.LANDMARKS_INVALID, "fuzz/landmarks"), "fuzz/landmarks")
 
 
 def timed(decoder: Callable[[str, bytes], None], topic: str, payload: bytes) -> tuple[float, Exception | None]:
@@ -168,9 +170,9 @@ def valid_inputs() -> list[tuple[str, bytes]]:
     """Valid inputs of each topic, the mutations' starting points."""
     rng = np.random.default_rng(0)
     points = rng.normal(0, 10, (200, 3)).astype(np.float32)
-    return [("scan", encode_scan(points, 1.5)), ("scan", encode_scan(points, 2.5, times=np.linspace(0, 0.1, 200))),
-            ("initialpose", encode_pose(np.eye(4), np.eye(6) * 0.01, 3.0)),
-            ("landmarks", encode_landmarks(4.0, [{"id": 7, "range": 3.2, "bearing": 0.4}]))]
+    return [(Input.SCAN, encode_scan(points, 1.5)), (Input.SCAN, encode_scan(points, 2.5, times=np.linspace(0, 0.1, 200))),
+            (Input.INITIALPOSE, encode_pose(np.eye(4), np.eye(6) * 0.01, 3.0)),
+            (Input.LANDMARKS, encode_landmarks(4.0, [{"id": 7, "range": 3.2, "bearing": 0.4}]))]
 
 
 def mutations(count: int, rng: np.random.Generator) -> Iterator[tuple[str, bytes]]:
@@ -198,7 +200,7 @@ def mutations(count: int, rng: np.random.Generator) -> Iterator[tuple[str, bytes
             b[i:i + 4] = extremes[rng.integers(len(extremes))].tobytes()
         else:
             depth = int(rng.integers(1, 100_000))
-            topic, b = "landmarks", bytearray(b"[" * depth + b"]" * depth)
+            topic, b = Input.LANDMARKS, bytearray(b"[" * depth + b"]" * depth)
         yield topic, bytes(b)
 
 
@@ -206,10 +208,10 @@ def generate(count: int, sink: Callable[[str, bytes], None], seed: int = 0) -> N
     """`count` inputs, each handed to sink(topic, payload): 2/5 PointCloud2 from hypothesis, 2/5 CDR mutations,
     1/5 JSON documents."""
     clouds, mutated = 2 * count // 5, 2 * count // 5
-    _run(point_clouds(), "scan", sink, clouds, seed)
+    _run(point_clouds(), Input.SCAN, sink, clouds, seed)
     for topic, payload in mutations(mutated, np.random.default_rng(seed)):
         sink(topic, payload)
-    _run(_json_documents(), "landmarks", sink, count - clouds - mutated, seed)
+    _run(_json_documents(), Input.LANDMARKS, sink, count - clouds - mutated, seed)
 
 
 def fuzz_decoders(count: int, echo: Callable = print, seed: int = 0) -> dict:
@@ -236,11 +238,11 @@ def fuzz_service(session, prefix: str, count: int, echo: Callable = print, seed:
 
     def on_status(sample):
         with cond:
-            statuses.append(status_json(sample.payload.to_bytes(), "STATUS_INVALID", "status"))
+            statuses.append(status_json(sample.payload.to_bytes(), Code.STATUS_INVALID, "status"))
             cond.notify_all()
 
     sub = session.declare_subscriber(f"{prefix}/fuzz/status", on_status)
-    publishers = {t: session.declare_publisher(f"{prefix}/fuzz/{t}") for t in ("scan", "initialpose", "landmarks")}
+    publishers = {t: session.declare_publisher(f"{prefix}/fuzz/{t}") for t in (Input.SCAN, Input.INITIALPOSE, Input.LANDMARKS)}
     tally = {"inputs": 0, "crashes": 0, "hangs": 0, "uncoded": 0}
     codes: Counter = Counter()
     inputs: list[tuple[str, bytes]] = []
@@ -260,7 +262,7 @@ def fuzz_service(session, prefix: str, count: int, echo: Callable = print, seed:
             error = status["last_error"]
             if error is not None:
                 codes[error.get("code")] += 1
-                tally["crashes"] += error.get("code") == "INTERNAL_ERROR"
+                tally["crashes"] += error.get("code") == Code.INTERNAL_ERROR
                 tally["uncoded"] += not error.get("code")
         alive = any(r.ok is not None for r in session.get(f"{prefix}/map/info", timeout=timeout))
     finally:

@@ -9,6 +9,7 @@ from typing import Callable
 import numpy as np
 from tqdm import tqdm
 
+from fieldloc.matching.codes import Code
 from fieldloc.matching.cloud import write_pcd
 from fieldloc.service.config import Config
 from fieldloc.matching.errors import FieldlocError
@@ -121,13 +122,13 @@ def run_bench(dataset: str | Path, config: Config, hard: bool = False, limit: in
     config = _with_threads(config, threads)
     ds = open_dataset(dataset)
     if ds.poses is None:
-        raise FieldlocError("POSES_MISSING", f"{ds.root}: bench needs poses.txt (ground truth)")
+        raise FieldlocError(Code.POSES_MISSING, f"{ds.root}: bench needs poses.txt (ground truth)")
     queries_all = list(range(1, len(ds), 2))
     starts = dict(zip(queries_all, perturbations(len(queries_all), seed, hard)))
     queries = queries_all[:limit] if limit else queries_all
     scored = [i for i in queries if i not in ds.unscored]
     if not scored:
-        raise FieldlocError("BENCH_EMPTY", f"{ds.root}: no scored query scans (limit {limit})")
+        raise FieldlocError(Code.BENCH_EMPTY, f"{ds.root}: no scored query scans (limit {limit})")
 
     gt_sigma = getattr(ds, "gt_sigma", None)  # a bag has no groundtruth.yaml: exact poses
     map_points, map_s, map_path = bench_map(ds, progress)

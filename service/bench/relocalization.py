@@ -9,6 +9,7 @@ import time
 import numpy as np
 from tqdm import tqdm
 
+from fieldloc.matching.codes import Code
 from fieldloc.service.config import Config
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.field import LikelihoodField
@@ -43,7 +44,7 @@ def kidnap_stream(positions: np.ndarray) -> tuple[list[int], list[int]]:
             d = np.linalg.norm(positions - here, axis=1)
             k = int(np.argmin(np.abs(d - KIDNAP_M)))
             if not 50.0 <= d[k] <= 200.0:
-                raise FieldlocError("BENCH_GLOBAL_SMALL", f"no scan 50-200 m from scan position {stream[-1]} "
+                raise FieldlocError(Code.BENCH_GLOBAL_SMALL, f"no scan 50-200 m from scan position {stream[-1]} "
                                                           f"(the nearest to {KIDNAP_M:.0f} m is {d[k]:.0f} m away)")
             kidnaps.append(len(stream))
     return stream, kidnaps
@@ -129,7 +130,7 @@ def run_bench_global(dataset, config: Config, progress: bool = True, limit: int 
     figures)."""
     ds = open_dataset(dataset)
     if ds.poses is None:
-        raise FieldlocError("POSES_MISSING", f"{ds.root}: bench-global needs poses.txt (ground truth)")
+        raise FieldlocError(Code.POSES_MISSING, f"{ds.root}: bench-global needs poses.txt (ground truth)")
     odd = list(range(1, len(ds), 2))
     stream, kidnaps = kidnap_stream(np.array([ds.poses[i][:3, 3] for i in odd]))  # too small: fails before the work
     starts = odd[::5][:limit] if limit else odd[::5]

@@ -17,6 +17,7 @@ from typing import Callable, Iterator
 import numpy as np
 from tqdm import tqdm
 
+from fieldloc.matching.codes import Code
 from fieldloc.service.config import Config, config_to_yaml
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.fieldcache import cache_dir, load_field
@@ -57,7 +58,7 @@ class ServiceProcess(Child):
         super().start()
         if not self.wait_until(self._answers, timeout=120.0, interval=0.5):
             self.stop()
-            raise FieldlocError("SERVICE_UNREACHABLE", f"fieldloc serve did not come up on {self.endpoint}; "
+            raise FieldlocError(Code.SERVICE_UNREACHABLE, f"fieldloc serve did not come up on {self.endpoint}; "
                                                        f"its log: {self.log.name}")
 
     def _answers(self) -> bool:
@@ -120,7 +121,7 @@ class ViewerProcess(Child):
         self.out = out
         if not self.wait_until(lambda: "recording to" in self.output(), timeout=60.0):
             self.kill()
-            raise FieldlocError("VIEWER_FAILED", f"fieldloc view did not start: {self.output()}")
+            raise FieldlocError(Code.VIEWER_FAILED, f"fieldloc view did not start: {self.output()}")
 
     def stop(self) -> dict:
         """Stop it; what it drew ({"poses", "scans", "statuses", "sightings"}), its CPU seconds and the recording's
@@ -130,7 +131,7 @@ class ViewerProcess(Child):
         cpu = psutil.Process(self.proc.pid).cpu_times()
         self.proc.send_signal(signal.SIGINT)
         if self.proc.wait(timeout=60) != 0:
-            raise FieldlocError("VIEWER_FAILED", f"fieldloc view exited with {self.proc.returncode}: {self.output()}")
+            raise FieldlocError(Code.VIEWER_FAILED, f"fieldloc view exited with {self.proc.returncode}: {self.output()}")
         last = [line for line in self.output().splitlines() if line.startswith("view: ")][-1]
         drawn = {w.split()[1]: int(w.split()[0]) for w in last.removeprefix("view: ").split(", ")}
         return {**drawn, "cpu_s": cpu.user + cpu.system, "recording": str(self.out),
@@ -166,7 +167,7 @@ class Stream:
         self.name, self.prefix = name, config.service.prefix
         self.ds = open_dataset(dataset)
         if self.ds.poses is None:
-            raise FieldlocError("POSES_MISSING", f"{self.ds.root}: bench-service needs poses.txt (ground truth)")
+            raise FieldlocError(Code.POSES_MISSING, f"{self.ds.root}: bench-service needs poses.txt (ground truth)")
         self.map_file = map_file = even_scans_map(self.ds, config)
         load_field(map_file, config.field)  # build and cache now, so the service only loads it
         self.points = [self.ds.scan(i) for i in tqdm(range(len(self.ds)), desc=f"reading {name} scans",
@@ -258,7 +259,7 @@ def run_bench_service(dataset: Path, config: Config, config_file: Path | None = 
     `failover_rate` Hz on the key frames, on for `failover_seconds` after the kill (bench/failover.py), and the
     JSON gains `failover`."""
     if stream not in STREAMS:
-        raise FieldlocError("BENCH_INVALID", f"--stream {stream}: expected one of {', '.join(STREAMS)}")
+        raise FieldlocError(Code.BENCH_INVALID, f"--stream {stream}: expected one of {', '.join(STREAMS)}")
     if viewer is not None and not config.service.debug:
         config, config_file = _with_debug(config)
     keyframes = Stream("keyframes", dataset, config, config_file, progress, echo)

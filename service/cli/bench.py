@@ -6,6 +6,7 @@ from typing import Optional
 
 import typer
 
+from fieldloc.matching.codes import Code
 from fieldloc.matching.atomic import atomic_write_text
 from fieldloc.service.config import load_config
 from fieldloc.matching.errors import FieldlocError
@@ -35,7 +36,7 @@ def bench(dataset: Path, hard: bool = typer.Option(False, "--hard", help="4x the
     for v in variant:
         name, sep, path = v.partition("=")
         if not sep or not name or not path:
-            raise FieldlocError("VARIANT_INVALID", f"--variant {v!r}: expected NAME=CONFIG.yaml")
+            raise FieldlocError(Code.VARIANT_INVALID, f"--variant {v!r}: expected NAME=CONFIG.yaml")
         variants[name] = load_config(path)
     result = run_bench(dataset, load_config(config), hard, limit, seed, names, not no_peer_p2, threads=threads,
                        variants=variants)
@@ -98,7 +99,7 @@ def bench_reliability(json_out: Optional[Path] = typer.Option(None, "--json", he
     part = part or list(PARTS)
     unknown = sorted(set(part) - set(PARTS))
     if unknown:
-        raise FieldlocError("BENCH_INVALID", f"--part {unknown[0]}: expected one of {', '.join(PARTS)}")
+        raise FieldlocError(Code.BENCH_INVALID, f"--part {unknown[0]}: expected one of {', '.join(PARTS)}")
     result = run_bench_reliability(dataset or default_dataset(), load_config(config), config, fuzz_inputs,
                                    live_inputs, soak_minutes, part, echo=typer.echo)
     typer.echo(format_table(result))
@@ -159,7 +160,7 @@ def report(files: list[Path] = typer.Argument(..., metavar="JSON...", help="benc
     from fieldloc.service.bench.report import build, replace_readme_block
 
     if readme and not readme.is_file():
-        raise FieldlocError("REPORT_INVALID", f"--readme {readme}: no such file")
+        raise FieldlocError(Code.REPORT_INVALID, f"--readme {readme}: no such file")
     document, block = build(files)
     readme_text = replace_readme_block(readme.read_text(), block, str(readme)) if readme else None
     atomic_write_text(output, document)

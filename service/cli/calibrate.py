@@ -9,6 +9,7 @@ from typing import Optional
 import numpy as np
 import typer
 
+from fieldloc.matching.codes import Code
 from fieldloc.matching.atomic import atomic_write_text
 from fieldloc.service.config import config_to_yaml, load_config
 from fieldloc.matching.errors import FieldlocError
@@ -59,7 +60,7 @@ def calibrate_sensor(dataset: Path = typer.Argument(..., help="A KITTI-like fold
 
     cfg = load_config(config)
     if not map_file.is_file():
-        raise FieldlocError("MAP_UNREADABLE", f"{map_file}: no such map file")
+        raise FieldlocError(Code.MAP_UNREADABLE, f"{map_file}: no such map file")
     overrides, report, (plots, train) = fit_sensor(dataset, map_file, cfg, by_angle, learn, evaluate, beams,
                                                    min_samples, say=lambda m: typer.echo(m, err=True))
     for line in fit_lines(report, evaluate):

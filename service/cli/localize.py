@@ -7,6 +7,7 @@ from typing import Optional
 import numpy as np
 import typer
 
+from fieldloc.matching.codes import Code
 from fieldloc.landmarks.observations import load_observations
 from fieldloc.service.config import load_config
 from fieldloc.matching.errors import FieldlocError
@@ -51,7 +52,7 @@ def localize(dataset: Path, map_file: Path = typer.Option(..., "--map", help="Pr
     points_map = load_map(map_file)
     tracker = offline_tracker(field, points_map, cfg)
     if messages and not tracker.fuses_landmarks:
-        raise FieldlocError("LANDMARKS_UNUSED", f"{landmarks}: sightings need fusion.enabled in the config")
+        raise FieldlocError(Code.LANDMARKS_UNUSED, f"{landmarks}: sightings need fusion.enabled in the config")
     feed = Landmarks(messages)
     observers = [feed, Progress(len(selected), "localising")]
     if recording is not None:
@@ -97,12 +98,12 @@ def relocalize(dataset: Path, map_file: Path = typer.Option(..., "--map", help="
 
     cfg = load_config(config)
     if (near is None) != (radius is None) or (radius is not None and not radius > 0):
-        raise FieldlocError("NEAR_INVALID", "--near and --radius go together, the radius > 0 m")
+        raise FieldlocError(Code.NEAR_INVALID, "--near and --radius go together, the radius > 0 m")
     prior = (parse_initial_pose(near, "--near"), radius) if near is not None else None
     ds = open_dataset(dataset)
     for k in scan:
         if not 0 <= k < len(ds):
-            raise FieldlocError("SCAN_INDEX", f"{ds.root}: --scan {k} is out of range (0..{len(ds) - 1})")
+            raise FieldlocError(Code.SCAN_INDEX, f"{ds.root}: --scan {k} is out of range (0..{len(ds) - 1})")
     field, _ = load_field(map_file, cfg.field)
     ground = GroundMap.from_points(load_map(map_file), cfg.ground)
     bounds, matcher = bound_grids(field, ground, cfg), ScanMatcher(field, cfg.matcher, cfg.model)

@@ -9,6 +9,7 @@ from typing import Optional
 import typer
 from tqdm import tqdm
 
+from fieldloc.matching.codes import Code
 from fieldloc.matching.atomic import atomic_write_text
 from fieldloc.service.config import load_config
 from fieldloc.matching.errors import FieldlocError
@@ -71,7 +72,7 @@ def view_(connect: list[str] = typer.Option(["tcp/127.0.0.1:7447"], "--connect",
     from fieldloc.service.view.recording import Recording, check_port
 
     if web and save is not None:
-        raise FieldlocError("VIEW_OPTIONS", "--web serves the view, --save records it: give one of them")
+        raise FieldlocError(Code.VIEW_OPTIONS, "--web serves the view, --save records it: give one of them")
     cfg = load_config(config)
     recording = Recording("view")
     if save is None:  # the ports first: a clash is said before waiting for the service

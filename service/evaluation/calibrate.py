@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from fieldloc.matching.codes import Code
 from fieldloc.landmarks.calibration import fit_velocity_alphas
 from fieldloc.matching.beam import expected_ranges
 from fieldloc.service.config import Config
@@ -64,10 +65,10 @@ def parse_scan_range(text: str, n_scans: int) -> list[int]:
     try:
         a, b = (int(v) for v in text.split("-"))
     except ValueError:
-        raise FieldlocError("CALIBRATION_SCANS", f"scan range {text!r}: expected A-B, e.g. 1-99") from None
+        raise FieldlocError(Code.CALIBRATION_SCANS, f"scan range {text!r}: expected A-B, e.g. 1-99") from None
     scans = [i for i in range(a, b + 1) if i % 2 == 1]
     if not scans or scans[0] < 0 or scans[-1] >= n_scans:
-        raise FieldlocError("CALIBRATION_SCANS", f"scan range {text!r}: no odd scans within 0-{n_scans - 1}")
+        raise FieldlocError(Code.CALIBRATION_SCANS, f"scan range {text!r}: no odd scans within 0-{n_scans - 1}")
     return scans
 
 
@@ -119,7 +120,7 @@ def calibrate_sensor(dataset: Path, map_file: Path, config: Config, by_angle: bo
     fits and figures, the plots: (model, label, mask of the learning samples, fit), and the learning samples)."""
     ds = open_dataset(dataset)
     if ds.poses is None:
-        raise FieldlocError("CALIBRATION_NO_POSES", f"{ds.root}: calibration needs the scans' poses (poses.txt)")
+        raise FieldlocError(Code.CALIBRATION_NO_POSES, f"{ds.root}: calibration needs the scans' poses (poses.txt)")
     learn_scans = [i for i in parse_scan_range(learn, len(ds)) if i not in ds.unscored]
     eval_scans = [i for i in parse_scan_range(evaluate, len(ds)) if i not in ds.unscored]
     field_, _ = load_field(map_file, config.field)

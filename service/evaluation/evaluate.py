@@ -19,6 +19,7 @@ from uuid import uuid4
 import numpy as np
 from tqdm import tqdm
 
+from fieldloc.matching.codes import Code
 from fieldloc.matching.atomic import atomic_write_text
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.odometry import threads_per_worker
@@ -122,7 +123,7 @@ def execute_run(run: RunSpec, out_dir: str, position: int = 1, threads: int = 0,
         ds = open_dataset(run.dataset, run.topic, run.groundtruth)
         selected = select_scans(ds, run.every, run.offset)
         if ds.poses is None:
-            raise FieldlocError("POSES_MISSING", f"{ds.root}: eval needs ground truth (poses.txt, a bag's "
+            raise FieldlocError(Code.POSES_MISSING, f"{ds.root}: eval needs ground truth (poses.txt, a bag's "
                                                   "groundtruth)")
         T0 = initial_pose(ds, selected, run.initial_pose)
         map_path = _map_file(run, cfg, ds)
@@ -132,7 +133,7 @@ def execute_run(run: RunSpec, out_dir: str, position: int = 1, threads: int = 0,
         step_ms = [s.estimate.step_ms if s.estimate is not None else s.seconds * 1e3 for s in steps]
         scored = [k for k, i in enumerate(selected) if i not in ds.unscored]
         if not scored:
-            raise FieldlocError("EVAL_EMPTY", f"{ds.root}: no scored scans among those localised")
+            raise FieldlocError(Code.EVAL_EMPTY, f"{ds.root}: no scored scans among those localised")
         metrics, errors = evo_scores([ds.poses[selected[k]] for k in scored], [poses[k] for k in scored])
         metrics.update(median_ms=float(np.median(step_ms)), p95_ms=float(np.percentile(step_ms, 95)),
                        scans_without_pose=sum(s.estimate is None for s in steps))
@@ -260,7 +261,7 @@ def dask_client(scheduler: str):
     try:
         return Client(scheduler, timeout="5s")
     except (OSError, TimeoutError, ValueError) as e:
-        raise FieldlocError("SCHEDULER_UNREACHABLE", f"{scheduler}: cannot reach the Dask scheduler ({e})") from None
+        raise FieldlocError(Code.SCHEDULER_UNREACHABLE, f"{scheduler}: cannot reach the Dask scheduler ({e})") from None
 
 
 def _dask_run_threads(client) -> int:

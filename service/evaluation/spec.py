@@ -10,6 +10,7 @@ import numpy as np
 import yaml
 from pydantic import ValidationError
 
+from fieldloc.matching.codes import Code
 from fieldloc.service.config import Config
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.service.datasets.bags import is_bag
@@ -77,7 +78,7 @@ class _Node:
         while line is None and probe:
             probe = re.sub(r"(\.[^.\[]*|\[\d+\])$", "", probe)
             line = self.lines.get(probe)
-        return FieldlocError("SPEC_INVALID", f"{self.path}:{line or 1}: {where or 'spec'}: {what}")
+        return FieldlocError(Code.SPEC_INVALID, f"{self.path}:{line or 1}: {where or 'spec'}: {what}")
 
 
 def _expand(text: str, base: Path) -> str:
@@ -108,9 +109,9 @@ def load_spec(path: str | Path) -> list[RunSpec]:
     try:
         root = yaml.compose(path.read_text())
     except (OSError, yaml.YAMLError) as e:
-        raise FieldlocError("SPEC_INVALID", f"{path}: cannot read YAML ({e})") from None
+        raise FieldlocError(Code.SPEC_INVALID, f"{path}: cannot read YAML ({e})") from None
     if root is None:
-        raise FieldlocError("SPEC_INVALID", f"{path}: empty spec")
+        raise FieldlocError(Code.SPEC_INVALID, f"{path}: empty spec")
     doc = _Node(path, root)
     top = _keys(doc, doc.value, "", {"runs"})
     runs = top.get("runs")

@@ -5,6 +5,7 @@ from typing import Sequence
 
 import numpy as np
 
+from fieldloc.matching.codes import Code
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.se3 import parse_initial_pose
 
@@ -13,7 +14,7 @@ def select_scans(ds, every: int, offset: int) -> list[int]:
     """The dataset's scans offset, offset + every, ...; DATASET_EMPTY when that is none."""
     selected = list(range(offset, len(ds), every))
     if not selected:
-        raise FieldlocError("DATASET_EMPTY", f"{ds.root}: no scans selected (offset {offset}, every {every})")
+        raise FieldlocError(Code.DATASET_EMPTY, f"{ds.root}: no scans selected (offset {offset}, every {every})")
     return selected
 
 
@@ -24,5 +25,5 @@ def initial_pose(ds, selected: list[int], pose: str | Sequence[float] | None) ->
         return parse_initial_pose(pose)
     if ds.poses is not None:
         return ds.poses[selected[0]]
-    raise FieldlocError("INITIAL_POSE_MISSING", f"{ds.root}: no ground truth (poses.txt, --groundtruth); "
+    raise FieldlocError(Code.INITIAL_POSE_MISSING, f"{ds.root}: no ground truth (poses.txt, --groundtruth); "
                                                 "give --initial-pose")

@@ -7,6 +7,7 @@ from collections import Counter, deque
 from dataclasses import dataclass
 from enum import StrEnum
 
+from fieldloc.matching.codes import Code
 from fieldloc.service.transport.contract import COUNTERS, ErrorRecord, Input
 
 
@@ -60,14 +61,14 @@ class Inbox:
         if kind == Input.SCAN:
             self.counts["scans_received"] += 1
         if kind != Input.RELOCALIZE and len(payload) > limits.max_payload_bytes:
-            return self.reject(kind, "PAYLOAD_TOO_LARGE",
+            return self.reject(kind, Code.PAYLOAD_TOO_LARGE,
                                f"{self.robot}/{kind}: {len(payload)} bytes, limit {limits.max_payload_bytes} "
                                "(config service.max_payload_bytes)")
         if kind == Input.SCAN:
             while self._accepted and self._accepted[0] <= t_received - 1.0:
                 self._accepted.popleft()
             if limits.max_scan_rate and len(self._accepted) >= limits.max_scan_rate:
-                return self.reject(kind, "RATE_LIMITED", f"{self.robot}/scan: more than {limits.max_scan_rate:g} "
+                return self.reject(kind, Code.RATE_LIMITED, f"{self.robot}/scan: more than {limits.max_scan_rate:g} "
                                                          "scans within 1 s (config service.max_scan_rate)")
             self._accepted.append(t_received)
             if self._scan is not None:

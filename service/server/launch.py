@@ -9,6 +9,7 @@ from typing import Callable
 
 import zenoh
 
+from fieldloc.matching.codes import Code
 from fieldloc.service.config import Config
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.fieldcache import load_field
@@ -24,7 +25,7 @@ def open_cluster_session(zconfig: zenoh.Config, name: str) -> zenoh.Session:
     try:
         return open_session(zconfig)
     except FieldlocError as e:
-        raise FieldlocError("CLUSTER_UNREACHABLE", f"cluster {name}: {e.message}") from None
+        raise FieldlocError(Code.CLUSTER_UNREACHABLE, f"cluster {name}: {e.message}") from None
 
 
 def start_server(session: zenoh.Session, map_file: Path, config: Config, echo: Callable[[str], None],

@@ -10,6 +10,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
+from fieldloc.matching.codes import Code
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.states import State
 from fieldloc.service.server.inbox import Chore, Inbox, Limits
@@ -20,7 +21,7 @@ from fieldloc.service.transport.track import Outcome
 from fieldloc.service.transport.trackers import FORGET
 
 log = logging.getLogger("fieldloc")
-_LANE_FAILURES = ("TRACKER_DIED", "INTERNAL_ERROR")  # a scan that failed undecoded: its stamp is peeked
+_LANE_FAILURES = (Code.TRACKER_DIED, Code.INTERNAL_ERROR)  # a scan that failed undecoded: its stamp is peeked
 
 
 def _number(value) -> float | None:
@@ -135,12 +136,12 @@ class Robot:
             outcome = self.context.lanes[self.lane].handle(self.robot, kind, data)
         except Exception as e:  # a bug must not kill the robot's worker: report it, go on
             log.exception("%s/%s: internal error", self.robot, kind)
-            outcome = Outcome(self.state, error=ErrorRecord("INTERNAL_ERROR",
+            outcome = Outcome(self.state, error=ErrorRecord(Code.INTERNAL_ERROR,
                                                             f"{self.robot}/{kind}: {type(e).__name__}: {e}").to_json())
         code = None if outcome.error is None else outcome.error["code"]
         if kind == Input.SCAN and code in _LANE_FAILURES:
             outcome.stamp = outcome.stamp if outcome.stamp is not None else peek_stamp(data)  # failed undecoded
-        if code == "TRACKER_DIED":
+        if code == Code.TRACKER_DIED:
             self.context.lane_died(self.lane)
         return outcome
 

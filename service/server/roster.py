@@ -8,6 +8,7 @@ import time
 from collections import Counter
 from typing import Callable
 
+from fieldloc.matching.codes import Code
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.service.server.robot import Context, Robot
 from fieldloc.service.server.scheduler import Scheduler
@@ -46,7 +47,7 @@ class Roster:
         try:
             check_robot_id(robot_id)
             if len(self.robots) >= self.max_robots:
-                raise FieldlocError("TOO_MANY_ROBOTS", f"robot {robot_id!r}: limit {self.max_robots}"
+                raise FieldlocError(Code.TOO_MANY_ROBOTS, f"robot {robot_id!r}: limit {self.max_robots}"
                                                        " (config service.max_robots)")
         except FieldlocError as e:
             self._refused(robot_id, e)
@@ -66,7 +67,7 @@ class Roster:
         self.invalid_ids[robot_id] += 1
         if self.invalid_ids[robot_id] in (1, 10, 100) or self.invalid_ids[robot_id] % 1000 == 0:
             log.warning("%s (%d messages so far, ignored)", e, self.invalid_ids[robot_id])
-        if e.code == "TOO_MANY_ROBOTS":  # a valid id: the robot can be told (no robot, so no worker: put here)
+        if e.code == Code.TOO_MANY_ROBOTS:  # a valid id: the robot can be told (no robot, so no worker: put here)
             self.refuse(robot_id, Refusal(robot_id, e.message, self.invalid_ids[robot_id],
                                           ErrorRecord(e.code, e.message)).to_json())
 

@@ -11,6 +11,7 @@ import time
 import numpy as np
 import zenoh
 
+from fieldloc.matching.codes import Code
 from fieldloc.service.config import Config
 from fieldloc.matching.field import LikelihoodField
 from fieldloc.service.server.endpoints import Endpoints, robot_of
@@ -175,7 +176,7 @@ class Server:
                 query.reply(state_key, encode_json(robot.last_status))
                 replied = True
         if not replied and not known and "*" not in str(query.key_expr):
-            query.reply_err(encode_json(ErrorRecord("ROBOT_UNKNOWN", f"{query.key_expr}: no status yet").to_json()))
+            query.reply_err(encode_json(ErrorRecord(Code.ROBOT_UNKNOWN, f"{query.key_expr}: no status yet").to_json()))
 
     def _relocalize(self, query: zenoh.Query) -> None:
         """Hand a relocalise request to the robot's lane (replied there, after the robot's earlier inputs)."""
@@ -188,7 +189,7 @@ class Server:
                 robot.offer(Input.RELOCALIZE, query, time.monotonic())
                 self.scheduler.schedule(robot)
         if robot is None:
-            query.reply_err(encode_json(ErrorRecord("ROBOT_UNKNOWN", f"{query.key_expr}: no such robot").to_json()))
+            query.reply_err(encode_json(ErrorRecord(Code.ROBOT_UNKNOWN, f"{query.key_expr}: no such robot").to_json()))
 
     def _reply_robots(self, query: zenoh.Query) -> None:
         with self.lock:  # a cluster's instances all answer with every robot they know

@@ -9,10 +9,12 @@ from typing import Sequence
 
 import zenoh
 
+from fieldloc.matching.codes import Code
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.service.transport.certs import SERVICE, VIEWER
+from fieldloc.service.transport.contract import Input
 
-INPUTS = ("scan", "landmarks", "initialpose")
+INPUTS = (Input.SCAN, Input.LANDMARKS, Input.INITIALPOSE)
 ALL_MESSAGES = ["put", "delete", "declare_subscriber", "declare_queryable", "query", "reply",
                 "liveliness_token", "liveliness_query", "declare_liveliness_subscriber"]
 
@@ -75,6 +77,6 @@ def acl_config(robots: Sequence[str], base: str | Path | None = None, prefix: st
         config = zenoh.Config.from_file(str(path))
         config.insert_json5("access_control", json.dumps(section))  # zenoh checks it
     except zenoh.ZError as e:
-        raise FieldlocError("ZENOH_CONFIG", f"{path}: {e}") from None
+        raise FieldlocError(Code.ZENOH_CONFIG, f"{path}: {e}") from None
     return json.dumps({**_changed(json.loads(str(config)), json.loads(str(zenoh.Config()))), "access_control": section},
                       indent=2) + "\n"

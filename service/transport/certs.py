@@ -8,6 +8,7 @@ import os
 from pathlib import Path
 from typing import Sequence
 
+from fieldloc.matching.codes import Code
 from fieldloc.matching.atomic import atomic_write
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.extras import require
@@ -20,11 +21,11 @@ def robot_ids(text: str) -> list[str]:
     """`--robots r1,r2` as a list of distinct, valid robot ids that are not the service's or the viewer's name."""
     robots = [r.strip() for r in text.split(",")]
     if not text.strip() or len(set(robots)) != len(robots):
-        raise FieldlocError("ROBOT_ID_INVALID", f"--robots {text!r}: expected distinct ids, e.g. r1,r2")
+        raise FieldlocError(Code.ROBOT_ID_INVALID, f"--robots {text!r}: expected distinct ids, e.g. r1,r2")
     for r in robots:
         check_robot_id(r)
         if r in (SERVICE, VIEWER):
-            raise FieldlocError("ROBOT_ID_INVALID", f"robot id {r!r}: {SERVICE} and {VIEWER} name other identities")
+            raise FieldlocError(Code.ROBOT_ID_INVALID, f"robot id {r!r}: {SERVICE} and {VIEWER} name other identities")
     return robots
 
 
@@ -47,7 +48,7 @@ def make_certs(directory: Path, robots: Sequence[str], hosts: Sequence[str] = ("
 
     directory = Path(directory)
     if directory.exists() and (not directory.is_dir() or any(directory.iterdir())):
-        raise FieldlocError("CERTS_DIR_NOT_EMPTY", f"{directory}: exists and is not an empty folder")
+        raise FieldlocError(Code.CERTS_DIR_NOT_EMPTY, f"{directory}: exists and is not an empty folder")
     now = datetime.datetime.now(datetime.timezone.utc)
 
     def pem_key(key) -> bytes:

@@ -10,6 +10,7 @@ from typing import Callable, Iterator, Sequence
 import numpy as np
 import zenoh
 
+from fieldloc.matching.codes import Code
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.service.transport.codecs import (
     check_robot_id,
@@ -22,6 +23,7 @@ from fieldloc.service.transport.codecs import (
     key,
 )
 from fieldloc.service.transport.session import DEFAULT_ENDPOINT, open_session, zenoh_config
+from fieldloc.service.transport.contract import Input
 
 log = logging.getLogger("fieldloc")
 
@@ -79,7 +81,7 @@ class Client:
     def _robot(self, robot: str | None) -> str:
         robot = robot or self.robot
         if robot is None:
-            raise FieldlocError("ROBOT_ID_INVALID", "no robot id: pass robot=... here or to Client()")
+            raise FieldlocError(Code.ROBOT_ID_INVALID, "no robot id: pass robot=... here or to Client()")
         return check_robot_id(robot)
 
     def _put(self, robot: str, topic: str, payload: bytes) -> None:
@@ -96,7 +98,7 @@ class Client:
         s; returns the monotonic time it was handed to Zenoh."""
         payload = encode_scan(points, stamp, times)
         t = time.monotonic()
-        self._put(self._robot(robot), "scan", payload)
+        self._put(self._robot(robot), Input.SCAN, payload)
         return t
 
     def publish_raw(self, topic: str, payload: bytes, robot: str | None = None) -> None:
@@ -108,11 +110,11 @@ class Client:
         """(Re)start tracking from T_map_base; covariance (6, 6) in ROS order (default: 0.5 m, 5 degrees)."""
         if covariance is None:
             covariance = np.diag([0.25, 0.25, 0.25, *[np.radians(5.0) ** 2] * 3])
-        self._put(self._robot(robot), "initialpose", encode_pose(T_map_base, covariance, stamp))
+        self._put(self._robot(robot), Input.INITIALPOSE, encode_pose(T_map_base, covariance, stamp))
 
     def publish_landmarks(self, stamp: float, observations: list[dict], robot: str | None = None) -> None:
         """Publish one instant's landmark observations (base frame; see codecs.encode_landmarks)."""
-        self._put(self._robot(robot), "landmarks", encode_landmarks(stamp, observations))
+        self._put(self._robot(robot), Input.LANDMARKS, encode_landmarks(stamp, observations))
 
     # ---- service -> robot ----
 
@@ -147,7 +149,7 @@ class Client:
 
     def _on_status(self, sample: zenoh.Sample) -> None:
         try:
-            status = decode_json(sample.payload.to_bytes(), "STATUS_INVALID", str(sample.key_expr))
+            status = decode_json(sample.payload.to_bytes(), Code.STATUS_INVALID, str(sample.key_expr))
         except FieldlocError as e:
             log.warning("%s", e)
             return
@@ -160,9 +162,9 @@ class Client:
         replies = []
         for reply in self.session.get(selector, timeout=timeout):
             if reply.ok is not None:
-                replies.append(decode_json(reply.ok.payload.to_bytes(), "REPLY_INVALID", selector))
+                replies.append(decode_json(reply.ok.payload.to_bytes(), Code.REPLY_INVALID, selector))
             else:
-                replies.append(decode_json(reply.err.payload.to_bytes(), "REPLY_INVALID", selector))
+                replies.append(decode_json(reply.err.payload.to_bytes(), Code.REPLY_INVALID, selector))
         return replies
 
     def map_info(self, timeout: float = 2.0) -> dict | None:
@@ -194,10 +196,10 @@ class Client:
         "reason", "candidate": {"pose": [x, y, z, roll, pitch, yaw] (m, deg, T_map_base), "score",
         "inlier_fraction"} or None}, or an error {"code", "message"} (ROBOT_UNKNOWN, NO_SCAN, ...);
         SERVICE_UNREACHABLE when nothing answers within `timeout` s."""
-        selector = key(self.prefix, self._robot(robot), "relocalize")
+        selector = key(self.prefix, self._robot(robot), Input.RELOCALIZE)
         replies = self._get(selector, timeout)
         if not replies:
-            raise FieldlocError("SERVICE_UNREACHABLE", f"no answer to {selector} within {timeout:.0f} s")
+            raise FieldlocError(Code.SERVICE_UNREACHABLE, f"no answer to {selector} within {timeout:.0f} s")
         return replies[0]
 
     def robots(self, timeout: float = 2.0) -> list[str]:
@@ -213,6 +215,6 @@ class Client:
             if info is not None:
                 return info
             time.sleep(0.1)
-        raise FieldlocError("SERVICE_UNREACHABLE", f"no fieldloc service answered {self.prefix}/map/info "
+        raise FieldlocError(Code.SERVICE_UNREACHABLE, f"no fieldloc service answered {self.prefix}/map/info "
                                                    f"within {timeout:.0f} s")
 

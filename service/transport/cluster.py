@@ -14,6 +14,7 @@ from typing import Iterable, Protocol
 
 import zenoh
 
+from fieldloc.matching.codes import Code
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.service.transport.codecs import decode_json, encode_json
 from fieldloc.service.transport.session import endpoints
@@ -89,7 +90,7 @@ class Cluster:
     def __init__(self, session: zenoh.Session, zconfig: zenoh.Config, prefix: str, name: str, map_file: Path,
                  connect_timeout: float):
         if not NAME.fullmatch(name):
-            raise FieldlocError("CLUSTER_NAME_INVALID", f"--cluster {name!r}: expected [A-Za-z0-9_-]+")
+            raise FieldlocError(Code.CLUSTER_NAME_INVALID, f"--cluster {name!r}: expected [A-Za-z0-9_-]+")
         self.session, self.name, self.map_file = session, name, str(map_file)
         self.id, self.digest = instance_id(), map_digest(map_file)
         self.base = f"{prefix}/cluster/{name}"
@@ -103,12 +104,12 @@ class Cluster:
     def _wait_for_router(self, zconfig: zenoh.Config, timeout: float) -> None:
         connect = endpoints(zconfig, "connect")
         if not connect:
-            raise FieldlocError("CLUSTER_UNREACHABLE", f"cluster {self.name}: no router to connect to; give "
+            raise FieldlocError(Code.CLUSTER_UNREACHABLE, f"cluster {self.name}: no router to connect to; give "
                                                        "--connect tcp/<router>:7447")
         end = time.monotonic() + timeout
         while not list(self.session.info.routers_zid()):
             if time.monotonic() > end:
-                raise FieldlocError("CLUSTER_UNREACHABLE", f"cluster {self.name}: no Zenoh router reached at "
+                raise FieldlocError(Code.CLUSTER_UNREACHABLE, f"cluster {self.name}: no Zenoh router reached at "
                                                            f"{', '.join(connect)} within {timeout:g} s")
             time.sleep(0.05)
 
@@ -122,7 +123,7 @@ class Cluster:
     def peers(self, timeout: float = 2.0) -> list[dict]:
         """The info of the other instances under this cluster name (any map)."""
         replies = self.session.get(f"{self.base}/*/*", timeout=timeout)
-        return [decode_json(r.ok.payload.to_bytes(), "REPLY_INVALID", self.base) for r in replies
+        return [decode_json(r.ok.payload.to_bytes(), Code.REPLY_INVALID, self.base) for r in replies
                 if r.ok is not None and not str(r.ok.key_expr).startswith(f"{self.base}/{self.id}/")]
 
     def check(self) -> tuple[list[str], dict[str, tuple[float, bytes]]]:
@@ -140,7 +141,7 @@ class Cluster:
         return sorted({r for p in peers for r in p["robots"]}), poses
 
     def _mismatch(self, other: dict) -> FieldlocError:
-        return FieldlocError("CLUSTER_MAP_MISMATCH", f"cluster {self.name}: instance {other['instance']} serves "
+        return FieldlocError(Code.CLUSTER_MAP_MISMATCH, f"cluster {self.name}: instance {other['instance']} serves "
                                                      f"{other['map']} (sha256 {other['map_digest']}), this one "
                                                      f"{self.map_file} (sha256 {self.digest})")
 

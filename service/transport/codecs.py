@@ -10,6 +10,7 @@ from dataclasses import dataclass
 import numpy as np
 from rosbags.typesys import Stores, get_typestore
 
+from fieldloc.matching.codes import Code
 from fieldloc.matching.errors import FieldlocError
 
 TYPESTORE = get_typestore(Stores.ROS2_HUMBLE)
@@ -26,7 +27,7 @@ RESERVED_IDS = {"map", "robots"}
 def check_robot_id(robot: str) -> str:
     """A robot id as the contract allows it ([A-Za-z0-9_-]+, not `map` or `robots`), else ROBOT_ID_INVALID."""
     if not ROBOT_ID.fullmatch(robot) or robot in RESERVED_IDS:
-        raise FieldlocError("ROBOT_ID_INVALID", f"robot id {robot!r}: expected [A-Za-z0-9_-]+, not map or robots")
+        raise FieldlocError(Code.ROBOT_ID_INVALID, f"robot id {robot!r}: expected [A-Za-z0-9_-]+, not map or robots")
     return robot
 
 
@@ -63,11 +64,11 @@ def _header(sec: int, nanosec: int, frame_id: str):
 def _deserialize(payload: bytes, typename: str, name: str):
     # the encapsulation header: 00 01 is CDR little-endian, the only one the contract allows
     if len(payload) < 4 or payload[0] != 0 or payload[1] != 1:
-        raise FieldlocError("DECODE_FAILED", f"{name}: not little-endian ROS 2 CDR (header {payload[:4].hex()})")
+        raise FieldlocError(Code.DECODE_FAILED, f"{name}: not little-endian ROS 2 CDR (header {payload[:4].hex()})")
     try:
         return TYPESTORE.deserialize_cdr(payload, typename)
     except Exception as e:  # rosbags raises struct, index, value and assertion errors on truncated input
-        raise FieldlocError("DECODE_FAILED", f"{name}: not a {typename} ({type(e).__name__}: {e})") from None
+        raise FieldlocError(Code.DECODE_FAILED, f"{name}: not a {typename} ({type(e).__name__}: {e})") from None
 
 
 class _Stamped:
@@ -116,14 +117,14 @@ def decode_scan(payload: bytes, name: str = "scan", max_points: int = 500_000) -
     msg = _deserialize(payload, POINTCLOUD2, name)
     n = msg.width * msg.height
     if n == 0:
-        raise FieldlocError("SCAN_EMPTY", f"{name}: the PointCloud2 has no points")
+        raise FieldlocError(Code.SCAN_EMPTY, f"{name}: the PointCloud2 has no points")
     if n > max_points:
-        raise FieldlocError("SCAN_TOO_LARGE", f"{name}: {n} points, limit {max_points}")
+        raise FieldlocError(Code.SCAN_TOO_LARGE, f"{name}: {n} points, limit {max_points}")
     fields = {f.name: f for f in msg.fields}
     for c in "xyz":
         f = fields.get(c)
         if f is None or f.datatype != _FLOAT32 or f.count != 1:
-            raise FieldlocError("SCAN_FIELDS", f"{name}: needs a float32 field {c!r}, fields are "
+            raise FieldlocError(Code.SCAN_FIELDS, f"{name}: needs a float32 field {c!r}, fields are "
                                                f"{[(f.name, f.datatype) for f in msg.fields]}")
     time_field = next((t for t in TIME_FIELDS if t in fields and fields[t].datatype in _DTYPES
                        and fields[t].count == 1), None)
@@ -131,7 +132,7 @@ def decode_scan(payload: bytes, name: str = "scan", max_points: int = 500_000) -
     row_bytes = msg.width * msg.point_step
     if (any(f.offset + np.dtype(_DTYPES[f.datatype]).itemsize > msg.point_step for f in used)
             or msg.row_step < row_bytes or len(msg.data) != msg.row_step * msg.height):
-        raise FieldlocError("SCAN_SIZE", f"{name}: {len(msg.data)} data bytes, fields at offsets "
+        raise FieldlocError(Code.SCAN_SIZE, f"{name}: {len(msg.data)} data bytes, fields at offsets "
                                          f"{[f.offset for f in used]} do not fit height {msg.height}, width "
                                          f"{msg.width}, point_step {msg.point_step}, row_step {msg.row_step}")
     order = ">" if msg.is_bigendian else "<"
@@ -145,7 +146,7 @@ def decode_scan(payload: bytes, name: str = "scan", max_points: int = 500_000) -
     finite = np.ones(n, bool) if finite.all() else finite.all(axis=1)  # the usual all-finite case is fast
     bad = n - int(np.count_nonzero(finite))
     if bad == n or (bad and msg.is_dense):
-        raise FieldlocError("SCAN_NONFINITE", f"{name}: {bad} of {n} points are NaN/Inf"
+        raise FieldlocError(Code.SCAN_NONFINITE, f"{name}: {bad} of {n} points are NaN/Inf"
                                               + (" (is_dense is set)" if bad < n else ""))
     times = None
     if time_field is not None:
@@ -153,7 +154,7 @@ def decode_scan(payload: bytes, name: str = "scan", max_points: int = 500_000) -
         if fields[time_field].datatype not in (_FLOAT32, 8):
             times *= 1e-9  # integer times are nanoseconds (Ouster's `t`)
         if not np.isfinite(times[finite]).all():
-            raise FieldlocError("SCAN_TIMES", f"{name}: NaN/Inf in the time field {time_field!r}")
+            raise FieldlocError(Code.SCAN_TIMES, f"{name}: NaN/Inf in the time field {time_field!r}")
     return Scan(points, times, msg.header.stamp.sec, msg.header.stamp.nanosec, msg.header.frame_id)
 
 
@@ -239,10 +240,10 @@ def decode_pose(payload: bytes, name: str = "pose") -> Pose:
     xyz, quat = np.array([p.x, p.y, p.z]), np.array([q.x, q.y, q.z, q.w])
     covariance = np.asarray(msg.pose.covariance, dtype=np.float64).reshape(6, 6)
     if not (np.isfinite(xyz).all() and np.isfinite(quat).all() and np.isfinite(covariance).all()):
-        raise FieldlocError("POSE_INVALID", f"{name}: NaN/Inf in the pose or covariance")
+        raise FieldlocError(Code.POSE_INVALID, f"{name}: NaN/Inf in the pose or covariance")
     norm = math.hypot(*quat)  # no overflow for a huge component
     if abs(norm - 1.0) > 1e-3:
-        raise FieldlocError("POSE_INVALID", f"{name}: quaternion norm {norm:.6g}, expected 1")
+        raise FieldlocError(Code.POSE_INVALID, f"{name}: quaternion norm {norm:.6g}, expected 1")
     T = np.eye(4)
     T[:3, :3] = matrix_from_quat(quat)
     T[:3, 3] = xyz

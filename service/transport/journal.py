@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from fieldloc.matching.codes import Code
 from fieldloc.matching.atomic import atomic_write_text
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.states import State
@@ -42,7 +43,7 @@ def read_trajectory(path: str | Path) -> list[tuple[float, np.ndarray, str]]:
             T[:3, :3] = Rotation.from_quat([qx, qy, qz, qw]).as_matrix()
             T[:3, 3] = x, y, z
         except ValueError as e:
-            raise FieldlocError("STATE_LOG_CORRUPT", f"{path}:{number}: {e}") from None
+            raise FieldlocError(Code.STATE_LOG_CORRUPT, f"{path}:{number}: {e}") from None
         poses.append((stamp, T, fields[8]))
     return poses
 
@@ -75,7 +76,7 @@ class Journal:
         try:
             self.directory.mkdir(parents=True, exist_ok=True)
         except OSError as e:
-            raise FieldlocError("STATE_DIR_UNWRITABLE", f"{self.directory}: cannot create the state folder "
+            raise FieldlocError(Code.STATE_DIR_UNWRITABLE, f"{self.directory}: cannot create the state folder "
                                                         f"(config service.state_dir; {e.strerror})") from None
         self._logs: dict[str, _RobotLog] = {}
         self._lock = threading.Lock()
@@ -112,7 +113,7 @@ class Journal:
             entry.file.flush()
         except OSError as e:
             self._drop(entry)
-            raise FieldlocError("STATE_LOG_FAILED", f"{entry.path}: {e.strerror or e}") from None
+            raise FieldlocError(Code.STATE_LOG_FAILED, f"{entry.path}: {e.strerror or e}") from None
         entry.unsynced = True
         if state == State.TRACKING:
             entry.good = (time.time(), pose)
@@ -150,7 +151,7 @@ class Journal:
                     self._checkpoints[robot] = entry.good
                 entry.good = None
         except OSError as e:
-            raise FieldlocError("STATE_LOG_FAILED",
+            raise FieldlocError(Code.STATE_LOG_FAILED,
                                 f"{self.directory}/{robot}: sync failed ({e.strerror or e})") from None
 
     @staticmethod

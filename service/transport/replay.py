@@ -9,6 +9,7 @@ from typing import Callable, Iterable
 
 import numpy as np
 
+from fieldloc.matching.codes import Code
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.se3 import pose_error
 from fieldloc.service.transport.client import Client, PoseUpdate
@@ -104,7 +105,7 @@ class Recorder:
                         raise FieldlocError(error.code, error.message)
                     return status
                 self._cond.wait(end - time.monotonic())
-        raise FieldlocError("SERVICE_TIMEOUT", f"robot {robot}: no status for its initial pose within {timeout:.0f} s")
+        raise FieldlocError(Code.SERVICE_TIMEOUT, f"robot {robot}: no status for its initial pose within {timeout:.0f} s")
 
     def settle(self, baselines: dict[str, dict], idle: float = 3.0) -> None:
         """Wait until the service has accounted for every scan sent to the robots of `baselines` (robot -> the

@@ -9,6 +9,7 @@ from typing import Sequence
 
 import zenoh
 
+from fieldloc.matching.codes import Code
 from fieldloc.matching.errors import FieldlocError
 
 MODES = ("peer", "router", "client")
@@ -19,7 +20,7 @@ def zenoh_config(mode: str | None = None, listen: Sequence[str] = (), connect: S
                  config_file: str | Path | None = None) -> zenoh.Config:
     """configs/zenoh/<mode>.json5 (default peer), or `config_file`; `mode`, `listen` and `connect` override it."""
     if mode is not None and mode not in MODES:
-        raise FieldlocError("ZENOH_CONFIG", f"--mode {mode!r}: expected one of {', '.join(MODES)}")
+        raise FieldlocError(Code.ZENOH_CONFIG, f"--mode {mode!r}: expected one of {', '.join(MODES)}")
     path = Path(config_file) if config_file else files("fieldloc.configs") / "zenoh" / f"{mode or 'peer'}.json5"
     try:
         config = zenoh.Config.from_file(str(path))
@@ -30,7 +31,7 @@ def zenoh_config(mode: str | None = None, listen: Sequence[str] = (), connect: S
         if connect:
             config.insert_json5("connect/endpoints", json.dumps(list(connect)))
     except zenoh.ZError as e:
-        raise FieldlocError("ZENOH_CONFIG", f"{path}: {e}") from None
+        raise FieldlocError(Code.ZENOH_CONFIG, f"{path}: {e}") from None
     return config
 
 
@@ -39,7 +40,7 @@ def open_session(config: zenoh.Config) -> zenoh.Session:
     try:
         return zenoh.open(config)
     except zenoh.ZError as e:
-        raise FieldlocError("ZENOH_OPEN", f"cannot open a Zenoh session ({e})") from None
+        raise FieldlocError(Code.ZENOH_OPEN, f"cannot open a Zenoh session ({e})") from None
 
 
 def endpoints(config: zenoh.Config, what: str) -> list[str]:

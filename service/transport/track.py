@@ -9,6 +9,7 @@ from dataclasses import dataclass, field
 import gtsam
 import numpy as np
 
+from fieldloc.matching.codes import Code
 from fieldloc.landmarks.fused import make_tracker
 from fieldloc.landmarks.observations import parse_landmark_message
 from fieldloc.service.config import Config
@@ -31,6 +32,7 @@ from fieldloc.service.transport.codecs import (
     key,
 )
 from fieldloc.matching.se3 import parse_initial_pose
+from fieldloc.service.transport.contract import Input
 
 log = logging.getLogger("fieldloc")
 COMPILE_NOTICE_S = 3.0  # a warm-up with cached kernels takes about 1 s on 2 cores
@@ -88,11 +90,11 @@ class Track:
         it published, from a checkpoint or another instance), taken as an initial pose with that reason."""
         name = f"{self.robot}/{kind}"
         try:
-            if kind == "scan":
+            if kind == Input.SCAN:
                 outcome = self._scan(payload, name)
-            elif kind in ("initialpose", "resume"):
-                outcome = self._initial_pose(payload, name, "initial pose" if kind == "initialpose" else "resumed")
-            elif kind == "relocalize":
+            elif kind in (Input.INITIALPOSE, Input.RESUME):
+                outcome = self._initial_pose(payload, name, "initial pose" if kind == Input.INITIALPOSE else "resumed")
+            elif kind == Input.RELOCALIZE:
                 outcome = self._relocalize(name)
             else:
                 outcome = self._landmarks(payload, name)
@@ -100,7 +102,7 @@ class Track:
             outcome = self.failed(e)
         except Exception as e:  # a bug or a library failure must not kill the robot's worker: report it, go on
             log.exception("%s: internal error", name)
-            outcome = self.failed(FieldlocError("INTERNAL_ERROR", f"{name}: {type(e).__name__}: {e}"))
+            outcome = self.failed(FieldlocError(Code.INTERNAL_ERROR, f"{name}: {type(e).__name__}: {e}"))
         new = self.tracker.transitions[self._reported:]
         self._reported = len(self.tracker.transitions)
         outcome.transitions = [{"from": t.before, "to": t.after, "reason": t.reason} for t in new]
@@ -114,13 +116,13 @@ class Track:
         stamp = scan.stamp
         try:
             if self._last_stamp is not None and stamp <= self._last_stamp:
-                raise FieldlocError("STAMP_BACKWARDS", f"{name}: stamp {stamp:.9f} s is not after "
+                raise FieldlocError(Code.STAMP_BACKWARDS, f"{name}: stamp {stamp:.9f} s is not after "
                                                        f"{self._last_stamp:.9f} s")
             self._last_stamp = stamp
             self._last_scan = scan
             if self.tracker.state == State.WAITING_FOR_POSE and not self.tracker.relocalises:
-                raise FieldlocError("NO_INITIAL_POSE", f"{name}: no initial pose yet; publish one to "
-                                                       f"{key(self.config.service.prefix, self.robot, 'initialpose')}")
+                raise FieldlocError(Code.NO_INITIAL_POSE, f"{name}: no initial pose yet; publish one to "
+                                                       f"{key(self.config.service.prefix, self.robot, Input.INITIALPOSE)}")
             est = self.tracker.step(scan.points, name=name, stamp=stamp, times=scan.times)
         except FieldlocError as e:  # answered with the scan's stamp, so the robot knows which scan failed
             return self.failed(e, stamp)
@@ -147,7 +149,7 @@ class Track:
         """Relocalise on the last scan (map-wide); the reply says the state after it and, when a candidate was
         found, its pose T_map_base (x y z m, roll pitch yaw deg) and match figures."""
         if self._last_scan is None:
-            raise FieldlocError("NO_SCAN", f"{name}: no scan from this robot yet to relocalise on")
+            raise FieldlocError(Code.NO_SCAN, f"{name}: no scan from this robot yet to relocalise on")
         self.tracker.relocalize(None, "relocalise requested")
         scan = self._last_scan
         est = self.tracker.step(scan.points, name=name, stamp=scan.stamp, times=scan.times)
@@ -162,7 +164,7 @@ class Track:
     def _initial_pose(self, payload: bytes, name: str, reason: str) -> Outcome:
         pose = decode_pose(payload, name)
         if pose.frame_id not in ("map", ""):
-            raise FieldlocError("POSE_FRAME", f"{name}: frame_id {pose.frame_id!r}, expected 'map'")
+            raise FieldlocError(Code.POSE_FRAME, f"{name}: frame_id {pose.frame_id!r}, expected 'map'")
         cov_base = covariance_from_ros(pose.T[:3, :3], pose.covariance)
         T_map_lidar, cov_lidar = lidar_to_base(pose.T, cov_base, inverse(self.T_base_lidar))
         self.tracker.reset(T_map_lidar, cov_lidar, reason)
@@ -170,9 +172,9 @@ class Track:
         return Outcome(self.tracker.state, self.tracker.reason, pose.stamp)
 
     def _landmarks(self, payload: bytes, name: str) -> Outcome:
-        message = parse_landmark_message(decode_json(payload, "LANDMARKS_INVALID", name), name)
+        message = parse_landmark_message(decode_json(payload, Code.LANDMARKS_INVALID, name), name)
         if not self.tracker.fuses_landmarks:
-            raise FieldlocError("LANDMARKS_UNUSED", f"{name}: landmarks need the fused tracker (config fusion)")
+            raise FieldlocError(Code.LANDMARKS_UNUSED, f"{name}: landmarks need the fused tracker (config fusion)")
         return Outcome(self.tracker.state, self.tracker.reason,
                        landmarks_rejected=dict(self.tracker.add_landmarks(message)))
 

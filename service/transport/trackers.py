@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from fieldloc.matching.codes import Code
 from fieldloc.service.config import Config
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.field import LikelihoodField
@@ -65,7 +66,7 @@ class SharedField:
             self.remove_orphans()
             fd, name = tempfile.mkstemp(prefix=f"{self.PREFIX}{os.getpid()}-", suffix=".field.npz", dir=cache_dir())
         except OSError as e:
-            raise FieldlocError("CACHE_UNWRITABLE", f"{cache_dir()}: no file for the tracker processes' shared "
+            raise FieldlocError(Code.CACHE_UNWRITABLE, f"{cache_dir()}: no file for the tracker processes' shared "
                                                     f"field ({e.strerror}); set FIELDLOC_CACHE to a writable folder")
         os.close(fd)
         self.path = Path(name)
@@ -163,7 +164,7 @@ class TrackerProcess:
                 return answer
         except (EOFError, OSError):
             pass
-        raise FieldlocError("TRACKER_DIED", f"tracker process {self.index} (pid {self._proc.pid}) did not start "
+        raise FieldlocError(Code.TRACKER_DIED, f"tracker process {self.index} (pid {self._proc.pid}) did not start "
                                             f"(exit code {self._proc.exitcode})")
 
     @property
@@ -201,7 +202,7 @@ class TrackerProcess:
             log.error(message)
             self._conn.close()
             self._start()  # not waited for here: the server moves this lane's robots to the others meanwhile
-            return Outcome(State.WAITING_FOR_POSE, error={"code": "TRACKER_DIED", "message": message})
+            return Outcome(State.WAITING_FOR_POSE, error={"code": Code.TRACKER_DIED, "message": message})
 
     def close(self) -> None:
         try:
