@@ -49,6 +49,7 @@ def third_turn():
     return ds, LikelihoodField.build(points, config.field)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("dropped", [(165, 167), (165, 167, 169), (165, 167, 169, 171, 173)])
 def test_dropped_scans_in_a_turn(third_turn, dropped):
     """Odd keyframes through the third turn with 2-5 in a row dropped (6.8-17 m and up to 70 deg between the scans
