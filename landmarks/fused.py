@@ -14,8 +14,8 @@ from dataclasses import replace
 import gtsam
 import numpy as np
 
-from fieldloc.matching.codes import Code
 from fieldloc.landmarks.config import FusedConfig
+from fieldloc.matching.codes import Code
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.field import LikelihoodField
 from fieldloc.matching.ground import GroundMap
@@ -27,9 +27,9 @@ from fieldloc.matching.se3 import inverse, pose_from_xyzrpy, se3_exp, se3_log
 from fieldloc.matching.states import State
 from fieldloc.matching.tracker import Tracker
 
-from .smoother import Fusion
 from .landmark_map import LandmarkMap, load_landmark_map
 from .observations import LandmarkMessage, Observation
+from .smoother import Fusion
 from .triangulation import bearing_residuals, triangulate_bearings
 
 DEFAULT_INITIAL_COVARIANCE = np.diag([0.01**2] * 3 + [0.1**2] * 3)  # rad, m: a pose given to about 0.1 m

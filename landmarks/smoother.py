@@ -29,12 +29,12 @@ from collections import Counter
 import gtsam
 import numpy as np
 
-from fieldloc.matching.codes import Code
 from fieldloc.landmarks.config import FusedConfig
+from fieldloc.matching.codes import Code
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.se3 import inverse
 
-from .error_states import X, ErrorStates
+from .error_states import ErrorStates, X
 from .factors import sighting_factor
 from .landmark_map import LandmarkMap
 from .observations import Observation

@@ -21,11 +21,11 @@ import numba as nb
 import numpy as np
 
 from . import kernels
-from .kernels import FAR, pack
 from .atomic import atomic_write
 from .codes import Code
 from .config import FieldConfig
 from .errors import FieldlocError
+from .kernels import FAR, pack
 from .npzmap import map_npz
 from .surface import LINE, PLANE, surface_shapes
 

@@ -4,6 +4,7 @@ Global localisation searches x, y and yaw only: the height and the roll and pitc
 levelled by its own ground plane and set on the map's ground at the lidar's height above it.
 """
 
+import logging
 from dataclasses import dataclass
 
 import numpy as np
@@ -12,6 +13,8 @@ from .codes import Code
 from .config import GroundConfig
 from .errors import FieldlocError
 from .se3 import rpy_matrix
+
+log = logging.getLogger("fieldloc")
 
 
 @dataclass
@@ -211,3 +214,13 @@ def pose_on_ground(ground: GroundMap, x: float, y: float, yaw: float, R_level: n
     T[:3, :3] = rpy_matrix(0.0, 0.0, yaw) @ R_level
     T[:3, 3] = (x, y, z + height)
     return T
+
+
+def relocalisation_ground(points_map: np.ndarray, config: GroundConfig) -> GroundMap | None:
+    """The map's ground map, for relocalisation; None (logged) for a map without ground: a lost track is then not
+    relocalised and robots need an initial pose (the service and the offline runs alike)."""
+    try:
+        return GroundMap.from_points(points_map, config)
+    except FieldlocError as e:
+        log.warning("%s: relocalisation is off, robots need an initial pose", e)
+        return None

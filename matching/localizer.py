@@ -6,7 +6,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .codes import Code
-from .config import MatchingConfig, LocalizerConfig
+from .config import LocalizerConfig, MatchingConfig
 from .errors import FieldlocError
 from .field import LikelihoodField
 from .matcher import MatchResult, ScanMatcher, match_failure

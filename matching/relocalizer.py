@@ -8,15 +8,15 @@ import numpy as np
 
 from .codes import Code
 from .config import MatchingConfig
-from .field import LikelihoodField
 from .errors import FieldlocError
+from .field import LikelihoodField
 from .ground import GroundMap, level_scan, pose_on_ground
 from .matcher import MatchResult, ScanMatcher, match_failure
 from .odometry import KissOdometry, uncorrected
 from .particles import ParticleFilter, ParticleSummary
 from .preprocess import clean_and_crop, voxel_points
-from .search import SearchResult, bound_grids, global_search
 from .se3 import inverse
+from .search import SearchResult, bound_grids, global_search
 
 
 @dataclass

@@ -9,15 +9,15 @@ from typing import Callable
 import numpy as np
 
 from fieldloc.matching.cloud import read_points
-from fieldloc.service.config import Config
 from fieldloc.matching.field import LikelihoodField
 from fieldloc.matching.fieldcache import load_field
 from fieldloc.matching.maps import merge_scans
 from fieldloc.matching.se3 import pose_error
+from fieldloc.service.config import Config
 from fieldloc.service.datasets.kitti import even_scans_map, open_dataset
+from fieldloc.service.server import Server, map_info
 from fieldloc.service.transport.client import Client
 from fieldloc.service.transport.replay import Answer, Recorder, replay_robots, summarize
-from fieldloc.service.server import Server, map_info
 from fieldloc.service.transport.session import free_port, open_session, zenoh_config
 
 

@@ -1,7 +1,6 @@
 import os
 import shutil
 import subprocess
-import sys
 from multiprocessing.process import BaseProcess
 from pathlib import Path
 
@@ -86,9 +85,9 @@ def kitti12(tmp_path_factory):
 def sim_street(tmp_path_factory):
     """`fieldloc simulate` of 40 scans 2 m apart (exact poses), the map of its even scans, its field and ground:
     (dataset, map points, field, ground)."""
-    from fieldloc.service.config import Config
     from fieldloc.matching.field import LikelihoodField
     from fieldloc.matching.ground import GroundMap
+    from fieldloc.service.config import Config
     from fieldloc.service.datasets.kitti import dataset_map, open_dataset
     from fieldloc.service.datasets.simulate import simulate
 

@@ -7,8 +7,8 @@ from contextlib import ExitStack
 import pytest
 from test_service import service, street, wait_for  # noqa: F401 (a fixture)
 
-from fieldloc.service.config import Config
 from fieldloc.matching.se3 import pose_error
+from fieldloc.service.config import Config
 from fieldloc.service.transport.balance import lane_to_relieve
 from fieldloc.service.transport.client import Client
 

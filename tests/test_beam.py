@@ -5,7 +5,6 @@ import math
 
 import numpy as np
 import pytest
-from conftest import plane_points
 from pydantic import ValidationError
 
 from fieldloc.matching.beam import (
@@ -18,6 +17,8 @@ from fieldloc.matching.beam import (
 from fieldloc.matching.config import AngleBin, BeamConfig, FieldConfig, FieldLevel
 from fieldloc.matching.field import LikelihoodField
 from fieldloc.matching.se3 import pose_from_xyzrpy
+
+from conftest import plane_points
 
 FINEST = FieldConfig(levels=[FieldLevel(resolution=0.2, sigma_hit=0.15, surface=True)])
 THRESHOLD = 0.1

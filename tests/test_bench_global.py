@@ -5,6 +5,7 @@ and a dataset too short to be kidnapped across."""
 import json
 
 import pytest
+
 from conftest import fieldloc
 
 

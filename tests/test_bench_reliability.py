@@ -7,10 +7,11 @@ quiet machine: `fieldloc bench-reliability --part starvation`."""
 import os
 
 import pytest
-from conftest import ROOT
 
-from fieldloc.service.config import Config
 from fieldloc.service.bench.reliability import format_table, run_bench_reliability
+from fieldloc.service.config import Config
+
+from conftest import ROOT
 
 pytestmark = pytest.mark.slow
 

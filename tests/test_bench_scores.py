@@ -5,11 +5,11 @@ import shutil
 
 import numpy as np
 import pytest
-from conftest import KITTI
 
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.se3 import pose_error, pose_from_xyzrpy, se3_exp
 from fieldloc.service.bench.matching import format_table
+from fieldloc.service.datasets.kitti import open_dataset, read_groundtruth_noise
 from fieldloc.service.offline.metrics import (
     groundtruth_covariance,
     mean_signed_error,
@@ -18,7 +18,8 @@ from fieldloc.service.offline.metrics import (
     p2_scores,
     signed_error,
 )
-from fieldloc.service.datasets.kitti import open_dataset, read_groundtruth_noise
+
+from conftest import KITTI
 
 
 def test_signed_error_is_in_the_lidar_frame_of_the_ground_truth():

@@ -1,12 +1,12 @@
 """`fieldloc bench --variant`: fieldloc with other configs in a top-level `variants` object of a method's shape."""
 
 import pytest
-from conftest import fieldloc
-
-from fieldloc.service.config import Config
 
 from fieldloc.matching.config import FieldLevel
 from fieldloc.service.bench.matching import run_bench
+from fieldloc.service.config import Config
+
+from conftest import fieldloc
 
 pytestmark = pytest.mark.slow
 

@@ -7,13 +7,13 @@ import shutil
 import numpy as np
 import pytest
 import yaml
-from conftest import fieldloc
-
-from fieldloc.service.config import load_config
 
 from fieldloc.matching.config import AngleBin, FieldConfig, FieldLevel, MatcherConfig, ModelConfig
 from fieldloc.matching.field import LikelihoodField
 from fieldloc.matching.matcher import ScanMatcher
+from fieldloc.service.config import load_config
+
+from conftest import fieldloc
 
 pytestmark = pytest.mark.slow
 

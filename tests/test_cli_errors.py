@@ -5,10 +5,11 @@ which extra to install in that one line."""
 import re
 
 import pytest
-from conftest import KITTI, fieldloc
 
 from fieldloc.matching import errors
 from fieldloc.service.cli import main
+
+from conftest import KITTI, fieldloc
 
 LINE = re.compile(r"fieldloc: error: ([A-Z][A-Z0-9_]+): \S")
 

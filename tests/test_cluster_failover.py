@@ -11,16 +11,17 @@ from collections import defaultdict
 
 import numpy as np
 import pytest
-from conftest import ROOT
 from test_service import wait_for
 
 from fieldloc.matching.cloud import write_pcd
-from fieldloc.service.config import Config
 from fieldloc.matching.fieldcache import load_field
 from fieldloc.matching.se3 import pose_error
 from fieldloc.service.bench.children import command
+from fieldloc.service.config import Config
 from fieldloc.service.transport.client import Client
 from fieldloc.service.transport.session import free_port
+
+from conftest import ROOT
 
 pytestmark = pytest.mark.slow
 

@@ -10,9 +10,9 @@ import pytest
 from test_service import wait_for
 
 from fieldloc.service.config import Config
+from fieldloc.service.server import Server, map_info
 from fieldloc.service.transport.client import Client
 from fieldloc.service.transport.cluster import Cluster
-from fieldloc.service.server import Server, map_info
 from fieldloc.service.transport.session import free_port, open_session, zenoh_config
 
 pytestmark = pytest.mark.slow

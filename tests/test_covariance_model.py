@@ -4,10 +4,10 @@ spatially correlated error of known covariance; the modelled covariance must mat
 import numpy as np
 import pytest
 
-from fieldloc.service.config import Config
 from fieldloc.matching.field import LikelihoodField
 from fieldloc.matching.matcher import ScanMatcher
 from fieldloc.matching.se3 import inverse, se3_log
+from fieldloc.service.config import Config
 
 SIGMA_N = 0.02  # m, the error of each query point along its surface's normal
 

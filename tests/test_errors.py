@@ -3,13 +3,14 @@ import re
 
 import numpy as np
 import pytest
-from conftest import ROOT
 
 from fieldloc.matching.codes import Code
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.states import State
 from fieldloc.service.bench.error_tables import replace_error_tables
 from fieldloc.service.transport.contract import Input
+
+from conftest import ROOT
 
 SOURCES = [p for folder in ("matching", "landmarks", "service") for p in sorted((ROOT / folder).rglob("*.py"))]
 # files that name codes without raising them: the registry and the docs' tables

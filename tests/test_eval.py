@@ -5,13 +5,14 @@ import shutil
 
 import numpy as np
 import pytest
-from conftest import KITTI, fieldloc
 
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.se3 import pose_error, pose_from_xyzrpy
 from fieldloc.service.evaluation.evaluate import REPORT_KEYS, run_eval
-from fieldloc.service.offline.metrics import evo_scores
 from fieldloc.service.evaluation.spec import load_spec
+from fieldloc.service.offline.metrics import evo_scores
+
+from conftest import KITTI, fieldloc
 
 pytestmark = pytest.mark.slow
 

@@ -123,11 +123,11 @@ def test_matcher_recovers_simulated_poses(yaw):
     """Noise-free scans of the simulated street (facades off the grid by `yaw`, kerbs, poles, trees, a slope),
     2 m apart over 118 m, the map of the even scans: each odd scan of the middle (40 m or more of map on either
     side), matched from a start 0.4 m and 3 deg off, lands on its exact pose to 5 mm (median), none beyond 15 mm."""
-    from fieldloc.service.config import Config
     from fieldloc.matching.maps import merge_scans
     from fieldloc.matching.matcher import ScanMatcher
     from fieldloc.matching.preprocess import voxel_points
     from fieldloc.matching.se3 import pose_error
+    from fieldloc.service.config import Config
     from fieldloc.service.datasets.synthetic import simulate_dataset
 
     scans, poses = simulate_dataset(60, spacing=2.0, noise_sigma=0.0, yaw=np.radians(yaw))

@@ -4,11 +4,9 @@ import math
 
 import numpy as np
 import pytest
-from conftest import plane_points
 
 from fieldloc.matching import kernels
 from fieldloc.matching.cloud import write_pcd
-from fieldloc.service.config import Config
 from fieldloc.matching.config import FieldConfig, FieldLevel, ModelConfig
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.field import LikelihoodField
@@ -20,6 +18,9 @@ from fieldloc.matching.sensor import (
     endpoint_log_likelihoods,
     likelihood_field_range_finder_model,
 )
+from fieldloc.service.config import Config
+
+from conftest import plane_points
 
 ONE_LEVEL = FieldConfig(levels=[FieldLevel(resolution=0.1, sigma_hit=0.2)], truncation_sigmas=5.0)
 

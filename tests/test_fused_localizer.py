@@ -6,13 +6,13 @@ import pytest
 from fieldloc.landmarks.fused import FusedLocalizer, make_tracker
 from fieldloc.landmarks.landmark_map import make_landmark_map
 from fieldloc.landmarks.observations import LandmarkMessage, Observation, parse_landmark_message
-from fieldloc.service.config import Config
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.field import LikelihoodField
 from fieldloc.matching.localizer import Localizer
 from fieldloc.matching.maps import merge_scans
-from fieldloc.matching.states import State
 from fieldloc.matching.se3 import inverse, pose_error
+from fieldloc.matching.states import State
+from fieldloc.service.config import Config
 from fieldloc.service.datasets.synthetic import LIDAR_HEIGHT, simulate_dataset
 
 POLES = np.array([[2.0, -6.0], [12.0, 6.5], [20.0, -6.0], [28.0, 7.0], [36.0, -6.5]])

@@ -6,17 +6,18 @@ import json
 import gtsam
 import numpy as np
 import pytest
-from conftest import DATA
 
 from fieldloc.landmarks.calibration import fit_common_instant, fit_scale, fit_sighting_noise
 from fieldloc.landmarks.factors import bias_link_factor, sighting_error, sighting_factor
-from fieldloc.landmarks.smoother import Fusion, planar
 from fieldloc.landmarks.landmark_map import make_landmark_map
 from fieldloc.landmarks.observations import Observation
-from fieldloc.service.config import Config, load_config
+from fieldloc.landmarks.smoother import Fusion, planar
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.motion import increment_covariance, integrate_velocity
 from fieldloc.matching.se3 import inverse, pose_from_xyzrpy
+from fieldloc.service.config import Config, load_config
+
+from conftest import DATA
 
 MRCLAM = DATA / "mrclam-ds1"
 

@@ -5,15 +5,15 @@ rejection with a code, and the service still answers. (`fieldloc bench-reliabili
 import json
 import time
 
-from fieldloc.service.config import Config
-from fieldloc.matching.errors import FieldlocError
-from fieldloc.service.bench.fuzz import RETIMES, Tally, fuzz_decoders, fuzz_service, mutations
-from fieldloc.service.transport.codecs import decode_json, decode_pose
-from fieldloc.service.server import Server, map_info
-from fieldloc.service.transport.session import free_port, open_session, zenoh_config
-
 import numpy as np
 import pytest
+
+from fieldloc.matching.errors import FieldlocError
+from fieldloc.service.bench.fuzz import RETIMES, Tally, fuzz_decoders, fuzz_service, mutations
+from fieldloc.service.config import Config
+from fieldloc.service.server import Server, map_info
+from fieldloc.service.transport.codecs import decode_json, decode_pose
+from fieldloc.service.transport.session import free_port, open_session, zenoh_config
 
 
 @pytest.mark.slow

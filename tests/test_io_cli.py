@@ -6,13 +6,14 @@ import shutil
 import laspy
 import numpy as np
 import pytest
-from conftest import fieldloc, plane_points
 
 from fieldloc.matching.cloud import read_points, write_pcd
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.o3d import o3d
 from fieldloc.matching.preprocess import clean_and_crop, voxel_downsample, voxel_points
 from fieldloc.service.datasets.kitti import open_dataset, read_kitti_poses
+
+from conftest import fieldloc, plane_points
 
 
 def test_readers_agree(tmp_path):

@@ -3,13 +3,14 @@ match fits poorly, and only then."""
 
 import numpy as np
 import pytest
-from conftest import KITTI
 
-from fieldloc.service.config import Config
 from fieldloc.matching.field import LikelihoodField
 from fieldloc.matching.localizer import Localizer
 from fieldloc.matching.se3 import pose_error, pose_from_xyzrpy, se3_exp
+from fieldloc.service.config import Config
 from fieldloc.service.datasets.kitti import dataset_map, open_dataset
+
+from conftest import KITTI
 
 
 @pytest.fixture(scope="module")

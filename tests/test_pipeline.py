@@ -10,11 +10,10 @@ import pytest
 from fieldloc.landmarks.observations import LandmarkMessage
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.localizer import Estimate
-from fieldloc.matching.se3 import pose_from_xyzrpy
+from fieldloc.matching.se3 import parse_initial_pose, pose_from_xyzrpy
 from fieldloc.matching.states import State
 from fieldloc.matching.tracker import Tracker
 from fieldloc.service.offline.pipeline import Landmarks, Observer, Progress, Scan, run, trajectory
-from fieldloc.matching.se3 import parse_initial_pose
 from fieldloc.service.offline.selection import initial_pose, select_scans
 
 

@@ -11,18 +11,20 @@ from contextlib import contextmanager
 
 import numpy as np
 import pytest
-from conftest import ROOT, fieldloc as run_fieldloc
 from test_service import fieldloc, wait_for
 
 from fieldloc.matching.cloud import write_pcd
-from fieldloc.service.config import Config
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.se3 import pose_error
+from fieldloc.service.config import Config
+from fieldloc.service.server import Server, map_info
 from fieldloc.service.transport.client import Client
 from fieldloc.service.transport.codecs import decode_pose, encode_pose
 from fieldloc.service.transport.journal import Journal, read_trajectory
-from fieldloc.service.server import Server, map_info
 from fieldloc.service.transport.session import free_port, open_session, zenoh_config
+
+from conftest import ROOT
+from conftest import fieldloc as run_fieldloc
 
 pytestmark = pytest.mark.slow
 

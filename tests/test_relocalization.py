@@ -6,14 +6,14 @@ import math
 import numpy as np
 import pytest
 
-from fieldloc.service.config import Config
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.localizer import Localizer
 from fieldloc.matching.particles import ParticleFilter, kld_bound, low_variance_sampler
 from fieldloc.matching.recovery import Recovery
 from fieldloc.matching.relocalizer import Relocalizer
-from fieldloc.matching.states import State
 from fieldloc.matching.se3 import pose_error
+from fieldloc.matching.states import State
+from fieldloc.service.config import Config
 
 CONFIG = Config()
 

@@ -1,10 +1,11 @@
 import json
 
 import pytest
-from conftest import ROOT, fieldloc
 
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.service.bench.report import README_BEGIN, README_END, build, replace_readme_block
+
+from conftest import ROOT, fieldloc
 
 MACHINE = {"cores": 2, "memory_gib": 24, "os": "Debian", "python": "3.11", "packages": {"numba": "0.68"}}
 

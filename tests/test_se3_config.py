@@ -2,11 +2,12 @@ import gtsam
 import numpy as np
 import pytest
 import yaml
-from conftest import ROOT
 
-from fieldloc.service.config import Config, load_config
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.se3 import inverse, pose_error, pose_from_xyzrpy, se3_exp, se3_log
+from fieldloc.service.config import Config, load_config
+
+from conftest import ROOT
 
 
 def test_exp_log_match_gtsam():

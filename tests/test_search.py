@@ -5,19 +5,20 @@ import sys
 
 import numpy as np
 import pytest
-from conftest import KITTI
 
 from fieldloc.matching import kernels
 from fieldloc.matching.cloud import write_pcd
-from fieldloc.service.config import Config
+from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.field import LikelihoodField
 from fieldloc.matching.ground import GroundMap
 from fieldloc.matching.maps import merge_scans
 from fieldloc.matching.matcher import ScanMatcher
-from fieldloc.matching.errors import FieldlocError
-from fieldloc.matching.search import BoundGrids, Quadtree, bound_grids, box_bounds, global_search
 from fieldloc.matching.se3 import inverse, pose_error, pose_from_xyzrpy, rpy_matrix, transform_points
+from fieldloc.matching.search import BoundGrids, Quadtree, bound_grids, box_bounds, global_search
+from fieldloc.service.config import Config
 from fieldloc.service.datasets.kitti import open_dataset
+
+from conftest import KITTI
 
 CONFIG = Config()
 

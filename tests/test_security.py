@@ -13,7 +13,6 @@ from contextlib import ExitStack, contextmanager
 import numpy as np
 import pytest
 import zenoh
-from conftest import ROOT
 
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.service.cli import main
@@ -22,6 +21,8 @@ from fieldloc.service.transport.certs import SERVICE, VIEWER, make_certs
 from fieldloc.service.transport.client import Client
 from fieldloc.service.transport.codecs import encode_pose
 from fieldloc.service.transport.session import free_port, open_session, zenoh_config
+
+from conftest import ROOT
 
 pytestmark = pytest.mark.slow
 

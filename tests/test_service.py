@@ -14,22 +14,23 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 import zenoh
-from conftest import ROOT
 from rosbags.typesys import Stores, get_typestore
 from test_codecs import FIELDS, LAYOUT, cloud, records
 
 from fieldloc.matching.cloud import write_pcd
-from fieldloc.service.config import Config
 from fieldloc.matching.field import LikelihoodField
 from fieldloc.matching.maps import merge_scans
 from fieldloc.service.bench.children import command
+from fieldloc.service.config import Config
 from fieldloc.service.datasets.kitti import write_kitti_poses
 from fieldloc.service.datasets.synthetic import simulate_dataset
+from fieldloc.service.server import Server, map_info
 from fieldloc.service.transport.client import Client
 from fieldloc.service.transport.codecs import encode_landmarks, encode_pose, encode_scan
 from fieldloc.service.transport.replay import Recorder, replay
-from fieldloc.service.server import Server, map_info
 from fieldloc.service.transport.session import free_port, open_session, zenoh_config
+
+from conftest import ROOT
 
 pytestmark = pytest.mark.slow
 

@@ -6,14 +6,13 @@ from contextlib import contextmanager
 
 import numpy as np
 import pytest
-
 from test_service import Raw, wait_for
 
-from fieldloc.service.config import Config
 from fieldloc.matching.se3 import pose_error
+from fieldloc.service.config import Config
+from fieldloc.service.server import Server, map_info
 from fieldloc.service.transport.client import Client
 from fieldloc.service.transport.codecs import decode_pose, encode_pose
-from fieldloc.service.server import Server, map_info
 from fieldloc.service.transport.session import free_port, open_session, zenoh_config
 
 pytestmark = pytest.mark.slow

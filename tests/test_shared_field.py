@@ -12,17 +12,17 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import plane_points
 from test_service import service, street  # noqa: F401 (a fixture)
 
-from fieldloc.service.server import launch as server_module
-from fieldloc.service.transport.session import free_port, open_session, zenoh_config
-
-from fieldloc.service.config import Config
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.field import LikelihoodField
+from fieldloc.service.config import Config
+from fieldloc.service.server import launch as server_module
 from fieldloc.service.transport import trackers
+from fieldloc.service.transport.session import free_port, open_session, zenoh_config
 from fieldloc.service.transport.trackers import SharedField, TrackerProcess
+
+from conftest import plane_points
 
 
 @pytest.fixture(scope="module")

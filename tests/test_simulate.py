@@ -4,13 +4,14 @@ import sys
 
 import numpy as np
 import pytest
-from conftest import fieldloc
 
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.o3d import o3d
 from fieldloc.service.datasets import synthetic as sy
 from fieldloc.service.datasets.kitti import open_dataset
 from fieldloc.service.datasets.simulate import simulate, simulated_arguments
+
+from conftest import fieldloc
 
 
 def _main(monkeypatch, capsys, *args) -> tuple[int, str]:

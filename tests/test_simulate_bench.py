@@ -10,6 +10,7 @@ import math
 import time
 
 import pytest
+
 from conftest import fieldloc
 
 pytestmark = pytest.mark.slow

@@ -16,18 +16,19 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
-from conftest import ROOT, fieldloc
 
-from fieldloc.service.config import Config
 from fieldloc.matching.field import LikelihoodField
 from fieldloc.matching.maps import merge_scans
 from fieldloc.service.bench.children import command
+from fieldloc.service.config import Config
 from fieldloc.service.datasets.synthetic import simulate_dataset
+from fieldloc.service.server import Server, debug_replies, map_info
 from fieldloc.service.transport.client import Client
 from fieldloc.service.transport.codecs import decode_scan, encode_pose, encode_scan
-from fieldloc.service.server import Server, debug_replies, map_info
 from fieldloc.service.transport.session import free_port, open_session, zenoh_config
 from fieldloc.service.transport.track import Track
+
+from conftest import ROOT, fieldloc
 
 rerun = pytest.importorskip("rerun", reason="the view extra (rerun-sdk) is part of the test extra")
 from rerun.chunk import RrdReader  # noqa: E402

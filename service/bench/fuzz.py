@@ -21,9 +21,9 @@ from fieldloc.landmarks.observations import parse_landmark_message
 from fieldloc.matching.codes import Code
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.service.transport.codecs import (
+    _T,
     POINTCLOUD2,
     TYPESTORE,
-    _T,
     decode_json,
     decode_pose,
     decode_scan,

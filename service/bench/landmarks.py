@@ -23,14 +23,14 @@ from fieldloc.landmarks.calibration import (
     fit_scale,
     fit_sighting_noise,
 )
-from fieldloc.landmarks.smoother import Fusion, planar
 from fieldloc.landmarks.landmark_map import LandmarkMap
 from fieldloc.landmarks.observations import Observation
+from fieldloc.landmarks.smoother import Fusion, planar
 from fieldloc.matching.codes import Code
-from fieldloc.service.config import Config
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.motion import increment_covariance, integrate_velocity, normalize_angle, odometry_deltas
 from fieldloc.matching.se3 import inverse, pose_from_xyzrpy
+from fieldloc.service.config import Config
 from fieldloc.service.datasets.mrclam import MrclamLog, groundtruth_at, motion_windows, open_mrclam, sighting_errors
 
 SWAPPED = ("11", "17")  # the published files' mislabelled pair (data README)

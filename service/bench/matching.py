@@ -9,9 +9,8 @@ from typing import Callable
 import numpy as np
 from tqdm import tqdm
 
-from fieldloc.matching.codes import Code
 from fieldloc.matching.cloud import write_pcd
-from fieldloc.service.config import Config
+from fieldloc.matching.codes import Code
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.field import LikelihoodField
 from fieldloc.matching.fieldcache import cache_path, generated_map_file
@@ -20,10 +19,18 @@ from fieldloc.matching.odometry import KissOdometry, uncorrected
 from fieldloc.matching.preprocess import clean_and_crop, voxel_points
 from fieldloc.matching.se3 import inverse, pose_error, pose_from_xyzrpy
 from fieldloc.service.bench.peers import make_peers
+from fieldloc.service.config import Config
 from fieldloc.service.datasets.kitti import Dataset, dataset_map, open_dataset
 from fieldloc.service.datasets.simulate import simulated_arguments
-from fieldloc.service.offline.metrics import DIVERGED_M, SUCCESS_DEG, SUCCESS_M  # noqa: F401 (report.py's)
-from fieldloc.service.offline.metrics import nees, p1_scores, p2_scores, signed_error
+from fieldloc.service.offline.metrics import (  # noqa: F401 (report.py's)
+    DIVERGED_M,
+    SUCCESS_DEG,
+    SUCCESS_M,
+    nees,
+    p1_scores,
+    p2_scores,
+    signed_error,
+)
 from fieldloc.service.offline.pipeline import Progress, Scan, offline_tracker, run, trajectory
 
 # the protocol's numbers (data README), not model parameters

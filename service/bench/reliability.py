@@ -7,13 +7,13 @@ import tempfile
 from pathlib import Path
 from typing import Callable
 
-from fieldloc.service.config import Config, config_to_yaml
 from fieldloc.service.bench.auth import run_auth
 from fieldloc.service.bench.fuzz import fuzz_decoders, fuzz_service
 from fieldloc.service.bench.restarts import run_restart, run_router_restart
 from fieldloc.service.bench.service import ServiceProcess, simulated_stream
 from fieldloc.service.bench.soak import run_soak
 from fieldloc.service.bench.starvation import run_starvation
+from fieldloc.service.config import Config, config_to_yaml
 from fieldloc.service.datasets.kitti import even_scans_map, open_dataset
 from fieldloc.service.transport.session import open_session, zenoh_config
 

@@ -9,17 +9,17 @@ import time
 import numpy as np
 from tqdm import tqdm
 
+from fieldloc.landmarks.fused import make_tracker
 from fieldloc.matching.codes import Code
-from fieldloc.service.config import Config
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.field import LikelihoodField
 from fieldloc.matching.ground import GroundMap
-from fieldloc.landmarks.fused import make_tracker
 from fieldloc.matching.matcher import ScanMatcher
 from fieldloc.matching.preprocess import clean_and_crop
 from fieldloc.matching.search import bound_grids, global_search
 from fieldloc.matching.states import State
 from fieldloc.service.bench.matching import CROP, bench_map
+from fieldloc.service.config import Config
 from fieldloc.service.datasets.kitti import open_dataset
 from fieldloc.service.datasets.simulate import simulated_arguments
 from fieldloc.service.offline.metrics import GLOBAL_SUCCESS_DEG, GLOBAL_SUCCESS_M, within, wrong

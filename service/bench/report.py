@@ -11,9 +11,21 @@ from pathlib import Path
 
 from fieldloc.matching.codes import Code
 from fieldloc.matching.errors import FieldlocError
-from fieldloc.service.bench.report_sections import (PROTOCOL, MatchingRuns, dataset_label, global_section,
-                                                    landmarks_section, machine_line, matching_section, num, p2_ate,
-                                                    pct, reliability_lines, reliability_section, service_section)
+from fieldloc.service.bench.report_sections import (
+    PROTOCOL,
+    MatchingRuns,
+    dataset_label,
+    global_section,
+    landmarks_section,
+    machine_line,
+    matching_section,
+    num,
+    p2_ate,
+    pct,
+    reliability_lines,
+    reliability_section,
+    service_section,
+)
 
 PACKAGES = ("numba", "open3d-cpu", "open3d", "kiss-icp", "gtsam", "eclipse-zenoh", "small_gicp")
 README_BEGIN, README_END = "<!-- results: begin (fieldloc report) -->", "<!-- results: end -->"

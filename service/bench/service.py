@@ -18,11 +18,11 @@ import numpy as np
 from tqdm import tqdm
 
 from fieldloc.matching.codes import Code
-from fieldloc.service.config import Config, config_to_yaml
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.fieldcache import cache_dir, load_field
 from fieldloc.service.bench.children import Child
 from fieldloc.service.bench.failover import run_failover
+from fieldloc.service.config import Config, config_to_yaml
 from fieldloc.service.datasets.kitti import even_scans_map, open_dataset
 from fieldloc.service.transport.client import Client
 from fieldloc.service.transport.replay import Recorder, replay_robots, summarize

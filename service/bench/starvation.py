@@ -9,12 +9,12 @@ from pathlib import Path
 from typing import Callable
 
 from fieldloc.matching.codes import Code
-from fieldloc.service.config import Config
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.fieldcache import load_field
 from fieldloc.matching.se3 import pose_error
 from fieldloc.matching.states import State
 from fieldloc.service.bench.service import ServiceProcess, _run_robots
+from fieldloc.service.config import Config
 from fieldloc.service.datasets.kitti import even_scans_map, open_dataset
 from fieldloc.service.transport.client import Client
 from fieldloc.service.transport.replay import summarize

@@ -6,13 +6,13 @@ from typing import Optional
 
 import typer
 
-from fieldloc.matching.codes import Code
 from fieldloc.matching.atomic import atomic_write_text
-from fieldloc.service.config import load_config
+from fieldloc.matching.codes import Code
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.extras import require
 from fieldloc.service.cli.common import ConfigOption
 from fieldloc.service.cli.common import write_bench_json as _write_bench_json  # the name the bodies have called
+from fieldloc.service.config import load_config
 
 
 def bench(dataset: Path, hard: bool = typer.Option(False, "--hard", help="4x the x, y and yaw perturbation."),

@@ -9,11 +9,11 @@ from typing import Optional
 import numpy as np
 import typer
 
-from fieldloc.matching.codes import Code
 from fieldloc.matching.atomic import atomic_write_text
-from fieldloc.service.config import config_to_yaml, load_config
+from fieldloc.matching.codes import Code
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.service.cli.common import ConfigOption
+from fieldloc.service.config import config_to_yaml, load_config
 
 
 def calibrate_motion(log_dir: Path = typer.Argument(..., metavar="DIR", help="An MRCLAM log (folder, zips inside)."),

@@ -4,22 +4,26 @@ in the map with no prior)."""
 from pathlib import Path
 from typing import Optional
 
-import numpy as np
 import typer
 
-from fieldloc.matching.codes import Code
 from fieldloc.landmarks.observations import load_observations
-from fieldloc.service.config import load_config
+from fieldloc.matching.codes import Code
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.fieldcache import load_field
-from fieldloc.matching.se3 import pose_error
-from fieldloc.service.cli.common import (ConfigOption, GrpcPortOption, GroundtruthOption, SaveOption, TopicOption,
-                                         WebPortOption)
+from fieldloc.matching.se3 import parse_initial_pose, pose_error
+from fieldloc.service.cli.common import (
+    ConfigOption,
+    GroundtruthOption,
+    GrpcPortOption,
+    SaveOption,
+    TopicOption,
+    WebPortOption,
+)
 from fieldloc.service.cli.common import hold_view as _hold_view  # the names these bodies have always called
 from fieldloc.service.cli.common import open_view as _open_view
 from fieldloc.service.cli.common import selection as _selection
+from fieldloc.service.config import load_config
 from fieldloc.service.datasets.kitti import open_dataset, write_kitti_poses
-from fieldloc.matching.se3 import parse_initial_pose
 
 
 def localize(dataset: Path, map_file: Path = typer.Option(..., "--map", help="Prior map (.pcd/.ply/.laz)."),
@@ -41,8 +45,15 @@ def localize(dataset: Path, map_file: Path = typer.Option(..., "--map", help="Pr
     """
     from fieldloc.matching.maps import load_map
     from fieldloc.service.offline.metrics import ate_rmse
-    from fieldloc.service.offline.pipeline import (Landmarks, Progress, View, dataset_scans, offline_tracker, run,
-                                                      trajectory)
+    from fieldloc.service.offline.pipeline import (
+        Landmarks,
+        Progress,
+        View,
+        dataset_scans,
+        offline_tracker,
+        run,
+        trajectory,
+    )
 
     cfg = load_config(config)
     ds, selected, T0 = _selection(dataset, every, offset, initial_pose, topic, groundtruth)
@@ -89,12 +100,8 @@ def relocalize(dataset: Path, map_file: Path = typer.Option(..., "--map", help="
 
     Example: fieldloc relocalize ../shared/data/kitti00-keyframes --map map.pcd --scan 11
     """
-    from fieldloc.matching.ground import GroundMap
     from fieldloc.matching.maps import load_map
-    from fieldloc.matching.matcher import ScanMatcher
-    from fieldloc.matching.se3 import xyzrpy
-    from fieldloc.matching.search import bound_grids, global_search
-    from fieldloc.service.offline.metrics import GLOBAL_SUCCESS_DEG, GLOBAL_SUCCESS_M, within
+    from fieldloc.service.offline.relocalize import relocalize_scans
 
     cfg = load_config(config)
     if (near is None) != (radius is None) or (radius is not None and not radius > 0):
@@ -105,29 +112,4 @@ def relocalize(dataset: Path, map_file: Path = typer.Option(..., "--map", help="
         if not 0 <= k < len(ds):
             raise FieldlocError(Code.SCAN_INDEX, f"{ds.root}: --scan {k} is out of range (0..{len(ds) - 1})")
     field, _ = load_field(map_file, cfg.field)
-    ground = GroundMap.from_points(load_map(map_file), cfg.ground)
-    bounds, matcher = bound_grids(field, ground, cfg), ScanMatcher(field, cfg.matcher, cfg.model)
-    seconds, successes = [], []
-    for k in scan:
-        result = global_search(field, ground, ds.scan(k), matcher, cfg, prior, bounds, name=ds.name(k))
-        truth = ds.poses[k] if ds.poses is not None else None
-        typer.echo(f"scan {k}\nrank         x         y        z    roll   pitch     yaw   score  coarse"
-                   + ("   err_m  err_deg" if truth is not None else ""))
-        for rank, c in enumerate(result.candidates, 1):
-            x, y, z, roll, pitch, yaw = xyzrpy(c.T_map_lidar)
-            line = (f"{rank:4d} {x:9.2f} {y:9.2f} {z:8.2f} {np.degrees(roll):7.2f} {np.degrees(pitch):7.2f} "
-                    f"{np.degrees(yaw):7.2f} {c.score:7.3f} {c.coarse_score:7.3f}")
-            if truth is not None:
-                meters, degrees = pose_error(truth, c.T_map_lidar)
-                line += f" {meters:7.2f} {degrees:8.2f}"
-            typer.echo(line)
-        typer.echo(f"{'accepted' if result.accepted else 'not accepted'}: {result.reason} ({result.seconds:.2f} s, "
-                   f"{result.nodes} nodes)")
-        seconds.append(result.seconds)
-        if truth is not None and result.candidates:
-            successes.append(result.accepted and within(truth, result.candidates[0].T_map_lidar, GLOBAL_SUCCESS_M,
-                                                        GLOBAL_SUCCESS_DEG))
-    if len(scan) > 1:
-        typer.echo(f"{len(scan)} scans: median {np.median(seconds):.2f} s, p95 {np.percentile(seconds, 95):.2f} s"
-                   + (f"; accepted within 0.5 m and 2 deg: {sum(successes)} of {len(scan)}" if ds.poses is not None
-                      else ""))
+    relocalize_scans(ds, scan, field, load_map(map_file), cfg, prior, typer.echo)

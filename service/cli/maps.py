@@ -6,9 +6,9 @@ from typing import Optional
 import typer
 
 from fieldloc.matching.cloud import write_pcd
-from fieldloc.service.config import load_config
 from fieldloc.matching.fieldcache import load_field
 from fieldloc.service.cli.common import ConfigOption, GroundtruthOption, TopicOption
+from fieldloc.service.config import load_config
 from fieldloc.service.datasets.kitti import dataset_map, open_dataset
 
 

@@ -9,13 +9,23 @@ from typing import Optional
 import typer
 from tqdm import tqdm
 
-from fieldloc.matching.codes import Code
 from fieldloc.matching.atomic import atomic_write_text
-from fieldloc.service.config import load_config
+from fieldloc.matching.codes import Code
 from fieldloc.matching.errors import FieldlocError
-from fieldloc.service.cli.common import (ConfigOption, GrpcPortOption, GroundtruthOption, SaveOption, TopicOption,
-                                         WebPortOption, ZenohConfigOption, hold_view, open_view, selection,
-                                         stop_event)
+from fieldloc.service.cli.common import (
+    ConfigOption,
+    GroundtruthOption,
+    GrpcPortOption,
+    SaveOption,
+    TopicOption,
+    WebPortOption,
+    ZenohConfigOption,
+    hold_view,
+    open_view,
+    selection,
+    stop_event,
+)
+from fieldloc.service.config import load_config
 
 
 def replay(dataset: Path, connect: list[str] = typer.Option(["tcp/127.0.0.1:7447"], "--connect",

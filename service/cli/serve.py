@@ -7,8 +7,8 @@ from typing import Optional
 import typer
 
 from fieldloc.matching.atomic import atomic_write_text
-from fieldloc.service.config import load_config
 from fieldloc.service.cli.common import ConfigOption, ConnectOption, ListenOption, ZenohConfigOption, stop_event
+from fieldloc.service.config import load_config
 
 
 def serve(map_file: Path = typer.Option(..., "--map", help="Prior map (.pcd/.ply/.laz); its field is cached."),

@@ -13,10 +13,10 @@ from tqdm import tqdm
 
 from fieldloc.matching.cloud import SUFFIXES, read_points, write_pcd
 from fieldloc.matching.codes import Code
-from fieldloc.service.config import Config
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.fieldcache import generated_map_file
 from fieldloc.matching.maps import merge_scans
+from fieldloc.service.config import Config
 
 if TYPE_CHECKING:
     from fieldloc.service.datasets.bags import BagDataset

@@ -7,10 +7,9 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from fieldloc.matching.codes import Code
 from fieldloc.landmarks.calibration import fit_velocity_alphas
 from fieldloc.matching.beam import expected_ranges
-from fieldloc.service.config import Config
+from fieldloc.matching.codes import Code
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.field import FieldGrid
 from fieldloc.matching.fieldcache import load_field
@@ -27,6 +26,7 @@ from fieldloc.matching.learn import (
 )
 from fieldloc.matching.preprocess import clean_and_crop
 from fieldloc.service.bench.landmarks import fit_leave_one_out
+from fieldloc.service.config import Config
 from fieldloc.service.datasets.kitti import open_dataset
 from fieldloc.service.datasets.mrclam import motion_windows, open_mrclam
 

@@ -19,15 +19,15 @@ from uuid import uuid4
 import numpy as np
 from tqdm import tqdm
 
-from fieldloc.matching.codes import Code
 from fieldloc.matching.atomic import atomic_write_text
+from fieldloc.matching.codes import Code
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.odometry import threads_per_worker
+from fieldloc.service.evaluation.spec import RunSpec
 from fieldloc.service.offline.metrics import DIVERGED_M, evo_scores
 from fieldloc.service.offline.pipeline import Progress, View, dataset_scans, offline_tracker, trajectory
 from fieldloc.service.offline.pipeline import run as pipeline_run
 from fieldloc.service.offline.selection import initial_pose, select_scans
-from fieldloc.service.evaluation.spec import RunSpec
 
 REPORT_KEYS = ("ape_trans_rmse_m", "ape_rot_mean_deg", "rpe_trans_pct", "diverged", "median_ms", "p95_ms")
 TABLE_KEYS = REPORT_KEYS + ("success_rate", "scans_over_1m")  # report.md and metrics.json; report.json as SPEC

@@ -11,11 +11,11 @@ import yaml
 from pydantic import ValidationError
 
 from fieldloc.matching.codes import Code
-from fieldloc.service.config import Config
 from fieldloc.matching.errors import FieldlocError
+from fieldloc.matching.se3 import parse_initial_pose
+from fieldloc.service.config import Config
 from fieldloc.service.datasets.bags import is_bag
 from fieldloc.service.datasets.kitti import is_dataset
-from fieldloc.matching.se3 import parse_initial_pose
 
 RUN_KEYS = {"name", "dataset", "topic", "groundtruth", "map", "config", "localize", "initial_pose"}
 MAP_KEYS = {"file", "every", "offset"}

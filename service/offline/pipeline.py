@@ -2,7 +2,6 @@
 pose, the tracker the service runs (landmarks.make_tracker: the config's tracker inside the recovery state machine,
 relocalising on the map's ground), one step per scan, and observers for the view, landmarks and progress."""
 
-import logging
 import time
 from dataclasses import asdict, dataclass
 from typing import Callable, Iterable, Iterator, Sequence
@@ -10,15 +9,12 @@ from typing import Callable, Iterable, Iterator, Sequence
 import numpy as np
 
 from fieldloc.landmarks.fused import make_tracker
-from fieldloc.service.config import Config
-from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.field import LikelihoodField
-from fieldloc.matching.ground import GroundMap
+from fieldloc.matching.ground import relocalisation_ground
 from fieldloc.matching.localizer import Estimate
 from fieldloc.matching.states import State
 from fieldloc.matching.tracker import Tracker
-
-log = logging.getLogger("fieldloc")
+from fieldloc.service.config import Config
 
 
 @dataclass
@@ -64,19 +60,9 @@ def dataset_scans(ds, selected: Iterable[int]) -> Iterator[Scan]:
         yield Scan(i, ds.scan(i), ds.name(i), ds.stamp(i), ds.scan_times(i))
 
 
-def map_ground(points_map: np.ndarray, config: Config) -> GroundMap | None:
-    """The map's ground map, for relocalisation; None (logged) for a map without ground: then a lost track is not
-    relocalised, as in the service."""
-    try:
-        return GroundMap.from_points(points_map, config.ground)
-    except FieldlocError as e:
-        log.warning("%s: relocalisation is off", e)
-        return None
-
-
 def offline_tracker(field: LikelihoodField, points_map: np.ndarray, config: Config) -> Tracker:
     """The service's tracker for an offline run on this map (make_tracker, relocalising on the map's ground)."""
-    return make_tracker(field, config, map_ground(points_map, config))
+    return make_tracker(field, config, relocalisation_ground(points_map, config.ground))
 
 
 def run(tracker: Tracker, scans: Iterable[Scan], observers: Sequence[Observer] = (),

@@ -2,7 +2,7 @@
 server.py and started by launch.py."""
 
 from fieldloc.service.server.launch import open_cluster_session, serve, start_server
-from fieldloc.service.server.mapdata import debug_replies, ground_map, map_info
+from fieldloc.service.server.mapdata import debug_replies, map_info
 from fieldloc.service.server.server import Server
 
-__all__ = ["Server", "debug_replies", "ground_map", "map_info", "open_cluster_session", "serve", "start_server"]
+__all__ = ["Server", "debug_replies", "map_info", "open_cluster_session", "serve", "start_server"]

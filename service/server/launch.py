@@ -10,10 +10,10 @@ from typing import Callable
 import zenoh
 
 from fieldloc.matching.codes import Code
-from fieldloc.service.config import Config
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.fieldcache import load_field
 from fieldloc.matching.maps import load_map
+from fieldloc.service.config import Config
 from fieldloc.service.server.mapdata import map_info
 from fieldloc.service.server.server import Server
 from fieldloc.service.transport.cluster import Cluster

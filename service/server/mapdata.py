@@ -1,18 +1,11 @@
-"""What the server derives from its map: the `<prefix>/map/info` reply, the view's map replies (service.debug) and
-the ground map for relocalisation."""
-
-import logging
+"""What the server derives from its map: the `<prefix>/map/info` reply and the view's map replies (service.debug)."""
 
 import numpy as np
 
 from fieldloc.landmarks.landmark_map import load_landmark_map
-from fieldloc.service.config import Config
-from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.field import LikelihoodField
-from fieldloc.matching.ground import GroundMap
+from fieldloc.service.config import Config
 from fieldloc.service.transport.codecs import encode_json, encode_scan
-
-log = logging.getLogger("fieldloc")
 
 
 def map_info(points_map: np.ndarray, field: LikelihoodField) -> dict:
@@ -35,12 +28,3 @@ def debug_replies(points_map: np.ndarray | None, config: Config) -> dict[str, by
         lm = load_landmark_map(config.landmarks.map)
         replies["landmarks"] = encode_json({"ids": list(lm.ids), "positions": lm.positions.tolist()})
     return replies
-
-
-def ground_map(points: np.ndarray, config: Config) -> GroundMap | None:
-    """The map's ground map, for relocalisation; None (logged: robots then need an initial pose) without ground."""
-    try:
-        return GroundMap.from_points(points, config.ground)
-    except FieldlocError as e:
-        log.warning("%s: relocalisation is off, robots need an initial pose", e)
-        return None

@@ -10,9 +10,9 @@ from typing import Mapping, Protocol, Sequence
 
 import numpy as np
 
-from fieldloc.service.config import Config
 from fieldloc.matching.field import LikelihoodField
 from fieldloc.matching.ground import GroundMap
+from fieldloc.service.config import Config
 from fieldloc.service.transport.balance import lane_to_relieve
 from fieldloc.service.transport.track import Outcome, warm_up
 from fieldloc.service.transport.trackers import FORGET, LocalTracks, SharedField, TrackerProcess

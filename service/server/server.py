@@ -12,12 +12,13 @@ import numpy as np
 import zenoh
 
 from fieldloc.matching.codes import Code
-from fieldloc.service.config import Config
 from fieldloc.matching.field import LikelihoodField
+from fieldloc.matching.ground import relocalisation_ground
+from fieldloc.service.config import Config
 from fieldloc.service.server.endpoints import Endpoints, robot_of
 from fieldloc.service.server.housekeeping import housekeeping
 from fieldloc.service.server.inbox import Limits
-from fieldloc.service.server.mapdata import debug_replies, ground_map
+from fieldloc.service.server.mapdata import debug_replies
 from fieldloc.service.server.ownership import Ownership
 from fieldloc.service.server.robot import Context, Robot
 from fieldloc.service.server.roster import Roster
@@ -47,7 +48,7 @@ class Server:
             log.info("trajectory logs and checkpoints in %s (config service.state_dir)", service.state_dir)
         self.instance = cluster.id if cluster is not None else None
         warm = warm_up_scan(warm_up_points, config) if warm_up_points is not None else None
-        ground = ground_map(warm_up_points, config) if warm_up_points is not None else None
+        ground = relocalisation_ground(warm_up_points, config.ground) if warm_up_points is not None else None
         lanes, workers, self.shared = open_lanes(field, config, warm, ground)
         self.lock = threading.Lock()  # guards the robots, their inboxes and counters, the ready queues, ownership
         self.robots: dict[str, Robot] = {}

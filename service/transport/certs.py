@@ -8,8 +8,8 @@ import os
 from pathlib import Path
 from typing import Sequence
 
-from fieldloc.matching.codes import Code
 from fieldloc.matching.atomic import atomic_write
+from fieldloc.matching.codes import Code
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.extras import require
 from fieldloc.service.transport.codecs import check_robot_id

@@ -22,8 +22,8 @@ from fieldloc.service.transport.codecs import (
     encode_scan,
     key,
 )
-from fieldloc.service.transport.session import DEFAULT_ENDPOINT, open_session, zenoh_config
 from fieldloc.service.transport.contract import Input
+from fieldloc.service.transport.session import DEFAULT_ENDPOINT, open_session, zenoh_config
 
 log = logging.getLogger("fieldloc")
 

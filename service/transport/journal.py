@@ -15,8 +15,8 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from fieldloc.matching.codes import Code
 from fieldloc.matching.atomic import atomic_write_text
+from fieldloc.matching.codes import Code
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.states import State
 from fieldloc.service.transport.codecs import decode_pose

@@ -9,18 +9,18 @@ from dataclasses import dataclass, field
 import gtsam
 import numpy as np
 
-from fieldloc.matching.codes import Code
 from fieldloc.landmarks.fused import make_tracker
 from fieldloc.landmarks.observations import parse_landmark_message
-from fieldloc.service.config import Config
+from fieldloc.matching.codes import Code
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.field import LikelihoodField
 from fieldloc.matching.ground import GroundMap
 from fieldloc.matching.matcher import ScanMatcher
 from fieldloc.matching.particles import ParticleFilter
+from fieldloc.matching.se3 import inverse, parse_initial_pose, xyzrpy
 from fieldloc.matching.search import global_search
-from fieldloc.matching.se3 import inverse, xyzrpy
 from fieldloc.matching.states import State
+from fieldloc.service.config import Config
 from fieldloc.service.transport.codecs import (
     covariance_from_ros,
     covariance_to_ros,
@@ -31,7 +31,6 @@ from fieldloc.service.transport.codecs import (
     encode_scan,
     key,
 )
-from fieldloc.matching.se3 import parse_initial_pose
 from fieldloc.service.transport.contract import Input
 
 log = logging.getLogger("fieldloc")

@@ -15,12 +15,12 @@ from pathlib import Path
 import numpy as np
 
 from fieldloc.matching.codes import Code
-from fieldloc.service.config import Config
 from fieldloc.matching.errors import FieldlocError
 from fieldloc.matching.field import LikelihoodField
 from fieldloc.matching.fieldcache import cache_dir
 from fieldloc.matching.ground import GroundMap
 from fieldloc.matching.states import State
+from fieldloc.service.config import Config
 from fieldloc.service.transport.track import Outcome, Track, warm_up
 
 log = logging.getLogger("fieldloc")
