@@ -34,12 +34,12 @@ COPY configs /src/configs
 RUN if [ -f /run/host-ca.crt ]; then export PIP_CERT=/run/host-ca.crt; fi \
  && pip install /src \
  && mkdir -p /work/docker && cp -r /src/configs /work/ && rm -rf /src \
- && python -c "import open3d, fieldloc.service.transport.server, fieldloc.service.evaluation.evaluate, distributed" && fieldloc --version
+ && python -c "import open3d, fieldloc.service.server, fieldloc.service.evaluation.evaluate, distributed" && fieldloc --version
 
 # numba's compiled kernels, built once here (about half a minute) instead of in every new container: a warm-up over
 # a small synthetic map compiles what the service, localize and eval run, into a cache every user may read.
 ENV NUMBA_CACHE_DIR=/opt/fieldloc/numba-cache
-RUN python -c "from fieldloc.matching.config import Config; from fieldloc.matching.field import LikelihoodField; \
+RUN python -c "from fieldloc.service.config import Config; from fieldloc.matching.field import LikelihoodField; \
 from fieldloc.matching.maps import merge_scans; from fieldloc.service.datasets.synthetic import simulate_dataset; \
 from fieldloc.matching.ground import GroundMap; \
 from fieldloc.service.transport.track import warm_up, warm_up_scan; c = Config(); s, p = simulate_dataset(4, seed=0); \
