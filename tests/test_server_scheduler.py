@@ -12,7 +12,8 @@ from fieldloc.matching.states import State
 from fieldloc.service.server.inbox import Limits
 from fieldloc.service.server.robot import Context, Robot
 from fieldloc.service.server.scheduler import Scheduler
-from fieldloc.service.transport.contract import Input
+from fieldloc.matching.codes import Code
+from fieldloc.service.transport.contract import ErrorRecord, Input
 from fieldloc.service.transport.track import Outcome
 from fieldloc.service.transport.trackers import FORGET
 
@@ -191,7 +192,7 @@ def test_a_robot_whose_tracker_died_resumes_in_the_other_lane():
     """Real robots: lane 0 answers a's scan TRACKER_DIED; a, tracking with a published pose, moves to lane 1 and
     resumes there (before its state changed); its statuses say so."""
     def died(robot, kind):
-        return Outcome(State.WAITING_FOR_POSE, error={"code": "TRACKER_DIED", "message": "a/scan: died"})
+        return Outcome(State.WAITING_FOR_POSE, error=ErrorRecord(Code.TRACKER_DIED, "a/scan: died"))
 
     lanes = [FakeLane(died), FakeLane(lambda robot, kind: Outcome(State.TRACKING, "resumed"))]
     lock, robots, statuses = threading.Lock(), {}, []

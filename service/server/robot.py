@@ -117,7 +117,7 @@ class Robot:
         self.reason, self.transitions = outcome.reason, outcome.transitions
         for t in outcome.transitions:
             log.info("robot %s: %s -> %s (%s)", self.robot, t["from"], t["to"], t["reason"])
-        error = ErrorRecord.from_json(outcome.error)
+        error = outcome.error
         if query is not None:
             self._reply(query, outcome, error)
         if error is not None:
@@ -137,8 +137,8 @@ class Robot:
         except Exception as e:  # a bug must not kill the robot's worker: report it, go on
             log.exception("%s/%s: internal error", self.robot, kind)
             outcome = Outcome(self.state, error=ErrorRecord(Code.INTERNAL_ERROR,
-                                                            f"{self.robot}/{kind}: {type(e).__name__}: {e}").to_json())
-        code = None if outcome.error is None else outcome.error["code"]
+                                                            f"{self.robot}/{kind}: {type(e).__name__}: {e}"))
+        code = None if outcome.error is None else outcome.error.code
         if kind == Input.SCAN and code in _LANE_FAILURES:
             outcome.stamp = outcome.stamp if outcome.stamp is not None else peek_stamp(data)  # failed undecoded
         if code == Code.TRACKER_DIED:
@@ -191,7 +191,7 @@ class Robot:
         except FieldlocError as e:
             if self.state_log is None:
                 log.error("robot %s: %s (localisation goes on)", self.robot, e)
-            self.state_log = ErrorRecord(e.code, e.message).to_json()
+            self.state_log = ErrorRecord.of(e).to_json()
             with self.context.lock:
                 self.inbox.counts["state_log_failures"] += 1
             return

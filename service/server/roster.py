@@ -69,7 +69,7 @@ class Roster:
             log.warning("%s (%d messages so far, ignored)", e, self.invalid_ids[robot_id])
         if e.code == Code.TOO_MANY_ROBOTS:  # a valid id: the robot can be told (no robot, so no worker: put here)
             self.refuse(robot_id, Refusal(robot_id, e.message, self.invalid_ids[robot_id],
-                                          ErrorRecord(e.code, e.message)).to_json())
+                                          ErrorRecord.of(e)).to_json())
 
     # ---- ownership.Handover (under the lock) ----
 

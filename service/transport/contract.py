@@ -31,6 +31,11 @@ class ErrorRecord:
         return {"code": self.code, "message": self.message}
 
     @classmethod
+    def of(cls, error) -> "ErrorRecord":
+        """The record of a FieldlocError (its code and message)."""
+        return cls(error.code, error.message)
+
+    @classmethod
     def from_json(cls, d: dict | None) -> "ErrorRecord | None":
         return None if d is None else cls(str(d["code"]), str(d["message"]))
 

@@ -31,7 +31,7 @@ from fieldloc.service.transport.codecs import (
     encode_scan,
     key,
 )
-from fieldloc.service.transport.contract import Input
+from fieldloc.service.transport.contract import ErrorRecord, Input
 
 log = logging.getLogger("fieldloc")
 COMPILE_NOTICE_S = 3.0  # a warm-up with cached kernels takes about 1 s on 2 cores
@@ -40,12 +40,12 @@ COMPILE_NOTICE_S = 3.0  # a warm-up with cached kernels takes about 1 s on 2 cor
 @dataclass
 class Outcome:
     """What one input gave: the state after it and its reason, the stamp it answers (None when it has none), and
-    either an error {"code", "message"} or, for a processed scan, the encoded pose (None while relocalising has no
+    either an error (ErrorRecord) or, for a processed scan, the encoded pose (None while relocalising has no
     candidate) and the match's figures; for a relocalise request, its `reply`."""
     state: str
     reason: str = ""
     stamp: float | None = None
-    error: dict | None = None
+    error: ErrorRecord | None = None
     pose: bytes | None = None
     score: float | None = None
     inlier_fraction: float | None = None
@@ -108,7 +108,7 @@ class Track:
         return outcome
 
     def failed(self, error: FieldlocError, stamp: float | None = None) -> Outcome:
-        return Outcome(self.tracker.state, self.tracker.reason, stamp, {"code": error.code, "message": error.message})
+        return Outcome(self.tracker.state, self.tracker.reason, stamp, ErrorRecord.of(error))
 
     def _scan(self, payload: bytes, name: str) -> Outcome:
         scan = decode_scan(payload, name, self.config.preprocess.max_points)

@@ -21,6 +21,7 @@ from fieldloc.matching.fieldcache import cache_dir
 from fieldloc.matching.ground import GroundMap
 from fieldloc.matching.states import State
 from fieldloc.service.config import Config
+from fieldloc.service.transport.contract import ErrorRecord
 from fieldloc.service.transport.track import Outcome, Track, warm_up
 
 log = logging.getLogger("fieldloc")
@@ -189,7 +190,7 @@ class TrackerProcess:
                 self._conn.close()
                 self._start()
                 return Outcome(State.WAITING_FOR_POSE,
-                               error={"code": e.code, "message": f"{robot}/{kind}: {e.message}"})
+                               error=ErrorRecord(e.code, f"{robot}/{kind}: {e.message}"))
         shm = self._block(len(payload))
         shm.buf[:len(payload)] = payload
         try:
@@ -202,7 +203,7 @@ class TrackerProcess:
             log.error(message)
             self._conn.close()
             self._start()  # not waited for here: the server moves this lane's robots to the others meanwhile
-            return Outcome(State.WAITING_FOR_POSE, error={"code": Code.TRACKER_DIED, "message": message})
+            return Outcome(State.WAITING_FOR_POSE, error=ErrorRecord(Code.TRACKER_DIED, message))
 
     def close(self) -> None:
         try:
