@@ -10,10 +10,9 @@ map:
 field:
   levels:                 # coarse to fine; the matcher runs LM at each in turn
     - {resolution: 2.0, sigma_hit: 2.0}   # m grid spacing, m sigma_hit of the endpoint model; distance to the nearest map point (smooth: the basin)
-    - {resolution: 1.0, sigma_hit: 1.0}
     - {resolution: 0.5, sigma_hit: 0.5}
-    - {resolution: 0.2, sigma_hit: 0.15, surface: true}  # surface: distance to the map's surface, exact on planes (the match's accuracy)
-  truncation_sigmas: 5.0  # distances saturate at this many sigma_hit (the model is flat there: z_rand dominates)
+    - {resolution: 0.2, sigma_hit: 0.05, surface: true}  # surface: each node names its nearest surface; the distance to it is measured at the point (exact on planes, lines, points)
+  truncation_sigmas: 5.0  # distances saturate at this many sigma_hit (the model is flat there: z_rand dominates), where a level gives no truncation
   block: 8                # grid nodes per block edge; only blocks within the truncation of a map point are stored
   surface_cell: 0.3       # m, a map point's local shape (plane, line or point) from the points in the 3x3x3 cells of this edge around it
   surface_flatness: 0.3   # a plane is thinner (a line narrower) than this ratio of sigmas across / along it
@@ -35,15 +34,21 @@ beam:                     # the beam-based sensor model (matching/beam.py); weig
   by_angle: []            # per angle of incidence, [{up_to_deg, z_hit, z_short, z_max, z_rand, sigma_hit, lambda_short}] (calibrate sensor --by-angle); [] off
 matcher:
   query_voxel: 1.0        # m, the scan is voxel-downsampled to this before matching
-  query_point: nearest    # a voxel's point: the scan point nearest its centroid (on the surface), or centroid
-  max_iterations: 30      # LM iterations per level at most
-  lambda_init: 1.0        # initial LM damping (Marquardt, relative to diag H); 1e-3 overshot: bench P1 8.9 ms vs 5.0 ms, same success
-  min_step: 0.0005        # converged when every tangent component of a step is below this (rad, m; coarse levels: scaled by resolution)
-  inlier_sigmas: 3.0      # a point within this many sigma_hit of the map counts as an inlier
+  query_point: surface    # a voxel's point: its centroid where its points are planar (noise averaged, on the plane), else the point nearest it; nearest; centroid
+  max_iterations: 30      # LM iterations per level (per round on a surface level) at most
+  lambda_init: 1.0        # initial LM damping (Marquardt, relative to diag H)
+  min_step: 0.0005        # converged when every tangent component of a step is below this (rad, m; a coarse level: times the square of its resolution over the finest's)
+  inlier_sigmas: 3.0      # a point within this many report_sigma of the map counts as an inlier
+  report_sigma: 0.15      # m, a match reports its score (per-point log-likelihood) and inliers with the endpoint model at this sigma_hit, on the finest level's distances: the recovery section's thresholds are in these terms
   residual_correlation_m: 10.0 # m, residuals of query points closer than this count as correlated (the match covariance; the scale saturates by 10: sim 12.4 at 10, 12.3 at 20)
   correlation_cell: 2.0      # m, ... pairs within one cube of this edge summed exactly, pairs of cubes by the cubes' sums
   count_weight_power: 0.5    # a query point weighs (raw points in its voxel) ** this; 0 = all equal, 1 = every beam
-  coarse_spacing: 0.25       # m; a level of resolution r uses every (r / this)-th query point (all at the finest)
+  coarse_spacing: 0.125      # m; a level of resolution r uses every (r / this)-th query point (all at the finest)
+  point_weight: 0.0          # a surface level's weight on a residual to a map point with no plane or line (foliage, a sparse map's lone points)
+  thickness: 0.0125          # m; a residual to a surface weighs thickness^2 / (thickness^2 + its spread), the spread the variance of the surface's map points across it (a kerb or a corner mixed into a plane); 0: off
+  edge_weight: 0.3           # a query point whose voxel's points are not planar (an edge, a corner, foliage) weighs this much
+  rounds: 4                  # a surface level associates each point with its surface, runs LM with those held, and repeats: this many rounds
+  early_stride: 3            # ... the rounds before the last on every this-th point (the last on all)
   threads: 1                 # >1: the normal equations summed in this many runs on numba's threads (bench: 2, as the peers)
 odometry:
   voxel_size: 0.8         # m, KISS-ICP voxel size (its own default for 80 m; 0.5 and 1.0 lose a turn on 3.4 m steps)
@@ -58,7 +63,7 @@ odometry:
 localizer:
   seed_disagreement_m: 1.0    # when KISS-ICP's prediction and the track's constant velocity differ by more than this
   seed_disagreement_deg: 5.0  # ... or this, the scan is matched from both and the likelier kept (needs stamps)
-  search_below: 0.8       # a match with fewer inliers than this fraction (good ones: 0.97-0.99) triggers a wider search:
+  search_below: 0.65      # a match with fewer inliers than this fraction (good ones: 0.80-0.98) triggers a wider search:
   search_yaw_deg: 180.0   #   the prediction turned by -180..180 deg (45: 10 of 12 drop draws kept, 180: 11) in steps of
   search_yaw_step_deg: 15.0
   search_shift_m: 3.0     #   and moved on an x/y grid of this step, -2..2 steps, around both predictions when
@@ -102,9 +107,9 @@ mcl:                      # Monte Carlo localisation (relocalisation over severa
   converged_mass: 0.8     # MCL has a candidate when its main mode holds this share of the weight (a second place
                           # as likely keeps it relocalising); the candidate is refined by the matcher and checked
 recovery:                 # lost detection and relocalisation (the tracking state machine, docs/matching.md)
-  track_inlier_fraction: 0.8  # a match with fewer inliers than this is LOST (KITTI P2: correct matches 0.93-0.99; from 70-210 m off: 0.37-0.63)
-  track_min_score: 0.0    # ... or a lower per-point log-likelihood at the finest level (correct: 0.54-0.78; 70-210 m off: -2.95 to -1.31)
-  track_max_sigma_m: 0.5  # m, ... or a larger position sigma (a degenerate direction; correct KITTI matches: up to 0.011)
+  track_inlier_fraction: 0.65 # a match with fewer inliers than this is LOST (KITTI key frames from 0.36 m off: 0.80-0.98; from 27 m and 34 deg off, wrong: 0.10-0.51)
+  track_min_score: 0.0    # ... or a lower per-point log-likelihood at the finest level (correct: 0.16-0.63; wrong, as above: -5.9 to -1.7)
+  track_max_sigma_m: 0.5  # m, ... or a larger position sigma (a degenerate direction; correct KITTI matches: up to 0.07)
   lost_scans: 2           # this many LOST scans in a row start RELOCALISING (near the last good pose first)
   confirm_scans: 1        # scans tracked from a candidate, each passing the checks, before it is TRACKING again
   auto: true              # scans with no initial pose start RELOCALISING map-wide (false: NO_INITIAL_POSE errors)

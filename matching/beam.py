@@ -18,7 +18,7 @@ import numba as nb
 import numpy as np
 from scipy.special import ndtr
 
-from . import kernels
+from . import lookup
 from .config import BeamConfig
 from .field import FieldGrid
 
@@ -59,24 +59,25 @@ def ray_cast(origin_map: np.ndarray, direction_map: np.ndarray, grid: FieldGrid,
 
 
 @nb.njit(cache=True, fastmath=True)
-def _ray_cast(ox, oy, oz, ux, uy, uz, origin, inv_res, block_index, blocks, trunc, max_range, hit_threshold):
+def _ray_cast(ox, oy, oz, ux, uy, uz, origin, inv_res, block_index, blocks, trunc, surfaces, radius, max_range,
+              hit_threshold):
     """ray_cast, compiled: (expected range, cosine of incidence)."""
     t = 0.0
     while t < max_range:
-        d, gx, gy, gz = kernels.trilinear(ox + t * ux, oy + t * uy, oz + t * uz, origin, inv_res, block_index,
-                                          blocks, trunc)
+        d, gx, gy, gz = lookup.trilinear(ox + t * ux, oy + t * uy, oz + t * uz, origin, inv_res, block_index,
+                                          blocks, trunc, surfaces, radius)
         if d < hit_threshold:
             for _ in range(_REFINE_STEPS):
                 if d < _REFINE_TO:
                     break
-                d_next = kernels.trilinear(ox + (t + d) * ux, oy + (t + d) * uy, oz + (t + d) * uz, origin, inv_res,
-                                           block_index, blocks, trunc)[0]
+                d_next = lookup.trilinear(ox + (t + d) * ux, oy + (t + d) * uy, oz + (t + d) * uz, origin, inv_res,
+                                           block_index, blocks, trunc, surfaces, radius)[0]
                 if d_next >= d:
                     break
                 t, d = t + d, d_next
             t_back = max(t - hit_threshold, 0.0)
-            d, gx, gy, gz = kernels.trilinear(ox + t_back * ux, oy + t_back * uy, oz + t_back * uz, origin, inv_res,
-                                              block_index, blocks, trunc)
+            d, gx, gy, gz = lookup.trilinear(ox + t_back * ux, oy + t_back * uy, oz + t_back * uz, origin, inv_res,
+                                              block_index, blocks, trunc, surfaces, radius)
             norm = math.sqrt(gx * gx + gy * gy + gz * gz)
             cos = -(ux * gx + uy * gy + uz * gz) / norm if norm > 0.0 else 0.0
             if cos > _GRAZING_COS:
@@ -87,7 +88,8 @@ def _ray_cast(ox, oy, oz, ux, uy, uz, origin, inv_res, block_index, blocks, trun
 
 
 @nb.njit(cache=True, parallel=True)
-def _expected_ranges(units_lidar, Rs, ts, origin, inv_res, block_index, blocks, trunc, max_range, hit_threshold):
+def _expected_ranges(units_lidar, Rs, ts, origin, inv_res, block_index, blocks, trunc, surfaces, radius, max_range,
+                     hit_threshold):
     K, N = Rs.shape[0], units_lidar.shape[0]
     ranges = np.empty((K, N))
     cosines = np.empty((K, N))
@@ -98,7 +100,7 @@ def _expected_ranges(units_lidar, Rs, ts, origin, inv_res, block_index, blocks, 
         ranges[q, k], cosines[q, k] = _ray_cast(
             ts[q, 0], ts[q, 1], ts[q, 2], R[0, 0] * lx + R[0, 1] * ly + R[0, 2] * lz,
             R[1, 0] * lx + R[1, 1] * ly + R[1, 2] * lz, R[2, 0] * lx + R[2, 1] * ly + R[2, 2] * lz,
-            origin, inv_res, block_index, blocks, trunc, max_range, hit_threshold)
+            origin, inv_res, block_index, blocks, trunc, surfaces, radius, max_range, hit_threshold)
     return ranges, cosines
 
 

@@ -31,11 +31,12 @@ class FieldLevel(Section):
     resolution: float
     sigma_hit: float
     surface: bool = False  # distance to the map's surface (exact on planes), not to its nearest point (smooth)
+    truncation: float | None = Field(None, gt=0.0)  # m, distances saturate here; None: truncation_sigmas * sigma_hit
 
 
 class FieldConfig(Section):
-    levels: list[FieldLevel] = [FieldLevel(resolution=r, sigma_hit=s, surface=f) for r, s, f in
-                                ((2.0, 2.0, False), (1.0, 1.0, False), (0.5, 0.5, False), (0.2, 0.15, True))]
+    levels: list[FieldLevel] = [FieldLevel(resolution=2.0, sigma_hit=2.0), FieldLevel(resolution=0.5, sigma_hit=0.5),
+                                FieldLevel(resolution=0.2, sigma_hit=0.05, surface=True)]
     truncation_sigmas: float = 5.0
     block: int = 8
     surface_cell: float = Field(0.3, gt=0.0)  # m, a map point's neighbours: the 3 x 3 x 3 cells around its own
@@ -105,15 +106,21 @@ class BeamConfig(Section):
 
 class MatcherConfig(Section):
     query_voxel: float = 1.0
-    query_point: Literal["nearest", "centroid"] = "nearest"  # a voxel's point: the scan point nearest its centroid
+    query_point: Literal["surface", "nearest", "centroid"] = "surface"  # a voxel's point: the centroid if planar
     max_iterations: int = 30
     lambda_init: float = 1.0
     min_step: float = 5e-4
     inlier_sigmas: float = 3.0
+    report_sigma: float = Field(0.15, gt=0.0)  # m, the sigma_hit of a match's reported score and inliers
     residual_correlation_m: float = Field(10.0, gt=0.0)
     correlation_cell: float = Field(2.0, gt=0.0)
     count_weight_power: float = 0.5
-    coarse_spacing: float = 0.25
+    coarse_spacing: float = 0.125
+    point_weight: float = Field(0.0, ge=0.0)  # a surface level's weight on a residual to a map point of no shape
+    thickness: float = Field(0.0125, ge=0.0)  # m; 0: the map's spread across its surfaces weighs nothing
+    edge_weight: float = Field(0.3, ge=0.0)
+    rounds: int = Field(4, ge=1)
+    early_stride: int = Field(3, ge=1)
     threads: int = Field(1, ge=1)  # >1: the normal equations summed on this many of numba's threads
 
 
@@ -132,7 +139,7 @@ class OdometryConfig(Section):
 class LocalizerConfig(Section):
     seed_disagreement_m: float = 1.0
     seed_disagreement_deg: float = 5.0
-    search_below: float = Field(0.8, ge=0.0, le=1.0)  # inlier fraction under which a wider search runs; 0: never
+    search_below: float = Field(0.65, ge=0.0, le=1.0)  # inlier fraction under which a wider search runs; 0: never
     search_yaw_deg: float = Field(180.0, ge=0.0)
     search_yaw_step_deg: float = Field(15.0, gt=0.0)
     search_shift_m: float = Field(3.0, ge=0.0)
@@ -180,7 +187,7 @@ class MclConfig(Section):
 
 
 class RecoveryConfig(Section):
-    track_inlier_fraction: float = Field(0.8, ge=0.0, le=1.0)  # a match below: LOST
+    track_inlier_fraction: float = Field(0.65, ge=0.0, le=1.0)  # a match below: LOST
     track_min_score: float = 0.0  # per-point log-likelihood at the finest level below: LOST
     track_max_sigma_m: float = Field(0.5, gt=0.0)  # a match whose largest position sigma is above: LOST
     lost_scans: int = Field(2, ge=1)  # this many LOST scans in a row start RELOCALISING

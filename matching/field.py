@@ -1,11 +1,12 @@
 """The likelihood field: distance to the map on sparse voxel grids, coarse to fine.
 
-A surface level (the finest, by default) stores at each node the vector to it from the surface its nearest map
-point stands for (that point's plane, line or the point itself, `surface.py`), packed in a uint32
-(`kernels.pack`); the lookup interpolates the vectors, so the distance is exact on planes whatever the grid's
-alignment. A distance level (the coarse ones) stores the distance to the nearest map point as a uint16 fraction of
-the truncation: smooth, for the basin, and biased towards nodes. Each level stores its nodes in B^3 blocks, only
-blocks within the truncation distance of a map point, behind a dense block index over the map's bounding box.
+A surface level (the finest, by default) stores at each node the index of the map point whose surface (its plane,
+line or the point itself, `surface.py`) is nearest to the node, and the surfaces themselves; a lookup measures the
+distance from the point to the nearest of the surfaces its cell's corners name, so the distance is exact on planes
+whatever the grid's alignment (`lookup.py`). A distance level (the coarse ones) stores the distance to the nearest
+map point as a uint16 fraction of the truncation: smooth, for the basin, and biased towards nodes. Each level
+stores its nodes in B^3 blocks, only blocks within the truncation distance of a map point, behind a dense block
+index over the map's bounding box.
 """
 
 import io
@@ -14,23 +15,34 @@ import math
 import os
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import nullcontext
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numba as nb
 import numpy as np
 
-from . import kernels
+from . import lookup
 from .atomic import atomic_write
 from .codes import Code
 from .config import FieldConfig
 from .errors import FieldlocError
-from .kernels import FAR, pack
+from .lookup import FAR
 from .npzmap import map_npz
-from .surface import LINE, PLANE, surface_shapes
+from .surface import LINE, PLANE, POINT, surface_shapes
 
-_FORMAT = 2
+_FORMAT = 3
 _THREADS = os.cpu_count() or 1
+_TIE = 1e-3  # a node's surface: the one nearest to it, of equals (coplanar discs) the one whose point is nearest
+
+
+NO_SURFACES = np.zeros((0, 8), dtype=np.float32)
+
+
+def pack_surfaces(anchors: np.ndarray, axes: np.ndarray, kinds: np.ndarray, spread: np.ndarray,
+                  origin: np.ndarray) -> np.ndarray:
+    """The surfaces of a level as one (M, 8) float32 array, a row per map point (one cache line's half): anchor
+    relative to the level's origin (3), axis (3), kind, spread (`surface_shapes`)."""
+    return np.ascontiguousarray(np.column_stack([anchors - origin, axes, kinds, spread]), dtype=np.float32)
 
 
 @dataclass
@@ -42,52 +54,51 @@ class FieldGrid:
     truncation: float
     origin: np.ndarray  # (3,) float64
     block_index: np.ndarray  # (nbx, nby, nbz) int32, -1 where no block is stored
-    blocks: np.ndarray  # (nblocks, B, B, B): uint32 packed surface-to-node vectors, or uint16 distances
+    blocks: np.ndarray  # (nblocks, B, B, B): uint32 indices into the surfaces (FAR: none), or uint16 distances
+    surfaces: np.ndarray = field(default_factory=lambda: NO_SURFACES)  # (M, 8) float32 a surface level's map points and shapes (`pack_surfaces`)
+    radius: float = 0.0  # m, a plane (a line) stands for a disc (a segment) of this radius around its map point
 
     @property
     def surface(self) -> bool:
-        """True for a level of surface vectors, False for one of nearest-point distances."""
+        """True for a level of surfaces, False for one of nearest-point distances."""
         return self.blocks.dtype == np.uint32
 
     @property
     def nbytes(self) -> int:
-        return self.block_index.nbytes + self.blocks.nbytes
+        return self.block_index.nbytes + self.blocks.nbytes + self.surfaces.nbytes
 
     def args(self) -> tuple:
         """The plain-array arguments the kernels take after the points."""
-        return (self.origin, 1.0 / self.resolution, self.block_index, self.blocks, self.truncation)
-
-    def node_vectors(self) -> np.ndarray:
-        """The stored nodes' surface-to-node vectors (nblocks, B, B, B, 3), m, of a surface level; NaN where no
-        surface is within the truncation."""
-        w = self.blocks.astype(np.int64)[..., None] >> np.array([20, 10, 0])
-        v = ((w & 1023) - kernels.Q).astype(np.float64) * (self.truncation / kernels.Q)
-        v[self.blocks == FAR] = np.nan
-        return v
+        return (self.origin, 1.0 / self.resolution, self.block_index, self.blocks, self.truncation, self.surfaces,
+                self.radius)
 
     def distance(self, points_map: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Distances (N,) in m and their gradients (N, 3) at map-frame points (N, 3)."""
-        return kernels.distances(np.asarray(points_map, dtype=np.float64), *self.args())
+        return lookup.distances(np.asarray(points_map, dtype=np.float64), *self.args())
 
 
 @nb.njit(cache=True, nogil=True)
-def _splat(points, kinds, axes, radius, origin, resolution, truncation, block_index, out, first, bx0, bx1):
+def _splat(points, kinds, axes, radius, offset, origin, resolution, truncation, block_index, out, first, bx0, bx1):
     """Fill out[b - first], the stored blocks b whose x block index is in [bx0, bx1): every point lowers the
-    squared distance of the nodes in its truncation cube. uint32 `out`: the packed vector to each node from its
-    nearest point's surface (`surface_vector`), FAR where no point reaches; uint16: the distance to the nearest
-    point as a fraction of the truncation (saturated there)."""
-    d2, nearest = _nearest_points(points, origin, resolution, truncation, block_index, out.shape, first, bx0, bx1)
+    squared distance of the nodes in its truncation cube. uint32 `out`: the index (offset + k) of the point whose
+    surface (`surface_vector`) is nearest to each node, FAR where no point reaches; uint16: the distance to the
+    nearest point as a fraction of the truncation (saturated there)."""
+    d2, nearest = _nearest_points(points, kinds, axes, radius, out.itemsize == 4, origin, resolution, truncation,
+                                  block_index, out.shape, first, bx0, bx1)
     if out.itemsize == 2:
         _quantise_distances(d2, truncation, out)
     else:
-        _pack_surface_vectors(points, kinds, axes, radius, origin, resolution, truncation, block_index, nearest,
-                              out, first, bx0, bx1)
+        flat, flat_out = nearest.ravel(), out.ravel()
+        for i in range(flat.size):
+            flat_out[i] = FAR if flat[i] < 0 else np.uint32(flat[i] + offset)
 
 
 @nb.njit(cache=True, nogil=True)
-def _nearest_points(points, origin, resolution, truncation, block_index, shape, first, bx0, bx1):
+def _nearest_points(points, kinds, axes, radius, surface, origin, resolution, truncation, block_index, shape, first,
+                    bx0, bx1):
     """(d2, nearest) of shape `shape` (blocks of the slab [bx0, bx1), B, B, B): each node's squared distance to its
-    nearest point (truncation² where none is within the truncation) and that point's index (-1 where none)."""
+    nearest point, or with `surface` to its nearest point's surface (truncation² where none is within the
+    truncation), and that point's index (-1 where none)."""
     B = shape[1]
     t2 = truncation * truncation
     d2 = np.full(shape, t2)
@@ -97,6 +108,7 @@ def _nearest_points(points, origin, resolution, truncation, block_index, shape, 
     dz2 = np.empty(int(2 * truncation * inv) + 3)
     for k in range(points.shape[0]):
         px, py, pz = points[k, 0], points[k, 1], points[k, 2]
+        shaped = surface and kinds[k] != POINT
         x0 = max(int(math.ceil((px - truncation - ox) * inv)), bx0 * B)
         x1 = min(int(math.floor((px + truncation - ox) * inv)), bx1 * B - 1)
         y0, y1 = int(math.ceil((py - truncation - oy) * inv)), int(math.floor((py + truncation - oy) * inv))
@@ -120,6 +132,12 @@ def _nearest_points(points, origin, resolution, truncation, block_index, shape, 
                             row, nrow = blk[ix - bx * B, iy - by * B], near[ix - bx * B, iy - by * B]
                             for iz in range(za, zb):
                                 e = dxy + dz2[iz - z0]
+                                if shaped and e < t2:
+                                    vx, vy, vz = lookup.surface_vector(ix * resolution + ox - px,
+                                                                       iy * resolution + oy - py,
+                                                                       iz * resolution + oz - pz, kinds[k], axes[k, 0],
+                                                                       axes[k, 1], axes[k, 2], radius)
+                                    e = vx * vx + vy * vy + vz * vz + _TIE * e  # ties: the nearer point
                                 if e < row[iz - bz * B]:
                                     row[iz - bz * B] = e
                                     nrow[iz - bz * B] = k
@@ -135,57 +153,11 @@ def _quantise_distances(d2, truncation, out):
         flat_out[i] = np.uint16(np.rint(math.sqrt(flat[i]) * q))
 
 
-@nb.njit(cache=True, nogil=True)
-def _pack_surface_vectors(points, kinds, axes, radius, origin, resolution, truncation, block_index, nearest, out,
-                          first, bx0, bx1):
-    """uint32 `out`: each node's vector from its nearest point's surface, packed; FAR where no point reaches."""
-    B = out.shape[1]
-    ox, oy, oz = origin[0], origin[1], origin[2]
-    for bx in range(bx0, bx1):
-        for by in range(block_index.shape[1]):
-            for bz in range(block_index.shape[2]):
-                b = block_index[bx, by, bz]
-                if b < 0:
-                    continue
-                for i in range(B):
-                    for j in range(B):
-                        for l in range(B):
-                            k = nearest[b - first, i, j, l]
-                            if k < 0:
-                                out[b - first, i, j, l] = FAR
-                                continue
-                            vx, vy, vz = surface_vector((bx * B + i) * resolution + ox - points[k, 0],
-                                                        (by * B + j) * resolution + oy - points[k, 1],
-                                                        (bz * B + l) * resolution + oz - points[k, 2],
-                                                        kinds[k], axes[k, 0], axes[k, 1], axes[k, 2], radius)
-                            out[b - first, i, j, l] = pack(vx, vy, vz, truncation)
-
-
-@nb.njit(cache=True, forceinline=True)
-def surface_vector(wx, wy, wz, kind, ax, ay, az, radius):
-    """The vector to a node from the surface a map point stands for, given w = node - point (m): from its plane
-    (normal a) or line (direction a) within `radius` of the point along it, else from the point itself.
-
-    On a plane every node's vector is its offset along the normal, linear in the node's position, so the field's
-    trilinear interpolation of the vectors is exact there, wherever the nodes lie."""
-    if kind == PLANE:
-        s = wx * ax + wy * ay + wz * az  # across: kept; along the plane: only what lies beyond the radius
-        tx, ty, tz = wx - s * ax, wy - s * ay, wz - s * az
-        t = math.sqrt(tx * tx + ty * ty + tz * tz)
-        f = max(0.0, 1.0 - radius / t) if t > 0.0 else 0.0
-        return s * ax + f * tx, s * ay + f * ty, s * az + f * tz
-    if kind == LINE:
-        s = wx * ax + wy * ay + wz * az  # along the line: only what lies beyond the radius
-        f = max(0.0, 1.0 - radius / abs(s)) if s != 0.0 else 0.0
-        return wx - (1.0 - f) * s * ax, wy - (1.0 - f) * s * ay, wz - (1.0 - f) * s * az
-    return wx, wy, wz
-
-
-def build_grid(map_points: np.ndarray, kinds: np.ndarray, axes: np.ndarray, radius: float, resolution: float,
-               sigma_hit: float, truncation: float, block: int, surface: bool = True) -> FieldGrid:
+def build_grid(map_points: np.ndarray, kinds: np.ndarray, axes: np.ndarray, spread: np.ndarray, radius: float,
+               resolution: float, sigma_hit: float, truncation: float, block: int, surface: bool = True) -> FieldGrid:
     """One level of the field from the map points (M, 3) and their shapes (`surface_shapes`): nodes of every block
-    within `truncation` of a point, filled by `_splat` on threads over slabs of blocks; surface vectors or, with
-    `surface` False, nearest-point distances."""
+    within `truncation` of a point, filled by `_splat` on threads over slabs of blocks; the nearest surfaces or,
+    with `surface` False, nearest-point distances."""
     size = resolution * block
     origin = map_points.min(axis=0) - truncation - size
     # every block that a point's truncation cube overlaps: the cube's first block and its extent (< reach blocks
@@ -208,19 +180,39 @@ def build_grid(map_points: np.ndarray, kinds: np.ndarray, axes: np.ndarray, radi
     # block ids run x-major: slabs of x block indices are runs of blocks, filled independently from the points
     # within `truncation` of the slab; about equal block counts per slab
     order = np.argsort(map_points[:, 0])
-    points, kinds, axes = map_points[order], kinds[order], axes[order]
+    points, kinds, axes, spread = map_points[order], kinds[order], axes[order], spread[order]
     first = np.concatenate([[0], np.cumsum(np.count_nonzero(stored, axis=(1, 2)))])
     cuts = np.unique(np.searchsorted(first, np.linspace(0, len(blocks), 8 * _THREADS + 1)))
     cuts[0], cuts[-1] = 0, dims[0]
 
     def fill(bx0: int, bx1: int) -> None:
         a, b = np.searchsorted(points[:, 0], origin[0] + np.array([bx0 * size - truncation, bx1 * size + truncation]))
-        _splat(points[a:b], kinds[a:b], axes[a:b], radius, origin, resolution, truncation, block_index,
+        _splat(points[a:b], kinds[a:b], axes[a:b], radius, a, origin, resolution, truncation, block_index,
                blocks[first[bx0]:first[bx1]], first[bx0], bx0, bx1)
 
     with ThreadPoolExecutor(_THREADS) as pool:
         list(pool.map(fill, cuts[:-1], cuts[1:]))
-    return FieldGrid(resolution, sigma_hit, truncation, origin, block_index, blocks)
+    if not surface:
+        return FieldGrid(resolution, sigma_hit, truncation, origin, block_index, blocks)
+    # the surfaces in the order of their blocks, then of their nodes in the block: a lookup's candidates (the
+    # surfaces of neighbouring nodes) lie close together in memory
+    node = np.floor((points - origin) / resolution).astype(np.int64)
+    blk, local = node // block, node % block
+    key = (((blk[:, 0] * dims[1] + blk[:, 1]) * dims[2] + blk[:, 2]) * block + local[:, 0]) * block ** 2 \
+        + local[:, 1] * block + local[:, 2]
+    order = np.argsort(key, kind="stable")
+    rank = np.empty(len(order), dtype=np.uint32)
+    rank[order] = np.arange(len(order), dtype=np.uint32)
+    named = blocks != FAR
+    blocks[named] = rank[blocks[named]]
+    return FieldGrid(resolution, sigma_hit, truncation, origin, block_index, blocks,
+                     pack_surfaces(points[order], axes[order], kinds[order], spread[order], origin), float(radius))
+
+
+def _indices_valid(blocks: np.ndarray, count: int) -> bool:
+    """Every stored index names one of `count` surfaces (or is FAR): a cache that passes cannot read past them."""
+    inside = blocks[blocks != FAR]
+    return inside.size == 0 or int(inside.max()) < count
 
 
 class LikelihoodField:
@@ -246,13 +238,13 @@ class LikelihoodField:
         if bad.any():
             raise FieldlocError(Code.MAP_INVALID, f"map has {int(bad.sum())} non-finite points (first: index "
                                                   f"{int(np.argmax(bad))})")
-        kinds, axes, anchors = surface_shapes(map_points, config)
+        kinds, axes, anchors, spread = surface_shapes(map_points, config)
         shapes = {"plane": int((kinds == PLANE).sum()), "line": int((kinds == LINE).sum())}
         shapes["point"] = len(kinds) - shapes["plane"] - shapes["line"]
         # every level measures distance to the full map (a plane's points moved onto it): the splat costs the same
         # per point at any resolution (truncation = 5 sigma = 5 nodes)
-        levels = [build_grid(anchors, kinds, axes, config.surface_radius, lv.resolution, lv.sigma_hit,
-                             config.truncation_sigmas * lv.sigma_hit, config.block, lv.surface)
+        levels = [build_grid(anchors, kinds, axes, spread, config.surface_radius, lv.resolution, lv.sigma_hit,
+                             lv.truncation or config.truncation_sigmas * lv.sigma_hit, config.block, lv.surface)
                   for lv in config.levels]
         return cls(levels, key, shapes)
 
@@ -260,11 +252,13 @@ class LikelihoodField:
         """Write the field to `path` (npz, uncompressed so that loading is a copy), atomically."""
         arrays = {"meta": np.frombuffer(json.dumps({
             "format": _FORMAT, "key": self.key, "shapes": self.shapes,
-            "levels": [[lv.resolution, lv.sigma_hit, lv.truncation] for lv in self.levels]}).encode(), np.uint8)}
+            "levels": [[lv.resolution, lv.sigma_hit, lv.truncation] for lv in self.levels],
+            "radius": [lv.radius for lv in self.levels]}).encode(), np.uint8)}
         for i, lv in enumerate(self.levels):
             arrays[f"origin{i}"] = lv.origin
             arrays[f"index{i}"] = lv.block_index
             arrays[f"blocks{i}"] = lv.blocks
+            arrays[f"surfaces{i}"] = lv.surfaces
         buffer = io.BytesIO()
         np.savez(buffer, **arrays)
         with atomic_write(path, "wb") as f:
@@ -280,10 +274,14 @@ class LikelihoodField:
                 if meta.get("format") != _FORMAT:
                     raise ValueError(f"format {meta.get('format')}, expected {_FORMAT}")
                 levels = []
-                for i, (res, sigma, trunc) in enumerate(meta["levels"]):
-                    grid = FieldGrid(res, sigma, trunc, z[f"origin{i}"], z[f"index{i}"], z[f"blocks{i}"])
+                for i, ((res, sigma, trunc), radius) in enumerate(zip(meta["levels"], meta["radius"])):
+                    grid = FieldGrid(res, sigma, trunc, z[f"origin{i}"], z[f"index{i}"], z[f"blocks{i}"],
+                                     z[f"surfaces{i}"], radius)
+                    surface = grid.blocks.dtype == np.uint32
                     if (grid.block_index.max(initial=-1) >= len(grid.blocks)
-                            or grid.blocks.dtype not in (np.uint16, np.uint32)):
+                            or grid.blocks.dtype not in (np.uint16, np.uint32)
+                            or grid.surfaces.dtype != np.float32 or grid.surfaces.shape[1:] != (8,)
+                            or (surface and not _indices_valid(grid.blocks, len(grid.surfaces)))):
                         raise ValueError(f"level {i} is inconsistent")
                     levels.append(grid)
         except Exception as e:  # zip, pickle-free npz, JSON and key errors all mean a bad cache

@@ -11,7 +11,7 @@ from .errors import FieldlocError
 from .field import LikelihoodField
 from .matcher import MatchResult, ScanMatcher, match_failure
 from .odometry import KissOdometry
-from .preprocess import clean_and_crop, voxel_points
+from .preprocess import clean_and_crop, query_points
 from .se3 import inverse, pose_error, pose_from_xyzrpy, se3_exp, se3_log
 from .sensor import endpoint_log_likelihoods
 from .states import State
@@ -129,7 +129,7 @@ class Localizer(Tracker):
         if len(cleaned.points) > pre.max_points:
             raise FieldlocError(Code.SCAN_TOO_LARGE, f"{name}: {len(cleaned.points)} points, limit {pre.max_points}")
         mc = self.config.matcher
-        query, counts = voxel_points(cleaned.points, mc.query_voxel, mc.query_point)
+        query, counts = query_points(cleaned.points, mc)
         t1 = time.perf_counter()
         if times is not None:
             times = np.asarray(times, dtype=np.float64)

@@ -18,8 +18,8 @@ class MatchResult:
     T_map_lidar: np.ndarray
     converged: bool
     iterations: int
-    score: float  # log-likelihood of the query at the finest level, per point
-    inlier_fraction: float  # query points within inlier_sigmas * sigma_hit of the map, finest level
+    score: float  # log-likelihood per query point at the finest level's distances, the endpoint model at report_sigma
+    inlier_fraction: float  # query points within inlier_sigmas * report_sigma of the map, finest level
     num_points: int
     H: np.ndarray  # (6, 6) information of the finest level (Gauss-Newton, IRLS weights)
     covariance: np.ndarray  # (6, 6) inverse of H times covariance_scale
@@ -36,14 +36,20 @@ class ScanMatcher:
         self.config = matcher
         self.model = model
 
+    def _model(self, grid: FieldGrid) -> tuple:
+        """The kernels' model tuple at a level (`kernels.normal_equations`)."""
+        c, m = self.config, self.model
+        return (grid.sigma_hit, m.z_hit, m.z_rand / m.z_max, c.inlier_sigmas * grid.sigma_hit, c.point_weight,
+                c.thickness**2)
+
     def _refine(self, grid: FieldGrid, points: np.ndarray, weights: np.ndarray, T: np.ndarray):
-        """Levenberg-Marquardt at one level; returns (T, cost, inliers, H, converged, iterations). A coarse level
-        stops at a step proportionally coarser (the finer levels refine it)."""
-        min_step = self.config.min_step * grid.resolution / self.field.levels[-1].resolution
-        return kernels.levenberg_marquardt(points, weights, T, *grid.args(), grid.sigma_hit, self.model.z_hit,
-                                           self.model.z_rand / self.model.z_max,
-                                           self.config.inlier_sigmas * grid.sigma_hit, self.config.max_iterations,
-                                           self.config.lambda_init, min_step, self.config.threads)
+        """Levenberg-Marquardt at one level; returns (T, cost, inliers, H, converged, iterations, index). A coarse
+        level stops at a step coarser by the square of its resolution's ratio to the finest (the finer levels
+        refine it)."""
+        c = self.config
+        min_step = c.min_step * (grid.resolution / self.field.levels[-1].resolution) ** 2
+        return kernels.levenberg_marquardt(points, weights, T, grid.args(), self._model(grid), c.max_iterations,
+                                           c.lambda_init, min_step, c.rounds, c.early_stride, c.threads)
 
     def stride(self, grid: FieldGrid) -> int:
         """A coarse level needs fewer points: it uses every k-th query point, k = resolution / coarse_spacing."""
@@ -66,14 +72,31 @@ class ScanMatcher:
             k = self.stride(grid)
             if self.model.by_angle and grid is self.field.levels[-1]:
                 weights = weights * self.angle_weights(grid, points, T)
-            T, cost, inliers, H, converged, its = self._refine(grid, np.ascontiguousarray(points[::k]),
-                                                              np.ascontiguousarray(weights[::k]), T)
+            T, _, _, H, converged, its, index = self._refine(grid, np.ascontiguousarray(points[::k]),
+                                                            np.ascontiguousarray(weights[::k]), T)
             iterations += its
-        scale = self.covariance_scale(self.field.levels[-1], points, weights, T)
+        grid = self.field.levels[-1]
+        if len(index) != len(points):  # the finest level ran on every k-th point: look each one up
+            index = np.empty(0, dtype=np.int64)
+        d, g, w = kernels.residuals(points, weights, index, T[:3, :3].copy(), T[:3, 3].copy(), grid.args(),
+                                    self._model(grid))
+        score, inliers = self.report(d, weights, grid.truncation)
+        scale = self.covariance_scale(grid, points, d, g, w, T)
         eigenvalues, eigenvectors = np.linalg.eigh(H)
-        return MatchResult(T, converged, iterations, -cost / max(len(points), 1), inliers / max(len(points), 1),
-                           len(points), H, np.linalg.pinv(H) * scale, scale, float(eigenvalues[0]),
-                           eigenvectors[:, 0])
+        return MatchResult(T, converged, iterations, score, inliers, len(points), H, np.linalg.pinv(H) * scale, scale,
+                           float(eigenvalues[0]), eigenvectors[:, 0])
+
+    def report(self, d: np.ndarray, weights: np.ndarray, truncation: float) -> tuple[float, float]:
+        """(score, inlier fraction) of a match from its points' finest-level distances d (N,): the endpoint model's
+        log-likelihood at matcher.report_sigma (z_rand alone at the truncation: no surface there), weighted mean
+        over the points, and the fraction within inlier_sigmas of it (and inside the truncation). Fixed terms,
+        whatever the levels' sigmas:
+        the recovery checks' thresholds are in them."""
+        sigma, model = self.config.report_sigma, self.model
+        hit = model.z_hit * np.exp(-0.5 * (d / sigma) ** 2) / (sigma * np.sqrt(2 * np.pi)) * (d < truncation)
+        n = max(len(d), 1)
+        return (float(np.sum(weights * np.log(hit + model.z_rand / model.z_max)) / n),
+                float(np.count_nonzero(d < min(self.config.inlier_sigmas * sigma, truncation)) / n))
 
     def angle_weights(self, grid: FieldGrid, points_lidar: np.ndarray, T_map_lidar: np.ndarray) -> np.ndarray:
         """The angle-dependent endpoint model (model.by_angle) as weights (N,) on the query points at a level:
@@ -90,18 +113,15 @@ class ScanMatcher:
         sigma = np.array([b.sigma_hit for b in self.model.by_angle])
         return np.where(k >= 0, (grid.sigma_hit / sigma[np.maximum(k, 0)]) ** 2, 1.0)
 
-    def covariance_scale(self, grid: FieldGrid, points_lidar: np.ndarray, weights: np.ndarray,
-                         T_map_lidar: np.ndarray) -> float:
-        """The factor on H^-1 that the residuals at T_map_lidar call for (`correlated_scale`): each
-        point's residual vector (distance times the field's gradient, map frame) weighed by its IRLS weight, and
-        the residuals of points within about matcher.residual_correlation_m counted as correlated."""
+    def covariance_scale(self, grid: FieldGrid, points_lidar: np.ndarray, d: np.ndarray, g: np.ndarray,
+                         w: np.ndarray, T_map_lidar: np.ndarray) -> float:
+        """The factor on H^-1 that the residuals at T_map_lidar call for (`correlated_scale`): each point's
+        residual vector (distance d times its gradient g, map frame) weighed by its IRLS weight w
+        (`kernels.residuals`, as H weighs it), and the residuals of points within about
+        matcher.residual_correlation_m counted as correlated."""
         points_map = points_lidar @ T_map_lidar[:3, :3].T + T_map_lidar[:3, 3]
-        d, g = grid.distance(points_map)
-        sigma, model = grid.sigma_hit, self.model
-        hit = model.z_hit * np.exp(-0.5 * (d / sigma) ** 2) / (sigma * np.sqrt(2 * np.pi))
-        w = weights * hit / (hit + model.z_rand / model.z_max)
-        return float(correlated_scale(points_map, d[:, None] * g, w, sigma, self.config.residual_correlation_m,
-                                      self.config.correlation_cell))
+        return float(correlated_scale(points_map, d[:, None] * g, w, grid.sigma_hit,
+                                      self.config.residual_correlation_m, self.config.correlation_cell))
 
 
 def match_failure(match: MatchResult, c: RecoveryConfig) -> str | None:

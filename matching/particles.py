@@ -98,7 +98,7 @@ class ParticleFilter:
         scores = np.full(len(self.particles), -np.inf)
         if free.any():
             Rs, ts = self.poses(self.particles[free], R_level, height)
-            scores[free] = kernels.scores(points_lidar, Rs, ts, *grid.args(), grid.sigma_hit, model.z_hit,
+            scores[free] = kernels.scores(points_lidar, Rs, ts, grid.args(), grid.sigma_hit, model.z_hit,
                                           model.z_rand / model.z_max)
         self.log_weights = self.log_weights + self.mcl.likelihood_power * scores
 

@@ -14,7 +14,7 @@ from .ground import GroundMap, level_scan, pose_on_ground
 from .matcher import MatchResult, ScanMatcher, match_failure
 from .odometry import KissOdometry, uncorrected
 from .particles import ParticleFilter, ParticleSummary
-from .preprocess import clean_and_crop, voxel_points
+from .preprocess import clean_and_crop, query_points
 from .se3 import inverse
 from .search import SearchResult, bound_grids, global_search
 
@@ -54,7 +54,7 @@ class Relocalizer:
         """One scan of the relocalisation; a Candidate for this scan's pose when one passes the checks."""
         c = self.config
         cleaned = clean_and_crop(points_lidar, c.preprocess.min_range, c.preprocess.max_range, name)
-        query, counts = voxel_points(cleaned.points, c.matcher.query_voxel, c.matcher.query_point)
+        query, counts = query_points(cleaned.points, c.matcher)
         R_level, height = level_scan(cleaned.points, c.ground)
         T_odom = self._odometry.register(cleaned.points, None if times is None else np.asarray(times)[cleaned.keep])
         increment = None if self._T_odom is None else inverse(self._T_odom) @ T_odom

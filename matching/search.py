@@ -20,14 +20,14 @@ from dataclasses import dataclass
 import numba as nb
 import numpy as np
 
-from . import kernels
+from . import kernels, lookup
 from .codes import Code
 from .config import MatchingConfig
 from .errors import FieldlocError
 from .field import FieldGrid, LikelihoodField
 from .ground import GroundMap, level_scan
 from .matcher import MatchResult, ScanMatcher, match_failure
-from .preprocess import clean_and_crop, voxel_points
+from .preprocess import clean_and_crop, query_points, voxel_points
 from .se3 import pose_error, rpy_matrix
 
 
@@ -93,8 +93,8 @@ def _leaf_score(points, tx, ty, tz, origin, inv_res, block_index, blocks, trunc,
     kernels.scores, on the search level's trilinear field."""
     s = 0.0
     for k in range(points.shape[0]):
-        d = kernels.trilinear(points[k, 0] + tx, points[k, 1] + ty, points[k, 2] + tz, origin, inv_res,
-                              block_index, blocks, trunc)[0]
+        d = lookup.level_distance(points[k, 0] + tx, points[k, 1] + ty, points[k, 2] + tz, origin, inv_res,
+                                   block_index, blocks, trunc)
         s += math.log(norm * math.exp(-0.5 * (d / sigma) ** 2) + c_rand)
     return s
 
@@ -341,7 +341,7 @@ def _refine(found: list, cleaned: np.ndarray, matcher: ScanMatcher, config: Matc
     decide: accepted when the best passes the checks and beats the runner-up by the margin."""
     c = config.relocalize
     mc = config.matcher
-    query, counts = voxel_points(cleaned, mc.query_voxel, mc.query_point)
+    query, counts = query_points(cleaned, mc)
     candidates: list[Candidate] = []
     for coarse, T_leaf in found:
         m = matcher.match(query, T_leaf, counts)

@@ -37,7 +37,7 @@ def endpoint_log_likelihoods(points_lidar: np.ndarray, T_map_lidar: np.ndarray, 
     T = np.asarray(T_map_lidar, dtype=np.float64).reshape(-1, 4, 4)
     points = _within_range(points_lidar, model.z_max)
     return kernels.scores(points, np.ascontiguousarray(T[:, :3, :3]), np.ascontiguousarray(T[:, :3, 3]),
-                          *grid.args(), grid.sigma_hit, model.z_hit, model.z_rand / model.z_max)
+                          grid.args(), grid.sigma_hit, model.z_hit, model.z_rand / model.z_max)
 
 
 def endpoint_log_likelihood(points_lidar: np.ndarray, T_map_lidar: np.ndarray, grid: FieldGrid,

@@ -10,14 +10,17 @@ POINT, LINE, PLANE = 0, 1, 2
 _MIN_NEIGHBOURS = 5
 
 
-def surface_shapes(map_points: np.ndarray, config: FieldConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def surface_shapes(map_points: np.ndarray, config: FieldConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray,
+                                                                      np.ndarray]:
     """Shape kind (M,) int8 (POINT, LINE, PLANE), unit axis (M, 3) (a plane's normal, a line's direction, zero for
-    a point) and anchor (M, 3) (a plane's point projected onto the plane, else the point) of map points (M, 3),
-    map frame.
+    a point), anchor (M, 3) (a plane's point projected onto the plane, else the point) and spread (M,) (m², the
+    variance of the neighbours across the shape: along a plane's normal, across a line, about a point) of map
+    points (M, 3), map frame.
 
     A point's neighbours are the map points in the 3 x 3 x 3 cells of edge surface_cell around its own. With
     sorted eigenvalues l0 <= l1 <= l2 of their covariance, a plane is thin (sqrt(l0 / l1) below
-    surface_flatness) and a line narrow (sqrt(l1 / l2) below it); fewer than 5 neighbours make a point."""
+    surface_flatness) and a line narrow (sqrt(l1 / l2) below it); fewer than 5 neighbours make a point, whose
+    spread is that of points spread evenly over a cell."""
     points = np.asarray(map_points, dtype=np.float64)
     centre = points.mean(axis=0)
     p = points - centre
@@ -57,10 +60,12 @@ def surface_shapes(map_points: np.ndarray, config: FieldConfig) -> tuple[np.ndar
     cell_axis = np.zeros((len(keys), 3))
     cell_axis[plane] = vec[plane, :, 0]
     cell_axis[line] = vec[line, :, 2]
+    cell_spread = np.where(plane, lam[:, 0], np.where(line, lam[:, 0] + lam[:, 1], lam.sum(axis=1)))
+    cell_spread[~enough] = 3 * config.surface_cell**2 / 12
     kind, axis, m = cell_kind[member], cell_axis[member], mean[member]
     along = np.einsum("ij,ij->i", p - m, axis)  # zero for a point (no axis)
     # a plane's points move onto the plane (their scatter across it is noise); a line's stay (across a pole or a
     # kerb edge the points lie on its surface, not on its axis)
     anchor = p.copy()
     anchor[kind == PLANE] -= along[kind == PLANE, None] * axis[kind == PLANE]
-    return kind, axis, anchor + centre
+    return kind, axis, anchor + centre, cell_spread[member]

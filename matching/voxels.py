@@ -66,3 +66,33 @@ def nearest_members(points, member, centres):
             best[j] = d
             index[j] = i
     return index
+
+
+@nb.njit(cache=True)
+def planar_groups(points, member, centres, flatness, min_points):
+    """For each group j of `member` (N,) with centre centres[j] (M, 3): whether its points are planar, at least
+    `min_points` of them whose covariance's eigenvalues l0 <= l1 <= l2 make sqrt(l0 / l1) < flatness."""
+    m = centres.shape[0]
+    cov = np.zeros((m, 6))
+    n = np.zeros(m, dtype=np.int64)
+    for i in range(points.shape[0]):
+        j = member[i]
+        dx, dy, dz = points[i, 0] - centres[j, 0], points[i, 1] - centres[j, 1], points[i, 2] - centres[j, 2]
+        cov[j, 0] += dx * dx
+        cov[j, 1] += dx * dy
+        cov[j, 2] += dx * dz
+        cov[j, 3] += dy * dy
+        cov[j, 4] += dy * dz
+        cov[j, 5] += dz * dz
+        n[j] += 1
+    planar = np.zeros(m, dtype=np.bool_)
+    C = np.empty((3, 3))
+    for j in range(m):
+        if n[j] < min_points:
+            continue
+        C[0, 0], C[0, 1], C[0, 2] = cov[j, 0], cov[j, 1], cov[j, 2]
+        C[1, 0], C[1, 1], C[1, 2] = cov[j, 1], cov[j, 3], cov[j, 4]
+        C[2, 0], C[2, 1], C[2, 2] = cov[j, 2], cov[j, 4], cov[j, 5]
+        lam = np.linalg.eigvalsh(C)
+        planar[j] = max(lam[0], 0.0) < flatness * flatness * lam[1]
+    return planar

@@ -1,4 +1,4 @@
-"""The field build against brute force: every stored node's vector, every unstored node beyond truncation."""
+"""The field build against brute force: every stored node's surface, every unstored node beyond truncation."""
 
 import time
 
@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from fieldloc.matching.config import FieldConfig, FieldLevel
-from fieldloc.matching.field import LikelihoodField, surface_vector
+from fieldloc.matching.field import FAR, LikelihoodField
 from fieldloc.matching.surface import surface_shapes
 
 # two surface levels, truncation 5 sigma, the finer one with sigma != resolution (its truncation is 8 nodes); the
@@ -54,6 +54,19 @@ def test_build_is_fast(built):
     assert built[2] < 5.0
 
 
+def _surface_distance(w: np.ndarray, kind: int, axis: np.ndarray, radius: float) -> np.ndarray:
+    """|vector from the surface of a map point to points at offsets w (N, 3)|: its plane (normal `axis`) or line
+    (direction `axis`) within `radius` of the point along it, else the point (the formula, written out apart)."""
+    if kind == 2:
+        across = w @ axis
+        along = np.linalg.norm(w - across[:, None] * axis, axis=1)
+        return np.hypot(across, np.maximum(along - radius, 0.0))
+    if kind == 1:
+        along = w @ axis
+        return np.hypot(np.linalg.norm(w - along[:, None] * axis, axis=1), np.maximum(np.abs(along) - radius, 0.0))
+    return np.linalg.norm(w, axis=1)
+
+
 @pytest.mark.parametrize("level", [0, 1])
 def test_stored_nodes_equal_brute_force(built, level):
     points, field, _ = built
@@ -64,19 +77,30 @@ def test_stored_nodes_equal_brute_force(built, level):
     assert np.array_equal(grid.block_index[tuple(bxyz.T)], np.arange(len(grid.blocks)))  # x-major, dense ids
     local = np.argwhere(np.ones((B, B, B), dtype=bool))
     nodes = (bxyz[:, None, :] * B + local[None]).reshape(-1, 3) * grid.resolution + grid.origin
-    stored = grid.node_vectors().reshape(-1, 3)
-    kinds, axes, anchors = surface_shapes(points, CONFIG)
-    dist, nearest = _nearest(nodes, anchors)  # the field is built from the points moved onto their surfaces
+    named = grid.blocks.reshape(-1).astype(np.int64)
+    kinds, axes, anchors, spread = surface_shapes(points, CONFIG)
+    # the level keeps every map point's surface (in an order of its own): the same rows
+    rows = np.c_[anchors - grid.origin, axes, kinds, spread].astype(np.float32)
+    assert np.array_equal(np.unique(grid.surfaces, axis=0), np.unique(rows, axis=0))
+    dist, _ = _nearest(nodes, anchors)  # the field is built from the points moved onto their surfaces
     within = dist < grid.truncation
-    # a node holds a vector exactly where a map point is within the truncation (to rounding at the boundary)
     edge = np.abs(dist - grid.truncation) < 1e-6
-    assert np.array_equal(np.isfinite(stored[:, 0])[~edge], within[~edge])
-    # and that vector is the nearest point's surface vector, to the 10-bit quantisation (half a step)
-    expected = np.array([surface_vector(*(nodes[i] - anchors[k]), kinds[k], *axes[k], CONFIG.surface_radius)
-                         for i, k in zip(np.flatnonzero(within & ~edge), nearest[within & ~edge])])
-    step = grid.truncation / 511
-    assert np.abs(stored[within & ~edge] - expected).max() <= step / 2 + 1e-9
-    assert within.mean() > 0.2 and (kinds == 2).mean() > 0.5  # not vacuous: mostly planes (they cross)
+    # a node names a surface exactly where a map point is within the truncation (to rounding at the boundary)
+    assert np.array_equal((named != FAR)[~edge], within[~edge])
+    # and that surface is the nearest to the node of those of the points within the truncation (squared, plus
+    # 1e-3 of the point's squared distance: of coplanar discs, the nearer point's)
+    check = np.flatnonzero(within & ~edge)[::7]
+    surfaces = grid.surfaces.astype(np.float64)
+
+    def score(w, kind, axis):
+        return _surface_distance(w[None], kind, axis, CONFIG.surface_radius)[0] ** 2 + 1e-3 * (w @ w) * (kind != 0)
+
+    for i in check:
+        near = np.flatnonzero(np.linalg.norm(anchors - nodes[i], axis=1) < grid.truncation)
+        best = min(score(nodes[i] - anchors[k], kinds[k], axes[k]) for k in near)
+        row = surfaces[named[i]]
+        assert score(nodes[i] - grid.origin - row[:3], int(row[6]), row[3:6]) == pytest.approx(best, abs=1e-5)
+    assert within.mean() > 0.2 and (kinds == 2).mean() > 0.5 and len(check) > 100  # not vacuous: mostly planes
 
 
 @pytest.mark.parametrize("level", [0, 1])

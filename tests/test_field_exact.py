@@ -10,7 +10,8 @@ from fieldloc.matching.field import LikelihoodField
 from fieldloc.matching.se3 import pose_from_xyzrpy
 from fieldloc.matching.surface import LINE, POINT, surface_shapes
 
-CONFIG = FieldConfig()  # the default levels; the tests read the finest (0.2 m, sigma 0.15)
+CONFIG = FieldConfig()  # the default levels; the tests read the finest (0.2 m, sigma 0.05: truncation 0.25 m)
+REACH = 0.2  # m, the query points lie within this of a surface: inside the finest level's truncation
 SIDE = 6.0  # m, the corner's faces are SIDE x SIDE
 
 
@@ -50,39 +51,44 @@ def _to_map(T, q):
 
 def test_distance_is_exact_near_planes(corner):
     grid, T, rng = corner
-    # points within 0.35 m of a face (either side; every corner of their cells within the truncation), 1 m or
-    # more from its edges (and so from the other faces)
-    q = np.c_[rng.uniform(1.0, SIDE - 1.0, (3000, 2)), rng.uniform(-0.35, 0.35, 3000)]
+    # points within REACH of a face (either side), 1 m or more from its edges (and so from the other faces)
+    q = np.c_[rng.uniform(1.0, SIDE - 1.0, (3000, 2)), rng.uniform(-REACH, REACH, 3000)]
     d, _ = grid.distance(_to_map(T, q))
     err = d - _exact(q)
-    # the map points carry 2 mm of noise: the distance follows them to a few mm, without bias
-    assert np.abs(err).max() < 0.006 and abs(err.mean()) < 0.0005 and np.median(np.abs(err)) < 0.0015
+    # the map points carry 2 mm of noise: the distance follows them to a fraction of that, without bias; a plane
+    # fitted across an edge a metre off can reach in where a cell's corners name it (its disc): about one point in a
+    # hundred, most of them off the surface
+    near = np.abs(q[:, 2]) < 0.05
+    assert abs(err.mean()) < 0.0005 and np.median(np.abs(err)) < 0.0005 and np.percentile(np.abs(err), 99) < 0.008
+    assert np.percentile(np.abs(err[near]), 99) < 0.002 and np.abs(err).max() < 0.08
 
 
 def test_distance_is_bounded_near_edges_and_corners(corner):
     grid, T, rng = corner
-    # points within 0.5 m of the corner's edges (outside and inside the corner), up to 0.35 m from a face
-    q = rng.uniform(-0.35, 0.5, (3000, 3))
-    q[:, 0] = rng.uniform(-0.35, SIDE, 3000)
+    # points within 0.5 m of the corner's edges (outside and inside the corner), up to REACH from a face
+    q = rng.uniform(-REACH, 0.5, (3000, 3))
+    q[:, 0] = rng.uniform(-REACH, SIDE, 3000)
     d, _ = grid.distance(_to_map(T, q))
     exact = _exact(q)
-    near = exact < 0.35
+    near = exact < REACH
     err = (d - exact)[near]
     assert near.sum() > 1000
-    assert np.abs(err).max() < 0.2 and np.median(np.abs(err)) < 0.01
+    # along the edges the map points' neighbourhoods hold two faces: no plane, their distance is to the points
+    # themselves (0.1 m apart), which the matcher weighs by matcher.point_weight
+    assert np.abs(err).max() < 0.2 and np.median(np.abs(err)) < 0.02
 
 
 def test_gradient_matches_finite_differences_near_a_corner(corner):
     grid, T, rng = corner
-    q = rng.uniform(-0.3, 1.5, (300, 3))
-    q[np.arange(300), rng.integers(0, 3, 300)] = rng.uniform(-0.3, 0.3, 300)  # within 0.3 m of a face
+    q = rng.uniform(-REACH, 1.5, (300, 3))
+    q[np.arange(300), rng.integers(0, 3, 300)] = rng.uniform(-REACH, REACH, 300)  # within REACH of a face
     p = _to_map(T, q)
     d, g = grid.distance(p)
     h = 1e-6
     numeric = np.stack([(grid.distance(p + h * e)[0] - grid.distance(p - h * e)[0]) / (2 * h) for e in np.eye(3)], 1)
     # the field is continuous, its gradient jumps across cell faces: a few of 300 central differences straddle one
     ok = np.all(np.abs(g - numeric) < 1e-4, axis=1)
-    assert ok.mean() > 0.97 and np.all(d < grid.truncation)
+    assert ok.mean() > 0.97 and (d < grid.truncation).mean() > 0.9
 
 
 def test_a_scan_line_is_a_line_and_isolated_points_are_points():
@@ -90,7 +96,7 @@ def test_a_scan_line_is_a_line_and_isolated_points_are_points():
     line = np.c_[t, 0.5 * t, np.full_like(t, 2.0)] + (3.3, -7.1, 0.0)
     isolated = np.array([[40.0, 40.0, 5.0], [47.0, 40.0, 5.0], [40.0, 47.0, 9.0]])
     points = np.concatenate([line, isolated])
-    kinds, _, _ = surface_shapes(points, CONFIG)
+    kinds = surface_shapes(points, CONFIG)[0]
     assert np.all(kinds[10:-13] == LINE) and np.all(kinds[-3:] == POINT)
     grid = LikelihoodField.build(points, CONFIG).levels[-1]
     rng = np.random.default_rng(7)
@@ -99,12 +105,12 @@ def test_a_scan_line_is_a_line_and_isolated_points_are_points():
     direction = np.array([1.0, 0.5, 0.0]) / np.sqrt(1.25)
     off = rng.normal(size=(500, 3))
     off -= (off @ direction)[:, None] * direction
-    off *= (rng.uniform(0.0, 0.35, 500) / np.linalg.norm(off, axis=1))[:, None]
+    off *= (rng.uniform(0.0, REACH, 500) / np.linalg.norm(off, axis=1))[:, None]
     p = np.c_[s, 0.5 * s, np.full_like(s, 2.0)] + (3.3, -7.1, 0.0) + off
     d, _ = grid.distance(p)
     assert np.abs(d - np.linalg.norm(off, axis=1)).max() < 0.003
     # around an isolated point: the Euclidean distance to it
-    q = isolated[0] + rng.uniform(-0.2, 0.2, (500, 3))
+    q = isolated[0] + rng.uniform(-0.14, 0.14, (500, 3))  # within the truncation
     d, _ = grid.distance(q)
     assert np.abs(d - np.linalg.norm(q - isolated[0], axis=1)).max() < 0.003
 

@@ -88,20 +88,30 @@ def test_vectorised_model_equals_box():
                                                                       model.z_max), rel=1e-9)
 
 
-def test_normal_equations_gradient_is_the_cost_derivative():
-    """b = sum w J^T r must equal d cost / d xi (right perturbation), checked by finite differences."""
-    field = LikelihoodField.build(plane_points(), ONE_LEVEL)
-    grid = field.levels[0]
+@pytest.mark.parametrize("surface", [False, True])
+def test_normal_equations_gradient_is_the_cost_derivative(surface):
+    """b = sum w J^T r must equal d cost / d xi (right perturbation), checked by finite differences: on a distance
+    level (every point looked up) and on a surface level with the points' surfaces held (`associate`), whose
+    cost weighs each residual by its surface's spread."""
+    level = FieldConfig(levels=[FieldLevel(resolution=0.1, sigma_hit=0.2, surface=surface)], truncation_sigmas=5.0)
     rng = np.random.default_rng(5)
+    flat = plane_points()
+    bumpy = flat + np.c_[np.zeros((len(flat), 2)), 0.02 * np.sin(flat[:, :1] * 3.0)]  # a spread to weigh
+    grid = LikelihoodField.build(bumpy, level).levels[0]
     points = np.ascontiguousarray(np.concatenate([plane_points(200, 9) + rng.normal(0, 0.1, (600, 3))]))
     T = pose_from_xyzrpy(0.2, -0.1, 0.1, 0.02, -0.03, 0.05)
     model = Config().model
     weights = rng.uniform(0.5, 2.0, len(points))
+    index = np.empty(len(points) if surface else 0, dtype=np.int64)
+    if surface:
+        kernels.associate(points, T[:3, :3].copy(), T[:3, 3].copy(), grid.args(), index)
+        assert (index >= 0).mean() > 0.9
 
     def cost(T):
         H, b = np.empty((6, 6)), np.empty(6)
-        c, _ = kernels.normal_equations(points, weights, T[:3, :3].copy(), T[:3, 3].copy(), *grid.args(), grid.sigma_hit,
-                                        model.z_hit, model.z_rand / model.z_max, 0.6, H, b, chunks)
+        c, _ = kernels.normal_equations(points, weights, index, T[:3, :3].copy(), T[:3, 3].copy(), grid.args(),
+                                        (grid.sigma_hit, model.z_hit, model.z_rand / model.z_max, 0.6, 0.5,
+                                         0.01**2), H, b, chunks)
         return c, H, b
 
     chunks = 1

@@ -93,7 +93,7 @@ def test_the_bound_is_never_below_the_score_at_any_pose_in_its_box(yard):
                            grid.origin, 1 / grid.resolution, bounds.pad, bounds.floor_value)[0]
             t = np.c_[rng.uniform(x0, x0 + size, 60), rng.uniform(y0, y0 + size, 60), rng.uniform(zlo, zhi, 60)]
             t[:4] = [[x0, y0, zlo], [x0 + size, y0 + size, zhi], [x0, y0 + size, zhi], [x0 + size, y0, zlo]]
-            s = kernels.scores(q, np.repeat(np.eye(3)[None], 60, 0), np.ascontiguousarray(t), *grid.args(),
+            s = kernels.scores(q, np.repeat(np.eye(3)[None], 60, 0), np.ascontiguousarray(t), grid.args(),
                                grid.sigma_hit, model.z_hit, model.z_rand / model.z_max)
             assert b >= s.max(), (h, b, s.max())
     # the pooling is what makes it a bound: a 48 m box around the scan's true place, bounded by the grid pooled
@@ -103,7 +103,7 @@ def test_the_bound_is_never_below_the_score_at_any_pose_in_its_box(yard):
         x0, y0 = 50 - rng.uniform(10, 30), -rng.uniform(10, 30)
         b = box_bounds(points, np.array([x0]), np.array([y0]), np.array([1.7]), np.array([1.7]), bounds.pooled[0],
                        grid.origin, 1 / grid.resolution, bounds.pad, bounds.floor_value)[0]
-        s = kernels.scores(points, np.eye(3)[None], np.array([[50.0, 0.0, 1.7]]), *grid.args(), grid.sigma_hit,
+        s = kernels.scores(points, np.eye(3)[None], np.array([[50.0, 0.0, 1.7]]), grid.args(), grid.sigma_hit,
                            model.z_hit, model.z_rand / model.z_max)
         violations += s[0] > b
     assert violations >= 15

@@ -16,7 +16,7 @@ from fieldloc.matching.field import LikelihoodField
 from fieldloc.matching.fieldcache import cache_path, generated_map_file
 from fieldloc.matching.matcher import ScanMatcher
 from fieldloc.matching.odometry import KissOdometry, uncorrected
-from fieldloc.matching.preprocess import clean_and_crop, voxel_points
+from fieldloc.matching.preprocess import clean_and_crop, query_points
 from fieldloc.matching.se3 import inverse, pose_error, pose_from_xyzrpy
 from fieldloc.service.bench.peers import make_peers
 from fieldloc.service.config import Config
@@ -86,7 +86,7 @@ def bench_map(ds: Dataset, progress: bool) -> tuple[np.ndarray, float, Path]:
 def _fieldloc_method(name: str, field_: LikelihoodField, config: Config) -> _Method:
     """fieldloc's matcher as the bench drives it: the scan voxelised as the config says, then matched."""
     matcher, mc = ScanMatcher(field_, config.matcher, config.model), config.matcher
-    return _Method(name, lambda p: voxel_points(p, mc.query_voxel, mc.query_point),
+    return _Method(name, lambda p: query_points(p, mc),
                    lambda q, T: matcher.match(q[0], T, q[1]).T_map_lidar)
 
 
