@@ -49,6 +49,7 @@ matcher:
   edge_weight: 0.3           # a query point whose voxel's points are not planar (an edge, a corner, foliage) weighs this much
   rounds: 4                  # a surface level associates each point with its surface, runs LM with those held, and repeats: this many rounds
   early_stride: 3            # ... the rounds before the last on every this-th point (the last on all)
+  min_surface_points: 30     # a surface level holding fewer query points to a plane or a line (a scan of a few points, a map with no surfaces there) keeps the coarser level's pose and covariance: match.fallback, counted in status and bench
   threads: 1                 # >1: the normal equations summed in this many runs on numba's threads (bench: 2, as the peers)
 odometry:
   voxel_size: 0.8         # m, KISS-ICP voxel size (its own default for 80 m; 0.5 and 1.0 lose a turn on 3.4 m steps)

@@ -121,6 +121,7 @@ class MatcherConfig(Section):
     edge_weight: float = Field(0.3, ge=0.0)
     rounds: int = Field(4, ge=1)
     early_stride: int = Field(3, ge=1)
+    min_surface_points: int = Field(30, ge=0)  # fewer held to a plane or a line: the coarser level's result stands
     threads: int = Field(1, ge=1)  # >1: the normal equations summed on this many of numba's threads
 
 

@@ -26,6 +26,7 @@ class MatchResult:
     covariance_scale: float  # the residuals' size and spatial correlation against H's independent sigma_hit
     min_eigenvalue: float  # smallest eigenvalue of H: small means a degenerate direction
     degenerate_direction: np.ndarray  # (6,) its eigenvector
+    fallback: bool = False  # the surface level had too little to hold on to: the coarser level's pose and H
 
 
 class ScanMatcher:
@@ -67,24 +68,42 @@ class ScanMatcher:
         weights = np.ones(len(points)) if counts is None else np.asarray(counts, float) ** power
         weights /= weights.mean()
         T = np.asarray(T_map_lidar_init, dtype=np.float64)
-        iterations = 0
+        iterations, coarser = 0, None
         for grid in self.field.levels:
             k = self.stride(grid)
             if self.model.by_angle and grid is self.field.levels[-1]:
                 weights = weights * self.angle_weights(grid, points, T)
-            T, _, _, H, converged, its, index = self._refine(grid, np.ascontiguousarray(points[::k]),
-                                                            np.ascontiguousarray(weights[::k]), T)
+            T_level, _, _, H_level, converged, its, index = self._refine(grid, np.ascontiguousarray(points[::k]),
+                                                                         np.ascontiguousarray(weights[::k]), T)
             iterations += its
-        grid = self.field.levels[-1]
-        if len(index) != len(points):  # the finest level ran on every k-th point: look each one up
-            index = np.empty(0, dtype=np.int64)
-        d, g, w = kernels.residuals(points, weights, index, T[:3, :3].copy(), T[:3, 3].copy(), grid.args(),
+            if grid.surface and coarser is not None and self.unsupported(grid, points[::k], index, T_level):
+                break  # keep the coarser level's pose: the surfaces do not support a refinement
+            coarser = (grid, T_level, H_level, converged, index if len(index) == len(points) else None)
+            T = T_level
+        fallback = coarser[0] is not self.field.levels[-1]
+        grid, T, H, converged, index = coarser
+        finest = self.field.levels[-1]
+        none = np.empty(0, dtype=np.int64)
+        R, t = T[:3, :3].copy(), T[:3, 3].copy()
+        d, g, w = kernels.residuals(points, weights, none if index is None else index, R, t, grid.args(),
                                     self._model(grid))
-        score, inliers = self.report(d, weights, grid.truncation)
         scale = self.covariance_scale(grid, points, d, g, w, T)
+        if grid is not finest:  # the report is the finest level's, wherever the pose came from
+            d = kernels.residuals(points, weights, none, R, t, finest.args(), self._model(finest))[0]
+        score, inliers = self.report(d, weights, finest.truncation)
         eigenvalues, eigenvectors = np.linalg.eigh(H)
         return MatchResult(T, converged, iterations, score, inliers, len(points), H, np.linalg.pinv(H) * scale, scale,
-                           float(eigenvalues[0]), eigenvectors[:, 0])
+                           float(eigenvalues[0]), eigenvectors[:, 0], fallback)
+
+    def unsupported(self, grid: FieldGrid, points: np.ndarray, index: np.ndarray, T: np.ndarray) -> bool:
+        """Whether a surface level's refinement had too little to hold on to: fewer than matcher.min_surface_points
+        query points held to a plane or a line within the level's truncation (a scan of few points, a map too sparse
+        for surfaces where the scan sees it)."""
+        if len(index) != len(points):
+            return False
+        d, _, w = kernels.residuals(np.ascontiguousarray(points), np.ones(len(points)), index, T[:3, :3].copy(),
+                                    T[:3, 3].copy(), grid.args(), self._model(grid)[:4] + (0.0, 0.0))
+        return int(np.count_nonzero((w > 0.0) & (d < grid.truncation))) < self.config.min_surface_points
 
     def report(self, d: np.ndarray, weights: np.ndarray, truncation: float) -> tuple[float, float]:
         """(score, inlier fraction) of a match from its points' finest-level distances d (N,): the endpoint model's

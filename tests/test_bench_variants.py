@@ -28,6 +28,7 @@ def test_variants_have_a_methods_shape_and_run_fieldloc_with_their_config(kitti1
     assert same["p1"]["median_trans_m"] == fieldloc_["p1"]["median_trans_m"]
     assert same["p2"]["ate_rmse_m"] == pytest.approx(fieldloc_["p2"]["ate_rmse_m"], rel=1e-9)
     assert result["variants"]["wide"]["p1"]["median_trans_m"] != fieldloc_["p1"]["median_trans_m"]
+    assert fieldloc_["p1"]["fallbacks"] == 0  # real scans on a real map: every match refined on the surfaces
 
 
 def test_a_malformed_variant_is_one_line(kitti12):

@@ -147,6 +147,28 @@ def test_matcher_recovers_a_known_offset(finest_sigma):
     assert np.allclose(result.covariance, np.linalg.inv(result.H) * result.covariance_scale)
 
 
+def test_too_little_for_the_surfaces_keeps_the_coarser_result():
+    """A scan of a few points, or a map with no planes or lines where the scan sees it: the surface level holds
+    fewer than matcher.min_surface_points to a surface, and the match keeps the coarser level's pose and H (with
+    its own covariance scale), flagged as a fallback; the same scan in full refines as usual."""
+    cfg = Config()
+    map_points = plane_points(20000, 1)
+    field = LikelihoodField.build(map_points, cfg.field)
+    matcher = ScanMatcher(field, cfg.matcher, cfg.model)
+    T_true = pose_from_xyzrpy(2.0, 3.0, 1.0, 0.01, -0.02, 0.3)
+    scan = ((map_points[::10] - T_true[:3, 3]) @ T_true[:3, :3]).astype(np.float32)
+    start = T_true @ pose_from_xyzrpy(0.2, -0.1, 0.05, 0.0, 0.0, 0.02)
+    full = matcher.match(scan, start)
+    few = matcher.match(scan[::100][:cfg.matcher.min_surface_points - 5], start)
+    assert not full.fallback and few.fallback
+    assert pose_error(T_true, few.T_map_lidar)[0] < 0.3 and np.isfinite(few.covariance).all()
+    assert np.allclose(few.covariance, np.linalg.pinv(few.H) * few.covariance_scale)
+    rng = np.random.default_rng(3)
+    scattered = rng.uniform(-10, 10, (400, 3)) * [1.0, 1.0, 0.2]  # no point has a plane or a line
+    sparse = ScanMatcher(LikelihoodField.build(scattered, cfg.field), cfg.matcher, cfg.model)
+    assert sparse.field.shapes["point"] == 400 and sparse.match(scattered[:300] + 0.02, np.eye(4)).fallback
+
+
 def test_cache_roundtrip_and_corrupt_cache(tmp_path, caplog):
     map_file = tmp_path / "map.pcd"
     write_pcd(map_file, plane_points(500))

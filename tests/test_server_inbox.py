@@ -105,5 +105,5 @@ def test_reset_counts_keeps_the_keys_in_order():
     box.count_failure(Input.INITIALPOSE)
     box.reset_counts()
     assert list(box.counts) == ["scans_received", "scans_processed", "scans_dropped", "scans_rejected",
-                                "messages_rejected", "messages_dropped", "state_log_failures"]
+                                "messages_rejected", "messages_dropped", "state_log_failures", "match_fallbacks"]
     assert not any(box.counts.values()) and not box.rejected

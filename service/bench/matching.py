@@ -54,13 +54,15 @@ def perturbations(n_queries: int, seed: int = 0, hard: bool = False) -> list[np.
 
 @dataclass
 class _Method:
-    """A registration method as the bench drives it: preprocess a cropped scan, register from a start."""
+    """A registration method as the bench drives it: preprocess a cropped scan, register from a start. `register`
+    returns T_map_lidar, or (T_map_lidar, fell back) for fieldloc (its matcher kept a coarser level's result)."""
 
     name: str
     preprocess: Callable
     register: Callable
     ms: list = field(default_factory=list)
     prep_ms: list = field(default_factory=list)
+    fallbacks: int | None = None  # fieldloc's: matches that kept a coarser level's result
 
     def run(self, cropped: np.ndarray, T_init: np.ndarray) -> np.ndarray:
         t0 = time.perf_counter()
@@ -68,6 +70,9 @@ class _Method:
         t1 = time.perf_counter()
         T = self.register(query, T_init)
         t2 = time.perf_counter()
+        if isinstance(T, tuple):
+            T, fell_back = T
+            self.fallbacks = (self.fallbacks or 0) + fell_back
         self.prep_ms.append((t1 - t0) * 1e3)
         self.ms.append((t2 - t1) * 1e3)
         return T
@@ -86,8 +91,11 @@ def bench_map(ds: Dataset, progress: bool) -> tuple[np.ndarray, float, Path]:
 def _fieldloc_method(name: str, field_: LikelihoodField, config: Config) -> _Method:
     """fieldloc's matcher as the bench drives it: the scan voxelised as the config says, then matched."""
     matcher, mc = ScanMatcher(field_, config.matcher, config.model), config.matcher
-    return _Method(name, lambda p: query_points(p, mc),
-                   lambda q, T: matcher.match(q[0], T, q[1]).T_map_lidar)
+    def register(q, T):
+        m = matcher.match(q[0], T, q[1])
+        return m.T_map_lidar, m.fallback
+
+    return _Method(name, lambda p: query_points(p, mc), register)
 
 
 def _run_p1(m: _Method, ds: Dataset, queries: list[int], cropped: dict, starts: dict, progress: bool) -> dict:
@@ -98,7 +106,8 @@ def _run_p1(m: _Method, ds: Dataset, queries: list[int], cropped: dict, starts: 
         if i not in ds.unscored:
             errors[i] = pose_error(ds.poses[i], T)
             signed[i] = signed_error(ds.poses[i], T)
-    return p1_scores(errors, m.ms, m.prep_ms, signed)
+    scores = p1_scores(errors, m.ms, m.prep_ms, signed)
+    return scores if m.fallbacks is None else scores | {"fallbacks": m.fallbacks}
 
 
 def _bench_field(map_points: np.ndarray, map_path: Path, config: Config) -> tuple[LikelihoodField, float, float]:

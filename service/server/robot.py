@@ -163,6 +163,7 @@ class Robot:
             self._publishers.debug(outcome.debug_scan)
         with self.context.lock:
             self.inbox.counts["scans_processed"] += 1
+            self.inbox.counts["match_fallbacks"] += outcome.fallback
         self.latencies.append((time.monotonic(), latency_ms))
         self._publish_status(Input.SCAN, outcome.stamp, None, outcome.score, outcome.inlier_fraction, latency_ms,
                              outcome.step_ms, wait_ms)

@@ -41,7 +41,7 @@ class ErrorRecord:
 
 
 COUNTERS = ("scans_received", "scans_processed", "scans_dropped", "scans_rejected", "messages_rejected",
-            "messages_dropped", "state_log_failures")
+            "messages_dropped", "state_log_failures", "match_fallbacks")
 
 
 @dataclass

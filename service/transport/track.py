@@ -50,6 +50,7 @@ class Outcome:
     score: float | None = None
     inlier_fraction: float | None = None
     step_ms: float | None = None
+    fallback: bool = False  # the match kept a coarser level's result (MatchResult.fallback)
     landmarks_rejected: dict = field(default_factory=dict)
     reply: dict | None = None
     transitions: list = field(default_factory=list)  # [{"from", "to", "reason"}] this input caused
@@ -131,7 +132,8 @@ class Track:
         pose = encode_pose(T_map_base, covariance_to_ros(T_map_base[:3, :3], cov_base), (scan.sec, scan.nanosec))
         debug = self._debug_scan(scan, est.T_map_lidar) if self._debug_period is not None else None
         return Outcome(self.tracker.state, self.tracker.reason, stamp, pose=pose, score=est.match.score,
-                       inlier_fraction=est.match.inlier_fraction, step_ms=est.step_ms, debug_scan=debug)
+                       inlier_fraction=est.match.inlier_fraction, step_ms=est.step_ms, fallback=est.match.fallback,
+                       debug_scan=debug)
 
     def _debug_scan(self, scan, T_map_lidar: np.ndarray) -> bytes | None:
         """The scan's points (a stride to service.debug_points at most) in the map frame as PointCloud2 CDR with the
