@@ -86,13 +86,28 @@ def planar_groups(points, member, centres, flatness, min_points):
         cov[j, 5] += dz * dz
         n[j] += 1
     planar = np.zeros(m, dtype=np.bool_)
-    C = np.empty((3, 3))
     for j in range(m):
         if n[j] < min_points:
             continue
-        C[0, 0], C[0, 1], C[0, 2] = cov[j, 0], cov[j, 1], cov[j, 2]
-        C[1, 0], C[1, 1], C[1, 2] = cov[j, 1], cov[j, 3], cov[j, 4]
-        C[2, 0], C[2, 1], C[2, 2] = cov[j, 2], cov[j, 4], cov[j, 5]
-        lam = np.linalg.eigvalsh(C)
-        planar[j] = max(lam[0], 0.0) < flatness * flatness * lam[1]
+        l0, l1 = _two_smallest_eigenvalues(cov[j, 0], cov[j, 1], cov[j, 2], cov[j, 3], cov[j, 4], cov[j, 5])
+        planar[j] = max(l0, 0.0) < flatness * flatness * l1
     return planar
+
+
+@nb.njit(cache=True, inline="always")
+def _two_smallest_eigenvalues(a, b, c, d, e, f):
+    """The two smallest eigenvalues of the symmetric [[a, b, c], [b, d, e], [c, e, f]], in closed form (the
+    trigonometric solution of its characteristic cubic)."""
+    p1 = b * b + c * c + e * e
+    q = (a + d + f) / 3.0
+    p2 = (a - q) ** 2 + (d - q) ** 2 + (f - q) ** 2 + 2.0 * p1
+    if p2 <= 0.0:
+        return q, q
+    p = math.sqrt(p2 / 6.0)
+    a0, d0, f0 = (a - q) / p, (d - q) / p, (f - q) / p
+    r = 0.5 * (a0 * (d0 * f0 - e * e / (p * p)) - b / p * (b / p * f0 - e / p * c / p)
+               + c / p * (b / p * e / p - d0 * c / p))
+    phi = math.acos(min(max(r, -1.0), 1.0)) / 3.0
+    largest = q + 2.0 * p * math.cos(phi)
+    smallest = q + 2.0 * p * math.cos(phi + 2.0 * math.pi / 3.0)
+    return smallest, 3.0 * q - largest - smallest

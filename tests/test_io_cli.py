@@ -61,11 +61,36 @@ def test_voxel_points_nearest_the_centroid():
     # voxel (0, 0, 0): an L of three points, centroid (0.3, 0.3, 0.1) on neither leg; its nearest point is (0.1,
     # 0.1, 0.1) at 0.283 m (the others 0.5 and 0.5); voxel (1, 0, 0): a single point
     points = np.array([[0.1, 0.1, 0.1], [0.7, 0.1, 0.1], [1.5, 0.2, 0.2], [0.1, 0.7, 0.1]], np.float32)
-    out, counts = voxel_points(points, 1.0)
+    out, counts = voxel_points(points, 1.0, "nearest")
     centroids, centroid_counts = voxel_points(points, 1.0, "centroid")
     assert np.allclose(centroids, [[0.3, 0.3, 0.1], [1.5, 0.2, 0.2]]) and counts.tolist() == [3, 1]
     assert np.array_equal(out, points[[0, 2]]) and np.array_equal(counts, centroid_counts)
     assert out.dtype == points.dtype
+
+
+def test_query_points_take_a_planar_voxels_centroid():
+    """`surface`: a voxel of points on a plane (noisy across it) is its centroid, on the plane with the noise
+    averaged; a corner's voxel (two faces) is its point nearest the centroid; query_points weighs the corner's by
+    matcher.edge_weight. The planarity test's closed-form eigenvalues equal numpy's."""
+    from fieldloc.matching.config import MatcherConfig
+    from fieldloc.matching.preprocess import query_points
+    from fieldloc.matching.voxels import _two_smallest_eigenvalues
+
+    rng = np.random.default_rng(1)
+    flat = np.c_[rng.uniform(0.05, 0.95, (50, 2)), 0.5 + rng.normal(0, 0.005, 50)]
+    corner = np.concatenate([np.c_[rng.uniform(1.05, 1.95, 25), rng.uniform(0.05, 0.95, 25), np.full(25, 0.05)],
+                             np.c_[np.full(25, 1.05), rng.uniform(0.05, 0.95, (25, 2))]])
+    points = np.concatenate([flat, corner]).astype(np.float32)
+    out, counts, planar = voxel_points(points, 1.0, "surface", planar=True)
+    assert planar.tolist() == [True, False] and counts.tolist() == [50, 50]
+    assert np.allclose(out[0], flat.mean(axis=0), atol=1e-6) and any(np.array_equal(out[1], p) for p in points[50:])
+    q, w = query_points(points, MatcherConfig(edge_weight=0.25))
+    assert np.array_equal(q, out) and w.tolist() == [50.0, 12.5]
+    for _ in range(200):
+        a = rng.normal(size=(3, 3)) * rng.uniform(0.001, 2, 3)
+        c = a @ a.T
+        assert np.allclose(_two_smallest_eigenvalues(c[0, 0], c[0, 1], c[0, 2], c[1, 1], c[1, 2], c[2, 2]),
+                           np.linalg.eigvalsh(c)[:2], rtol=0, atol=1e-9 * np.abs(c).max())
 
 
 @pytest.mark.slow
