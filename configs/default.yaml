@@ -64,7 +64,7 @@ odometry:
 localizer:
   seed_disagreement_m: 1.0    # when KISS-ICP's prediction and the track's constant velocity differ by more than this
   seed_disagreement_deg: 5.0  # ... or this, the scan is matched from both and the likelier kept (needs stamps)
-  search_below: 0.65      # a match with fewer inliers than this fraction (good ones: 0.80-0.98) triggers a wider search:
+  search_below: 0.8       # a match with fewer inliers than this fraction (good ones: 0.80-0.98) triggers a wider search:
   search_yaw_deg: 180.0   #   the prediction turned by -180..180 deg (45: 10 of 12 drop draws kept, 180: 11) in steps of
   search_yaw_step_deg: 15.0
   search_shift_m: 3.0     #   and moved on an x/y grid of this step, -2..2 steps, around both predictions when

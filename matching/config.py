@@ -140,7 +140,7 @@ class OdometryConfig(Section):
 class LocalizerConfig(Section):
     seed_disagreement_m: float = 1.0
     seed_disagreement_deg: float = 5.0
-    search_below: float = Field(0.65, ge=0.0, le=1.0)  # inlier fraction under which a wider search runs; 0: never
+    search_below: float = Field(0.8, ge=0.0, le=1.0)  # inlier fraction under which a wider search runs; 0: never
     search_yaw_deg: float = Field(180.0, ge=0.0)
     search_yaw_step_deg: float = Field(15.0, gt=0.0)
     search_shift_m: float = Field(3.0, ge=0.0)
