@@ -10,6 +10,7 @@ map:
 field:
   levels:                 # coarse to fine; the matcher runs LM at each in turn
     - {resolution: 2.0, sigma_hit: 2.0}   # m grid spacing, m sigma_hit of the endpoint model; distance to the nearest map point (smooth: the basin)
+    - {resolution: 1.0, sigma_hit: 1.0}
     - {resolution: 0.5, sigma_hit: 0.5}
     - {resolution: 0.2, sigma_hit: 0.05, surface: true}  # surface: each node names its nearest surface; the distance to it is measured at the point (exact on planes, lines, points)
   truncation_sigmas: 5.0  # distances saturate at this many sigma_hit (the model is flat there: z_rand dominates), where a level gives no truncation
@@ -43,7 +44,7 @@ matcher:
   residual_correlation_m: 10.0 # m, residuals of query points closer than this count as correlated (the match covariance; the scale saturates by 10: sim 12.4 at 10, 12.3 at 20)
   correlation_cell: 2.0      # m, ... pairs within one cube of this edge summed exactly, pairs of cubes by the cubes' sums
   count_weight_power: 0.5    # a query point weighs (raw points in its voxel) ** this; 0 = all equal, 1 = every beam
-  coarse_spacing: 0.125      # m; a level of resolution r uses every (r / this)-th query point (all at the finest)
+  coarse_spacing: 0.25       # m; a level of resolution r uses every (r / this)-th query point (all at the finest)
   point_weight: 0.0          # a surface level's weight on a residual to a map point with no plane or line (foliage, a sparse map's lone points)
   thickness: 0.0125          # m; a residual to a surface weighs thickness^2 / (thickness^2 + its spread), the spread the variance of the surface's map points across it (a kerb or a corner mixed into a plane); 0: off
   edge_weight: 0.3           # a query point whose voxel's points are not planar (an edge, a corner, foliage) weighs this much

@@ -35,7 +35,8 @@ class FieldLevel(Section):
 
 
 class FieldConfig(Section):
-    levels: list[FieldLevel] = [FieldLevel(resolution=2.0, sigma_hit=2.0), FieldLevel(resolution=0.5, sigma_hit=0.5),
+    levels: list[FieldLevel] = [FieldLevel(resolution=2.0, sigma_hit=2.0), FieldLevel(resolution=1.0, sigma_hit=1.0),
+                                FieldLevel(resolution=0.5, sigma_hit=0.5),
                                 FieldLevel(resolution=0.2, sigma_hit=0.05, surface=True)]
     truncation_sigmas: float = 5.0
     block: int = 8
@@ -115,7 +116,7 @@ class MatcherConfig(Section):
     residual_correlation_m: float = Field(10.0, gt=0.0)
     correlation_cell: float = Field(2.0, gt=0.0)
     count_weight_power: float = 0.5
-    coarse_spacing: float = 0.125
+    coarse_spacing: float = 0.25
     point_weight: float = Field(0.0, ge=0.0)  # a surface level's weight on a residual to a map point of no shape
     thickness: float = Field(0.0125, ge=0.0)  # m; 0: the map's spread across its surfaces weighs nothing
     edge_weight: float = Field(0.3, ge=0.0)
