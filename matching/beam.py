@@ -27,6 +27,14 @@ _SQRT3 = math.sqrt(3.0)
 _REFINE_TO, _REFINE_STEPS = 1e-3, 200  # m: after the threshold, on while the distance falls, to within this
 
 
+@nb.njit(cache=True, inline="always")
+def _empty_step(truncation, resolution):
+    """How far a beam may go from a point that reads the truncation (no surface within it of the cell's corners):
+    the truncation less the cell's diagonal, but at least half a cell where the truncation is shorter than the
+    diagonal (the surface level's 0.25 m against 0.35 m)."""
+    return max(truncation - _SQRT3 * resolution, 0.5 * resolution)
+
+
 def ray_cast(origin_map: np.ndarray, direction_map: np.ndarray, grid: FieldGrid, max_range: float,
              hit_threshold: float) -> tuple[float, float]:
     """Expected range (m) of one beam from origin_map (3,) along the unit direction_map (3,), and the cosine of its
@@ -54,7 +62,7 @@ def ray_cast(origin_map: np.ndarray, direction_map: np.ndarray, grid: FieldGrid,
             if cos > _GRAZING_COS:
                 t = t_back + d / cos
             return min(t, max_range), max(cos, 0.0)
-        t += d if d < grid.truncation else grid.truncation - _SQRT3 * grid.resolution
+        t += d if d < grid.truncation else _empty_step(grid.truncation, grid.resolution)
     return max_range, 0.0
 
 
@@ -83,7 +91,7 @@ def _ray_cast(ox, oy, oz, ux, uy, uz, origin, inv_res, block_index, blocks, trun
             if cos > _GRAZING_COS:
                 t = t_back + d / cos
             return min(t, max_range), max(cos, 0.0)
-        t += d if d < trunc else trunc - _SQRT3 / inv_res
+        t += d if d < trunc else _empty_step(trunc, 1.0 / inv_res)
     return max_range, 0.0
 
 
