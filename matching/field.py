@@ -55,7 +55,8 @@ class FieldGrid:
     origin: np.ndarray  # (3,) float64
     block_index: np.ndarray  # (nbx, nby, nbz) int32, -1 where no block is stored
     blocks: np.ndarray  # (nblocks, B, B, B): uint32 indices into the surfaces (FAR: none), or uint16 distances
-    surfaces: np.ndarray = field(default_factory=lambda: NO_SURFACES)  # (M, 8) float32 a surface level's map points and shapes (`pack_surfaces`)
+    surfaces: np.ndarray = field(default_factory=lambda: NO_SURFACES)  # (M, 8) float32 (`pack_surfaces`): a surface
+    # level's map points and shapes
     radius: float = 0.0  # m, a plane (a line) stands for a disc (a segment) of this radius around its map point
 
     @property

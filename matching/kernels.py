@@ -24,6 +24,13 @@ if "NUMBA_THREADING_LAYER_PRIORITY" not in os.environ:
     nb.config.reload_config()
 
 
+@nb.njit(cache=True, forceinline=True, fastmath=True)
+def _to_map(lx, ly, lz, R, t):
+    """A lidar-frame point at T = [R | t]: R l + t."""
+    return (R[0, 0] * lx + R[0, 1] * ly + R[0, 2] * lz + t[0], R[1, 0] * lx + R[1, 1] * ly + R[1, 2] * lz + t[1],
+            R[2, 0] * lx + R[2, 1] * ly + R[2, 2] * lz + t[2])
+
+
 @nb.njit(cache=True, fastmath=True)
 def associate(points_lidar, R, t, field, index):
     """index (N,): the surface each point (lidar frame) at T = [R | t] is measured to on a surface level (`lookup`),
@@ -31,12 +38,9 @@ def associate(points_lidar, R, t, field, index):
     origin, inv_res, block_index, blocks, trunc, surfaces, radius = field
     changed = 0
     for k in range(points_lidar.shape[0]):
-        lx, ly, lz = points_lidar[k, 0], points_lidar[k, 1], points_lidar[k, 2]
         before = index[k]
-        index[k] = surface_index(R[0, 0] * lx + R[0, 1] * ly + R[0, 2] * lz + t[0],
-                                 R[1, 0] * lx + R[1, 1] * ly + R[1, 2] * lz + t[1],
-                                 R[2, 0] * lx + R[2, 1] * ly + R[2, 2] * lz + t[2], origin, inv_res, block_index,
-                                 blocks, trunc, surfaces, radius)
+        px, py, pz = _to_map(points_lidar[k, 0], points_lidar[k, 1], points_lidar[k, 2], R, t)
+        index[k] = surface_index(px, py, pz, origin, inv_res, block_index, blocks, trunc, surfaces, radius)
         changed += index[k] != before
     return changed
 
@@ -68,9 +72,7 @@ def _endpoint_sums(points_lidar, weights, index, R, t, field, model, a):
     J = np.empty(6)
     for k in range(points_lidar.shape[0]):
         lx, ly, lz = points_lidar[k, 0], points_lidar[k, 1], points_lidar[k, 2]
-        px = R[0, 0] * lx + R[0, 1] * ly + R[0, 2] * lz + t[0]
-        py = R[1, 0] * lx + R[1, 1] * ly + R[1, 2] * lz + t[1]
-        pz = R[2, 0] * lx + R[2, 1] * ly + R[2, 2] * lz + t[2]
+        px, py, pz = _to_map(lx, ly, lz, R, t)
         d, gx, gy, gz, f = _residual(px, py, pz, index[k] if held else np.int64(-2), field, point_weight,
                                      thickness2)
         r = d * inv_sigma
@@ -111,10 +113,7 @@ def residuals(points_lidar, weights, index, R, t, field, model):
     n = points_lidar.shape[0]
     d, g, w = np.empty(n), np.empty((n, 3)), np.empty(n)
     for k in range(n):
-        lx, ly, lz = points_lidar[k, 0], points_lidar[k, 1], points_lidar[k, 2]
-        px = R[0, 0] * lx + R[0, 1] * ly + R[0, 2] * lz + t[0]
-        py = R[1, 0] * lx + R[1, 1] * ly + R[1, 2] * lz + t[1]
-        pz = R[2, 0] * lx + R[2, 1] * ly + R[2, 2] * lz + t[2]
+        px, py, pz = _to_map(points_lidar[k, 0], points_lidar[k, 1], points_lidar[k, 2], R, t)
         dk, gx, gy, gz, f = _residual(px, py, pz, index[k] if held else np.int64(-2), field, point_weight,
                                       thickness2)
         hit = norm * math.exp(-0.5 * (dk / sigma) ** 2)
@@ -143,7 +142,8 @@ def normal_equations(points_lidar, weights, index, R, t, field, model, H, b, chu
     derivative of r by the right perturbation (rx, ry, rz, x, y, z); v_k the per-point weights (N,), times
     point_weight for a distance to a map point of no shape and thickness² / (thickness² + spread) for the spread of
     its surface (the map's own scatter across it). `field` is FieldGrid.args(), `model` (sigma, z_hit, c_rand,
-    inlier_d, point_weight, thickness²; 0: no spread weight); `index` (N,) the surfaces the points are held to (`associate`), or empty: each looked up.
+    inlier_d, point_weight, thickness²; 0: no spread weight); `index` (N,) the surfaces the points are held to
+    (`associate`), or empty: each looked up.
     With `chunks` > 1 the points are summed in that many contiguous runs on numba's threads, then the runs in
     order (a result depends on `chunks`, not on the threads); 1 sums them on the calling thread with no
     parallel region (whose barrier stalls when the cores are busy elsewhere). Returns (cost, inliers within
@@ -179,10 +179,7 @@ def scores(points_lidar, Rs, ts, field, sigma, z_hit, c_rand):
         t = ts[q]
         s = 0.0
         for k in range(points_lidar.shape[0]):
-            lx, ly, lz = points_lidar[k, 0], points_lidar[k, 1], points_lidar[k, 2]
-            px = R[0, 0] * lx + R[0, 1] * ly + R[0, 2] * lz + t[0]
-            py = R[1, 0] * lx + R[1, 1] * ly + R[1, 2] * lz + t[1]
-            pz = R[2, 0] * lx + R[2, 1] * ly + R[2, 2] * lz + t[2]
+            px, py, pz = _to_map(points_lidar[k, 0], points_lidar[k, 1], points_lidar[k, 2], R, t)
             d = trilinear(px, py, pz, origin, inv_res, block_index, blocks, trunc, surfaces, radius)[0]
             s += math.log(norm * math.exp(-0.5 * (d / sigma) ** 2) + c_rand)
         out[q] = s
