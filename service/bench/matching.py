@@ -133,8 +133,8 @@ def run_bench(dataset: str | Path, config: Config, hard: bool = False, limit: in
     beside `mean_error_xyz_m` (the rotation vector of R_gt^T R_est in degrees); `p2.scans_over_1m`,
     `p2.nees_median`, fieldloc's `p2.scans_without_pose` and `p1.fallbacks`; `simulated`, the arguments of the
     `fieldloc simulate` that wrote the dataset (or None). `variants` {name: config} are fieldloc with other models
-    (learned, angle-dependent): run like fieldloc, on a field of their own when their field config differs, into a top-level
-    `variants` object of the methods' shape."""
+    (learned, angle-dependent): run like fieldloc, on a field of their own when their field config differs, into a
+    top-level `variants` object of the methods' shape."""
     config = _with_threads(config, threads)
     ds = open_dataset(dataset)
     if ds.poses is None:
